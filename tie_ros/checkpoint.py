@@ -1,0 +1,123 @@
+"""Checkpoints: one file holds everything needed to rebuild and run a model —
+configs, weights (abstract tokens keyed by material name), normalisation statistics,
+materials, domain, dt, radius, data summary and metrics. Shipped checkpoints live in
+tie_ros/checkpoints/ and are installed to share/tie_ros/checkpoints/."""
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import torch
+
+from tie_ros import __version__
+from tie_ros.configs import ConfigError, from_dict
+
+FORMAT = "tie_ros.checkpoint"
+FORMAT_VERSION = 1
+SOURCE_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def shipped_dirs() -> list[Path]:
+    dirs = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        dirs.append(Path(get_package_share_directory("tie_ros")) / "checkpoints")
+    except Exception:  # not in a sourced ROS workspace: the source tree still works
+        pass
+    return dirs + [SOURCE_DIR]
+
+
+def shipped_names() -> list[str]:
+    return sorted({p.stem for d in shipped_dirs() if d.is_dir() for p in d.glob("*.pt")})
+
+
+def resolve(name_or_path: str | os.PathLike) -> Path:
+    """A path to a .pt file, or the name of a shipped checkpoint (e.g. "rice_grip_tie_plus")."""
+    path = Path(name_or_path)
+    if path.suffix == ".pt" or path.parent != Path("."):
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint file not found: {path}")
+        return path
+    for folder in shipped_dirs():
+        candidate = folder / f"{name_or_path}.pt"
+        if candidate.is_file():
+            return candidate
+    raise CheckpointError(
+        f"no checkpoint named {str(name_or_path)!r}; shipped ones: {', '.join(shipped_names()) or 'none'}"
+        " (or give a path to a .pt file)")
+
+
+def save(path: str | os.PathLike, *, model, model_config, materials, domain: str, dt: float, radius: float,
+         spacing: float, stats: dict, train_config=None, data_summary=None, metrics=None, extra=None) -> Path:
+    """Write atomically (temporary file, then rename) so a crash never leaves half a checkpoint."""
+    path = Path(path)
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tie_ros_version": __version__,
+        "model_config": dataclasses.asdict(model_config),
+        "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "materials": [dataclasses.asdict(m) for m in materials],
+        "domain": domain,
+        "dt": float(dt),
+        "radius": float(radius),
+        "spacing": float(spacing),
+        "stats": {k: [float(x) for x in v] for k, v in stats.items()},
+        "data_summary": data_summary or {},
+        "metrics": metrics or {},
+        **(extra or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load(name_or_path: str | os.PathLike) -> dict:
+    path = resolve(name_or_path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a damaged file
+        raise CheckpointError(f"checkpoint {path} is not readable ({type(err).__name__}); "
+                              "re-download or retrain it") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a tie_ros checkpoint")
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path} has format version {payload.get('format_version')}, "
+                              f"this tie_ros reads version {FORMAT_VERSION}")
+    payload["path"] = str(path)
+    return payload
+
+
+def build(payload: dict, device: str = "cpu"):
+    """Model (eval mode) and its ModelConfig from a loaded checkpoint."""
+    from tie_ros.models import ModelConfig, build_model
+    try:
+        model_config = from_dict(ModelConfig, payload["model_config"])
+    except ConfigError as err:
+        raise CheckpointError(f"checkpoint {payload.get('path')}: {err}") from None
+    model = build_model(model_config, [m["name"] for m in payload["materials"]])
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as err:
+        first = str(err).strip().splitlines()[0]
+        raise CheckpointError(f"checkpoint {payload.get('path')} does not match its model config: {first}") from None
+    return model.to(device).eval(), model_config
+
+
+def simulator(payload: dict, walls, grippers, device: str = "cpu"):
+    """A rollout.Simulator for a scene with these kinematic shapes (episode.BoxShape lists)."""
+    from tie_ros.rollout import KinematicGeometry, Simulator
+    model, model_config = build(payload, device)
+    geometry = KinematicGeometry.from_shapes(walls, grippers, payload["spacing"])
+    return Simulator(model=model, model_config=model_config, stats=payload["stats"],
+                     material_names=[m["name"] for m in payload["materials"]],
+                     material_kinds=[m["kind"] for m in payload["materials"]],
+                     geometry=geometry, dt=payload["dt"], radius=payload["radius"], device=device)

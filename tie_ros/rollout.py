@@ -1,0 +1,170 @@
+"""Stepping a learned simulator through a scene: kinematic objects from poses, one
+model step, rigid projection, integration. Shared by the trainer (targets and
+validation rollouts), the evaluator and the predictor node, so all three step the
+twin the same way.
+
+A step maps the state at frame t and the kinematic poses at t and t+1 to the
+state at t+1: v_{t+1} from the model, p_{t+1} = p_t + v_{t+1} dt (the teacher
+records backward-difference velocities, so this integration is exact on truth).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from tie_ros.episode import BoxShape, Episode
+from tie_ros.kinematics import compose, sample_box_surface, transform_points
+from tie_ros.models import SceneInput, denormalise, make_batch
+
+
+@dataclass
+class KinematicGeometry:
+    """Surface samples of the container walls and grippers, in their local frames."""
+
+    wall_points: list[np.ndarray]
+    wall_offsets: list[list[float]]
+    gripper_points: list[np.ndarray]
+    gripper_offsets: list[list[float]]
+
+    @classmethod
+    def from_shapes(cls, walls: list[BoxShape], grippers: list[BoxShape], spacing: float) -> "KinematicGeometry":
+        def sample(shape):
+            return sample_box_surface(np.asarray(shape.half_extents, dtype=np.float64), spacing)
+        return cls([sample(w) for w in walls], [list(w.offset) for w in walls],
+                   [sample(g) for g in grippers], [list(g.offset) for g in grippers])
+
+    @property
+    def num_grippers(self) -> int:
+        return len(self.gripper_points)
+
+    def points(self, container_pose: np.ndarray, gripper_poses: np.ndarray) -> np.ndarray:
+        """World positions of every surface sample for the given poses, (K, 3)."""
+        parts = [transform_points(pts, compose(container_pose, off)) for pts, off in zip(self.wall_points, self.wall_offsets)]
+        parts += [transform_points(pts, compose(pose, off))
+                  for pts, pose, off in zip(self.gripper_points, gripper_poses, self.gripper_offsets)]
+        return np.concatenate(parts, axis=0) if parts else np.zeros((0, 3))
+
+
+@dataclass
+class TwinState:
+    """State of the particles at one frame; velocity_history is oldest first, last = v_t."""
+
+    positions: np.ndarray          # (N, 3)
+    velocity_history: np.ndarray   # (H, N, 3)
+    material: np.ndarray           # (N,) int
+    container_pose: np.ndarray     # (7,)
+    gripper_poses: np.ndarray      # (G, 7)
+    time: float = 0.0
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self.velocity_history[-1]
+
+    def copy(self) -> "TwinState":
+        return TwinState(self.positions.copy(), self.velocity_history.copy(), self.material.copy(),
+                         self.container_pose.copy(), self.gripper_poses.copy(), self.time)
+
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.positions).all() and np.isfinite(self.velocity_history).all())
+
+
+def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next: np.ndarray,
+                   grippers_next: np.ndarray, dt: float, radius: float):
+    """Kinematic tokens that can interact this step: samples within `radius` of a particle,
+    with the velocity that carries them from the current poses to the next ones."""
+    now = geometry.points(state.container_pose, state.gripper_poses)
+    if len(now) == 0 or len(state.positions) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    nxt = geometry.points(container_next, grippers_next)
+    from scipy.spatial import cKDTree
+    distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
+    near = np.isfinite(distance)
+    return now[near], (nxt[near] - now[near]) / dt
+
+
+def fit_rigid(rest: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Best rotation R and translation t with R @ rest_i + t ~ target_i (Kabsch)."""
+    rest_c, target_c = rest.mean(0), target.mean(0)
+    u, _, vt = np.linalg.svd((rest - rest_c).T @ (target - target_c))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return rotation, target_c - rotation @ rest_c
+
+
+@dataclass
+class Simulator:
+    """A trained model bound to one scene's materials, geometry and time step."""
+
+    model: torch.nn.Module
+    model_config: object
+    stats: dict
+    material_names: list[str]
+    material_kinds: list[str]
+    geometry: KinematicGeometry
+    dt: float
+    radius: float
+    device: str = "cpu"
+    rigid_rest: dict = field(default_factory=dict)  # material index -> rest shape (n_k, 3)
+
+    def set_rest_shapes(self, state: TwinState) -> None:
+        """Rigid bodies keep the shape they have in this state (one body per rigid material)."""
+        self.rigid_rest = {k: state.positions[state.material == k].copy()
+                           for k, kind in enumerate(self.material_kinds)
+                           if kind == "rigid" and (state.material == k).any()}
+
+    @torch.no_grad()
+    def predict_velocities(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> np.ndarray:
+        kin_pos, kin_vel = kinematic_near(self.geometry, state, container_next, grippers_next, self.dt, self.radius)
+        scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
+                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
+        batch = make_batch([scene], self.model_config, self.stats, device=self.device)
+        pred = self.model(batch)
+        return denormalise(pred, self.stats, self.model_config, batch).cpu().numpy().astype(np.float64)
+
+    def step(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> TwinState:
+        velocity = self.predict_velocities(state, container_next, grippers_next)
+        positions = state.positions + velocity * self.dt
+        for k, rest in self.rigid_rest.items():
+            members = state.material == k
+            rotation, translation = fit_rigid(rest, positions[members])
+            positions[members] = rest @ rotation.T + translation
+            velocity[members] = (positions[members] - state.positions[members]) / self.dt
+        history = np.concatenate([state.velocity_history[1:], velocity[None]], axis=0)
+        return TwinState(positions, history, state.material, np.asarray(container_next, dtype=np.float64),
+                         np.asarray(grippers_next, dtype=np.float64), state.time + self.dt)
+
+
+def history_length(model_config) -> int:
+    return int(getattr(model_config, "history", 1))
+
+
+def state_from_episode(episode: Episode, frame: int, history: int) -> TwinState:
+    """The true state at `frame`, with `history` velocities (repeating frame 0's when short)."""
+    frames = [max(frame - h, 0) for h in range(history - 1, -1, -1)]
+    return TwinState(
+        positions=episode.positions[frame].astype(np.float64),
+        velocity_history=episode.velocities[frames].astype(np.float64),
+        material=episode.particle_material.astype(np.int64),
+        container_pose=episode.container_poses[frame].astype(np.float64),
+        gripper_poses=episode.gripper_poses[frame].astype(np.float64),
+        time=float(episode.stamps()[frame]),
+    )
+
+
+def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None = None,
+            on_step=None) -> tuple[np.ndarray, np.ndarray]:
+    """Roll the model out from the true state at `start`, driven by the episode's poses.
+    Returns predicted positions and velocities (steps + 1, N, 3), frame `start` first."""
+    last = episode.num_frames - 1 if steps is None else min(start + steps, episode.num_frames - 1)
+    state = state_from_episode(episode, start, history_length(sim.model_config))
+    sim.set_rest_shapes(state)
+    positions, velocities = [state.positions], [state.velocities]
+    for t in range(start, last):
+        state = sim.step(state, episode.container_poses[t + 1], episode.gripper_poses[t + 1])
+        positions.append(state.positions)
+        velocities.append(state.velocities)
+        if on_step is not None:
+            on_step(t + 1 - start)
+    return np.stack(positions), np.stack(velocities)
