@@ -17,6 +17,7 @@ import torch
 from tie_ros.episode import BoxShape, Episode
 from tie_ros.kinematics import compose, sample_box_surface, transform_points
 from tie_ros.models import SceneInput, denormalise, make_batch
+from tie_ros.rigid import project_rigid
 
 
 @dataclass
@@ -84,15 +85,6 @@ def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next
     return now[near], (nxt[near] - now[near]) / dt
 
 
-def fit_rigid(rest: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Best rotation R and translation t with R @ rest_i + t ~ target_i (Kabsch)."""
-    rest_c, target_c = rest.mean(0), target.mean(0)
-    u, _, vt = np.linalg.svd((rest - rest_c).T @ (target - target_c))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return rotation, target_c - rotation @ rest_c
-
-
 @dataclass
 class Simulator:
     """A trained model bound to one scene's materials, geometry and time step."""
@@ -128,8 +120,7 @@ class Simulator:
         positions = state.positions + velocity * self.dt
         for k, rest in self.rigid_rest.items():
             members = state.material == k
-            rotation, translation = fit_rigid(rest, positions[members])
-            positions[members] = rest @ rotation.T + translation
+            positions[members] = project_rigid(rest, positions[members])
             velocity[members] = (positions[members] - state.positions[members]) / self.dt
         history = np.concatenate([state.velocity_history[1:], velocity[None]], axis=0)
         return TwinState(positions, history, state.material, np.asarray(container_next, dtype=np.float64),

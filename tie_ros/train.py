@@ -1,0 +1,316 @@
+"""train: fit a learned simulator to a bag2data dataset.
+
+    train --config config/models/tie_plus.yaml --data data/fluid_shake out=runs/fs_tie_plus
+    torchrun --nproc-per-node 2 -m tie_ros.train --config ... --data ...   (DDP)
+
+One TrainConfig (defaults here, unknown keys rejected, `key=value` and
+`model.key=value` overrides) is stored in every checkpoint with the model config,
+weights, statistics and materials. Samples are (episode, frame t) pairs: the true
+state at t (with velocity history) and the poses at t and t+1 predict v_{t+1}.
+Scenes in a batch are concatenated, never padded.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tie_ros import checkpoint
+from tie_ros.configs import ConfigError, from_dict, load_yaml, parse_overrides
+from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
+from tie_ros.rollout import KinematicGeometry, history_length, kinematic_near, state_from_episode
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""                    # dataset folder written by bag2data
+    out: str = "runs/train"           # best.pt, last.pt and train_log.csv go here
+    model: ModelConfig = field(default_factory=ModelConfig)
+    epochs: int = 5
+    max_steps: int = 0                # stop after this many optimiser steps (0: no limit)
+    max_minutes: float = 0.0          # stop after this wall time (0: no limit); same budget for every method
+    batch_size: int = 4               # scenes per step
+    lr: float = 8e-4                  # Adam, as the paper
+    lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
+    lr_patience: int = 3
+    grad_clip: float = 1.0
+    noise_std: float = 3e-4           # random-walk input noise, metres per frame at the last step (0: off)
+    valid_samples: int = 256          # validation frames per epoch (fixed subset)
+    steps_per_epoch: int = 0          # 0: one pass over the training frames
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0                  # torch CPU threads (0: torch's default)
+    resume: str = ""                  # path to a last.pt to continue from
+    log_every: int = 20
+
+
+def normalise_target(target: np.ndarray, stats: dict, model_config) -> np.ndarray:
+    name = model_config.target
+    return (target - np.asarray(stats[f"{name}_mean"])) / np.asarray(stats[f"{name}_std"])
+
+
+class FrameSampler:
+    """Builds model inputs and normalised targets for (episode, frame) pairs."""
+
+    def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float):
+        self.episodes = [dataset.episode(n) for n in names]
+        self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
+                         for e in self.episodes]
+        self.index = [(i, t) for i, e in enumerate(self.episodes) for t in range(e.num_frames - 1)]
+        self.model_config = model_config
+        self.history = history_length(model_config)
+        self.radius = radius
+        self.noise_std = noise_std
+
+    def __len__(self):
+        return len(self.index)
+
+    def sample(self, k: int, rng: np.random.Generator | None) -> tuple[SceneInput, np.ndarray]:
+        i, t = self.index[k]
+        episode = self.episodes[i]
+        state = state_from_episode(episode, t, self.history)
+        if rng is not None and self.noise_std > 0:
+            # Random walk over the history whose last step has std noise_std (in metres per
+            # frame); the position carries the walk's last value, so the target below asks
+            # the model to steer back onto the true trajectory (GNS-style correction).
+            step_std = self.noise_std / math.sqrt(self.history)
+            walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
+            state.velocity_history = state.velocity_history + walk / episode.dt
+            state.positions = state.positions + walk[-1]
+        kin_pos, kin_vel = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
+                                          episode.gripper_poses[t + 1], episode.dt, self.radius)
+        next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
+        target = next_velocity if self.model_config.target == "velocity" else next_velocity - state.velocities
+        scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
+                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
+        return scene, target
+
+
+def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, device, rng):
+    scenes, targets = zip(*(sampler.sample(int(k), rng) for k in indices))
+    batch = make_batch(list(scenes), model_config, stats, device=device)
+    target = torch.as_tensor(np.concatenate([normalise_target(t, stats, model_config) for t in targets]),
+                             dtype=torch.float32, device=device)
+    prediction = model(batch)
+    return torch.mean((prediction - target) ** 2)
+
+
+def apply_overrides(raw: dict) -> dict:
+    """`model.hidden=64` → {"model": {"hidden": 64}}."""
+    nested: dict = {}
+    for key, value in raw.items():
+        parts = key.split(".")
+        node = nested
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return nested
+
+
+def merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for key, value in extra.items():
+        out[key] = merge(out.get(key) or {}, value) if isinstance(value, dict) else value
+    return out
+
+
+def load_config(config_path: str | None, data: str | None, overrides: list[str]) -> TrainConfig:
+    raw: dict = {}
+    if config_path:
+        path = Path(config_path)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        import yaml
+        raw = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(raw, dict):
+            raise ConfigError(f"config file {path} must hold a mapping")
+    raw = merge(raw, apply_overrides(parse_overrides(overrides)))
+    if data:
+        raw["data"] = data
+    cfg = from_dict(TrainConfig, raw)
+    if not cfg.data:
+        raise ConfigError("no dataset given: pass --data DATASET (a folder written by bag2data)")
+    return cfg
+
+
+class Distributed:
+    """torchrun sets RANK/WORLD_SIZE; without them this is a single process."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        if self.world > 1:
+            import torch.distributed as dist
+            dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+            if device.startswith("cuda"):
+                torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def wrap(self, model):
+        if self.world == 1:
+            return model
+        from torch.nn.parallel import DistributedDataParallel
+        return DistributedDataParallel(model, find_unused_parameters=True)
+
+    def mean(self, value: float) -> float:
+        if self.world == 1:
+            return value
+        import torch.distributed as dist
+        tensor = torch.tensor([value], dtype=torch.float64)
+        dist.all_reduce(tensor)
+        return float(tensor.item()) / self.world
+
+    def close(self):
+        if self.world > 1:
+            import torch.distributed as dist
+            dist.destroy_process_group()
+
+
+def train(cfg: TrainConfig) -> dict:
+    from tqdm import tqdm
+
+    from tie_ros.dataset import load_dataset
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    dist = Distributed(cfg.device)
+    device = cfg.device
+    if device.startswith("cuda") and dist.world > 1:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+
+    dataset = load_dataset(cfg.data)
+    info = dataset.info
+    radius = float(cfg.model.radius or info.get("radius") or 1.8 * info["spacing"])
+    model_config = dataclasses.replace(cfg.model, radius=radius)
+    stats = dataset.stats
+    materials = dataset.materials
+    train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, cfg.noise_std)
+    valid_names = dataset.split("valid") or dataset.split("train")[:1]
+    valid_set = FrameSampler(dataset, valid_names, model_config, radius, 0.0)
+    valid_rng = np.random.default_rng(cfg.seed + 1)
+    valid_indices = valid_rng.choice(len(valid_set), size=min(cfg.valid_samples, len(valid_set)), replace=False)
+
+    model = build_model(model_config, [m.name for m in materials]).to(device)
+    ddp_model = dist.wrap(model)
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
+    epoch, step, best, elapsed_before = 0, 0, math.inf, 0.0
+    rng = np.random.default_rng(cfg.seed * 1000 + dist.rank)
+    if cfg.resume:
+        state = checkpoint.load(cfg.resume)
+        model.load_state_dict(state["state_dict"])
+        optimiser.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        epoch, step, best = state["epoch"], state["step"], state["best_valid"]
+        elapsed_before = state.get("train_seconds", 0.0)
+        rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "train_log.csv"
+    if dist.main and not log_path.exists():
+        log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr\n")
+    summary = {
+        "dataset": str(cfg.data),
+        "train_episodes": len(train_set.episodes), "valid_episodes": len(valid_set.episodes),
+        "train_frames": len(train_set),
+        "particles": [min(e.num_particles for e in train_set.episodes), max(e.num_particles for e in train_set.episodes)],
+    }
+    started = time.perf_counter() - elapsed_before
+    budget_hit = False
+
+    def save(name: str, valid_loss: float, train_loss: float):
+        checkpoint.save(out / name, model=model, model_config=model_config, materials=materials,
+                        domain=info.get("domain", ""), dt=info["dt"], radius=radius, spacing=info["spacing"],
+                        stats=stats, train_config=cfg, data_summary=summary,
+                        metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step},
+                        extra={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
+                               "epoch": epoch, "step": step, "best_valid": best,
+                               "train_seconds": time.perf_counter() - started})
+
+    while epoch < cfg.epochs and not budget_hit:
+        ddp_model.train()
+        order = rng.permutation(len(train_set))[dist.rank::dist.world]
+        per_epoch = cfg.steps_per_epoch or max(1, len(order) // cfg.batch_size)
+        bar = tqdm(range(per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not dist.main,
+                   unit="it", file=sys.stderr, dynamic_ncols=True)
+        losses = []
+        for i in bar:
+            chunk = order[(i * cfg.batch_size) % len(order):][:cfg.batch_size]
+            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, device, rng)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimiser.step()
+            step += 1
+            losses.append(float(loss.item()))
+            if i % cfg.log_every == 0:
+                bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
+            if (cfg.max_steps and step >= cfg.max_steps) or \
+                    (cfg.max_minutes and time.perf_counter() - started >= 60 * cfg.max_minutes):
+                budget_hit = True
+                break
+        bar.close()
+        ddp_model.eval()
+        with torch.no_grad():
+            valid_losses = [float(batch_loss(model, valid_set, valid_indices[j:j + cfg.batch_size], stats,
+                                             model_config, device, None).item())
+                            for j in range(0, len(valid_indices), cfg.batch_size)]
+        valid_loss = dist.mean(float(np.mean(valid_losses)))
+        train_loss = dist.mean(float(np.mean(losses)) if losses else math.nan)
+        scheduler.step(valid_loss)
+        epoch += 1
+        if dist.main:
+            seconds = time.perf_counter() - started
+            lr = optimiser.param_groups[0]["lr"]
+            with log_path.open("a") as log:
+                log.write(f"{epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g}\n")
+            print(f"epoch {epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  lr {lr:.2e}  "
+                  f"{step} steps  {seconds / 60:.1f} min", file=sys.stderr)
+            if valid_loss < best:
+                best = valid_loss
+                save("best.pt", valid_loss, train_loss)
+            save("last.pt", valid_loss, train_loss)
+    dist.close()
+    return {"best_valid": best, "steps": step, "epochs": epoch, "seconds": time.perf_counter() - started}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="train", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="Overrides: key=value for TrainConfig fields, model.key=value for "
+                                            "ModelConfig fields (see config/models/*.yaml).")
+    parser.add_argument("--config", help="YAML file with TrainConfig fields (model: nested)")
+    parser.add_argument("--data", help="dataset folder written by bag2data")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.data, args.overrides)
+        result = train(cfg)
+    except (ConfigError, checkpoint.CheckpointError, FileNotFoundError) as err:
+        print(f"train: {err}", file=sys.stderr)
+        return 2
+    except Exception as err:  # dataset errors carry their own one-line message
+        if type(err).__name__ in {"DatasetError"}:
+            print(f"train: {err}", file=sys.stderr)
+            return 2
+        raise
+    print(f"trained {result['steps']} steps, {result['epochs']} epochs in {result['seconds'] / 60:.1f} min; "
+          f"best valid loss {result['best_valid']:.5f}; checkpoints in {cfg.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
