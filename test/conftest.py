@@ -51,3 +51,65 @@ def episode_factory():
 @pytest.fixture
 def episode():
     return make_episode()
+
+
+# --------------------------------------------------------------- raw bag helpers
+
+def episode_items(episode, topics=None):
+    """The episode's messages as a mutable list of [topic, msgtype, log_ns, decoded msg]."""
+    from tie_ros.bags import TopicNames, episode_messages, typestore
+    ts = typestore()
+    return [[t, mt, ns, ts.deserialize_cdr(raw, mt)] for t, mt, ns, raw in
+            episode_messages(episode, topics or TopicNames())]
+
+
+def write_raw_bag(path, items, custom=None):
+    """A rosbag2 folder (rosbags Writer) from [topic, msgtype, log_ns, msg] items, in list order."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from tie_ros.bags import typestore
+    ts = typestore()
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    for key, value in (custom or {}).items():
+        writer.set_custom_data(key, value)
+    writer.open()
+    conns = {}
+    for topic, msgtype, ns, msg in items:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+        writer.write(conns[topic], int(ns), ts.serialize_cdr(msg, msgtype))
+    writer.close()
+    return path
+
+
+def write_bare_mcap(path, items):
+    """A bare .mcap written with mcap-ros2-support's writer (as Foxglove-like tools do)."""
+    import dataclasses
+    import types
+
+    from mcap_ros2.writer import Writer
+    from tie_ros.bags import typestore
+    ts = typestore()
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        schemas = {}
+        for topic, msgtype, ns, msg in items:
+            if msgtype not in schemas:
+                schemas[msgtype] = writer.register_msgdef(msgtype, ts.generate_msgdef(msgtype, ros_version=2)[0])
+            if msgtype == "sensor_msgs/msg/PointCloud2":  # mcap_ros2 wants bytes for uint8[]
+                fields = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if f.name != "__msgtype__"}
+                fields["data"] = bytes(msg.data)
+                msg = types.SimpleNamespace(**fields)
+            writer.write_message(topic, schemas[msgtype], msg, log_time=int(ns))
+        writer.finish()
+    return path
+
+
+def cloud_msg(ns, positions, velocities=None, material=None, frame_id="world"):
+    """A rosbags PointCloud2 of our layout."""
+    from tie_ros.bags import typestore
+    from tie_ros.cloud import make_cloud
+    T = typestore().types
+    header = T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=int(ns) // 10**9, nanosec=int(ns) % 10**9), frame_id=frame_id)
+    return make_cloud(T["sensor_msgs/msg/PointCloud2"], T["sensor_msgs/msg/PointField"], header,
+                      positions, velocities, material)

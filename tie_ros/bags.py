@@ -1,0 +1,567 @@
+"""Write an :class:`~tie_ros.episode.Episode` to a bag and read one back.
+
+Topics (defaults; every name is an option when reading, see :class:`TopicNames`)::
+
+    /gripper_poses        geometry_msgs/msg/PoseArray   one pose per gripper, in order
+    /container_pose       geometry_msgs/msg/PoseStamped pose of the container frame
+    /clock                rosgraph_msgs/msg/Clock       one per frame (for use_sim_time replay)
+    /particles_gt         sensor_msgs/msg/PointCloud2   ground truth, layout in tie_ros.cloud
+    /tie_ros/scene_info   std_msgs/msg/String           info_to_json(episode.info()), once
+
+Every message has header.stamp = frame time (frame_id "world") and log time = that
+stamp in nanoseconds; the scene info is logged at the first frame stamp, before the
+frame's other messages.  The scene info JSON is also stored in the bag's
+metadata.yaml ``custom_data`` under the key ``tie_ros/scene_info``.
+
+Writing (:func:`write_episode_bag`): a rosbag2 folder, version 9 (Jazzy), storage
+mcap, written with rosbags' Writer and CDR from the ROS2_JAZZY typestore.  The bag
+is built in a hidden sibling folder and renamed into place at the end, so a crash
+never leaves a half bag under the final name.
+
+Reading (:func:`read_episode`) takes a rosbag2 folder or a bare ``.mcap`` file
+(Foxglove, mcap-ros2-support, ...), both through rosbags' Reader, decoding with the
+ROS2_JAZZY typestore.  Messages are matched by header.stamp, not by arrival order:
+
+* ground-truth clouds define the frames; a gripper/container pose belongs to the
+  frame whose stamp is nearest, within dt/2;
+* out-of-order messages are sorted by stamp (counted in the report);
+* duplicated stamps keep the first message in bag order (counted in the report);
+* missing frames (a gap in the stamps, or a frame whose input poses are missing)
+  are reported, and the episode is cut to the **longest contiguous run** of frames
+  (the earliest such run on a tie).  An Episode has a uniform time grid, so
+  splitting would make several episodes from one bag; the report lists the gaps and
+  the number of frames dropped so the caller can decide to skip the bag;
+* if the cloud has no vx/vy/vz, velocities are central finite differences of the
+  positions (``numpy.gradient``) and the report says so;
+* if header stamps are all equal (a publisher that does not stamp), log times are
+  used instead (noted in the report).
+
+Without ``/tie_ros/scene_info`` (and no ``custom_data``) the Episode is built from
+what the bag has plus :class:`ReadOptions`: dt from the median stamp spacing,
+materials ``material_<k>`` of kind ``options.material_kind`` (default fluid) from
+the cloud's material labels (required then), no container walls, and one zero-size
+placeholder ``BoxShape`` per gripper (an Episode needs one shape per gripper pose;
+pass ``options.gripper_shapes`` for real ones); spacing from ``options.spacing`` or
+the median nearest-neighbour distance of frame 0.
+
+Every problem with the input raises :class:`BagError` (a ``ValueError``) with one
+line naming the file, the problem and what to do.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tie_ros.cloud import CloudError, make_cloud, unpack_cloud
+from tie_ros.episode import (BoxShape, Episode, Material, MATERIAL_KINDS, info_to_json, materials_from_info,
+                             shapes_from_info)
+
+BAG_VERSION = 9  # rosbag2 metadata version on Jazzy
+SCENE_INFO_KEY = "tie_ros/scene_info"  # key in metadata.yaml custom_data
+FRAME_ID = "world"
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+POSEARRAY = "geometry_msgs/msg/PoseArray"
+POSESTAMPED = "geometry_msgs/msg/PoseStamped"
+CLOCK = "rosgraph_msgs/msg/Clock"
+STRING = "std_msgs/msg/String"
+
+_TYPESTORE = None
+
+
+class BagError(ValueError):
+    """A bag that cannot be written or read; the message is one line."""
+
+
+def typestore():
+    """The ROS2_JAZZY rosbags typestore (created once)."""
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+@dataclass(frozen=True)
+class TopicNames:
+    gt: str = "/particles_gt"
+    grippers: str = "/gripper_poses"
+    container: str = "/container_pose"
+    clock: str = "/clock"
+    scene_info: str = "/tie_ros/scene_info"
+
+
+@dataclass
+class ReadOptions:
+    """Used only for what a bag without scene info cannot tell."""
+    domain: str = "unknown"
+    material_kind: str = "fluid"           # kind of every material_<k>
+    spacing: float | None = None           # None: median nearest-neighbour distance of frame 0
+    dt: float | None = None                # None: median spacing of the ground-truth stamps
+    gripper_shapes: list[BoxShape] | None = None
+    container_walls: list[BoxShape] | None = None
+
+
+@dataclass
+class ReadReport:
+    """What read_episode found and did besides plain decoding."""
+    path: str
+    frames: int = 0
+    particles: int = 0
+    scene_info: str = "topic"                                # "topic" | "custom_data" | "absent"
+    duplicates: dict[str, int] = field(default_factory=dict)  # topic -> messages dropped (same stamp)
+    out_of_order: dict[str, int] = field(default_factory=dict)  # topic -> messages older than a predecessor
+    gaps: list[tuple[float, float, int]] = field(default_factory=list)  # (stamp before, stamp after, frames missing)
+    frames_without_inputs: list[float] = field(default_factory=list)    # stamps of clouds lacking a pose
+    dropped_frames: int = 0                                   # frames cut away to keep one contiguous run
+    velocities_from_differences: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def clean(self) -> bool:
+        return not (self.duplicates or self.out_of_order or self.gaps or self.frames_without_inputs
+                    or self.dropped_frames or self.velocities_from_differences or self.scene_info == "absent")
+
+    def summary(self) -> str:
+        parts = [f"{self.frames} frames x {self.particles} particles", f"scene info: {self.scene_info}"]
+        if self.duplicates:
+            parts.append("duplicates " + ", ".join(f"{t}: {n}" for t, n in self.duplicates.items()))
+        if self.out_of_order:
+            parts.append("out of order " + ", ".join(f"{t}: {n}" for t, n in self.out_of_order.items()))
+        if self.gaps:
+            parts.append(f"{len(self.gaps)} gap(s), {sum(g[2] for g in self.gaps)} frame(s) missing")
+        if self.frames_without_inputs:
+            parts.append(f"{len(self.frames_without_inputs)} frame(s) without input poses")
+        if self.dropped_frames:
+            parts.append(f"{self.dropped_frames} frame(s) dropped (kept the longest contiguous run)")
+        if self.velocities_from_differences:
+            parts.append("velocities from finite differences")
+        parts.extend(self.notes)
+        return "; ".join(parts)
+
+
+# --------------------------------------------------------------------------- writing
+
+def _stamp_ns(episode: Episode) -> np.ndarray:
+    return np.round(episode.stamps() * 1e9).astype(np.int64)
+
+
+def _time(ns: int):
+    return typestore().types["builtin_interfaces/msg/Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def _pose(p):
+    T = typestore().types
+    return T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=float(p[3]), y=float(p[4]), z=float(p[5]), w=float(p[6])))
+
+
+def episode_messages(episode: Episode, topics: TopicNames = TopicNames()):
+    """Yield (topic, msgtype, log time ns, CDR bytes) for an episode, in write order."""
+    ts = typestore()
+    T = ts.types
+    info = info_to_json(episode.info())
+    stamps = _stamp_ns(episode)
+    for k, ns in enumerate(stamps):
+        ns = int(ns)
+        header = T["std_msgs/msg/Header"](stamp=_time(ns), frame_id=FRAME_ID)
+        if k == 0:
+            yield topics.scene_info, STRING, ns, ts.serialize_cdr(T[STRING](data=info), STRING)
+        yield topics.clock, CLOCK, ns, ts.serialize_cdr(T[CLOCK](clock=_time(ns)), CLOCK)
+        msg = T[POSESTAMPED](header=header, pose=_pose(episode.container_poses[k]))
+        yield topics.container, POSESTAMPED, ns, ts.serialize_cdr(msg, POSESTAMPED)
+        msg = T[POSEARRAY](header=header, poses=[_pose(p) for p in episode.gripper_poses[k]])
+        yield topics.grippers, POSEARRAY, ns, ts.serialize_cdr(msg, POSEARRAY)
+        msg = make_cloud(T[POINTCLOUD2], T["sensor_msgs/msg/PointField"], header, episode.positions[k],
+                         episode.velocities[k], episode.particle_material)
+        yield topics.gt, POINTCLOUD2, ns, ts.serialize_cdr(msg, POINTCLOUD2)
+
+
+def write_episode_bag(episode: Episode, path: str | Path, overwrite: bool = False,
+                      topics: TopicNames = TopicNames()) -> Path:
+    """Write `episode` as a rosbag2 folder (metadata.yaml + <name>.mcap) at `path`."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    path = Path(path)
+    try:
+        episode.validate()
+    except ValueError as err:
+        raise BagError(f"{path}: refusing to write an {err}") from None
+    if path.exists() and not overwrite:
+        raise BagError(f"{path}: already exists; pass overwrite=True or choose another path")
+    if not path.parent.is_dir():
+        raise BagError(f"{path}: parent folder {path.parent} does not exist; create it first")
+    work = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    old = path.parent / f".{path.name}.old-{os.getpid()}"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir()
+    try:
+        bag = work / path.name  # build under the final name so the .mcap is named <name>.mcap
+        writer = Writer(bag, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        writer.set_custom_data(SCENE_INFO_KEY, info_to_json(episode.info()))
+        writer.open()
+        conns = {}
+        for topic, msgtype, ns, raw in episode_messages(episode, topics):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore())
+            writer.write(conns[topic], ns, raw)
+        writer.close()
+        if path.exists():
+            path.rename(old)
+        bag.rename(path)
+        shutil.rmtree(old, ignore_errors=True)
+    except BagError:
+        raise
+    except Exception as err:  # library errors (disk full, permissions, ...)
+        raise BagError(f"{path}: writing the bag failed: {type(err).__name__}: {err}") from None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return path
+
+
+# --------------------------------------------------------------------------- reading
+
+def _norm_type(msgtype: str) -> str:
+    parts = msgtype.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else msgtype
+
+
+def _ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _pose_array(p) -> list[float]:
+    return [p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z,
+            p.orientation.w]
+
+
+def _bag_files(path: Path) -> Path:
+    """Check the path's shape; return the path rosbags should open."""
+    if not path.exists():
+        raise BagError(f"{path}: no such file or folder; pass a rosbag2 folder or a .mcap file")
+    if path.is_dir():
+        if not (path / "metadata.yaml").is_file():
+            mcaps = sorted(p.name for p in path.glob("*.mcap"))
+            hint = (f"it holds {', '.join(mcaps[:3])}: pass the .mcap file itself" if mcaps
+                    else "pass a bag folder written by ros2 bag record or write_episode_bag, or a .mcap file")
+            raise BagError(f"{path}: folder has no metadata.yaml, so it is not a rosbag2 bag; {hint}")
+        return path
+    if path.suffix != ".mcap":
+        raise BagError(f"{path}: not a .mcap file or rosbag2 folder; only MCAP storage is supported")
+    return path
+
+
+def _corrupt(path: Path, err: Exception) -> BagError:
+    text = str(err).strip().rstrip(".").replace("\n", " ") or type(err).__name__
+    return BagError(f"{path}: cannot read the bag, the .mcap is truncated or corrupt ({text}); "
+                    f"re-record it or try `pymcap-cli recover`")
+
+
+def _stamps_sorted(items, topic: str, report: ReadReport):
+    """items: list of (stamp_ns, payload) in bag order -> sorted, de-duplicated."""
+    stamps = np.array([s for s, _ in items], dtype=np.int64)
+    if len(stamps) > 1:
+        late = int(np.sum(stamps[1:] < np.maximum.accumulate(stamps)[:-1]))
+        if late:
+            report.out_of_order[topic] = late
+    order = np.argsort(stamps, kind="stable")  # stable: the first in bag order comes first
+    out, seen = [], set()
+    for i in order:
+        s = int(stamps[i])
+        if s in seen:
+            report.duplicates[topic] = report.duplicates.get(topic, 0) + 1
+            continue
+        seen.add(s)
+        out.append(items[i])
+    return out
+
+
+def _match(frame_ns: np.ndarray, items, tol_ns: float):
+    """For each frame stamp the payload of the nearest item within tol (or None)."""
+    if not items:
+        return [None] * len(frame_ns)
+    st = np.array([s for s, _ in items], dtype=np.int64)
+    idx = np.clip(np.searchsorted(st, frame_ns), 0, len(st) - 1)
+    prev = np.clip(idx - 1, 0, len(st) - 1)
+    best = np.where(np.abs(st[prev] - frame_ns) < np.abs(st[idx] - frame_ns), prev, idx)
+    return [items[b][1] if abs(int(st[b]) - int(f)) <= tol_ns else None for b, f in zip(best, frame_ns)]
+
+
+def _nn_spacing(pos: np.ndarray) -> float:
+    if len(pos) < 2:
+        return 0.0
+    pts = pos[np.linspace(0, len(pos) - 1, min(len(pos), 2000)).astype(int)].astype(np.float64)
+    best = []
+    for a in range(0, len(pts), 256):
+        d = np.sum((pts[a:a + 256, None, :] - pos[None, :, :]) ** 2, axis=-1)
+        d[d == 0] = np.inf  # the point itself (and exact duplicates)
+        best.append(np.sqrt(d.min(axis=1)))
+    return float(np.median(np.concatenate(best)))
+
+
+def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
+                 options: ReadOptions | None = None) -> tuple[Episode, ReadReport]:
+    """Read one episode from a rosbag2 folder or a bare .mcap file (see module docstring)."""
+    from rosbags.rosbag2 import Reader
+    path = Path(path)
+    options = options or ReadOptions()
+    report = ReadReport(path=str(path))
+    src = _bag_files(path)
+    ts = typestore()
+    wanted = {topics.gt: POINTCLOUD2, topics.grippers: POSEARRAY, topics.container: POSESTAMPED,
+              topics.scene_info: STRING}
+    raw_items: dict[str, list] = {t: [] for t in wanted}
+    custom = None
+    try:
+        reader = Reader(src)
+        reader.open()
+    except Exception as err:  # ReaderError, FileNotFoundError, struct errors, YAML errors, ...
+        raise _corrupt(path, err) from None
+    try:
+        have = {}
+        for c in reader.connections:
+            have.setdefault(c.topic, set()).add(_norm_type(c.msgtype))
+        listing = ", ".join(f"{t} ({'/'.join(sorted(v))})" for t, v in sorted(have.items())) or "none"
+        if topics.gt not in have:
+            raise BagError(f"{path}: ground-truth topic {topics.gt} is not in the bag (topics: {listing}); "
+                           f"pass the right name (--gt-topic)")
+        for topic, msgtype in wanted.items():
+            if topic in have and have[topic] != {msgtype}:
+                raise BagError(f"{path}: topic {topic} has type {'/'.join(sorted(have[topic]))}, expected {msgtype}; "
+                               f"pass the right topic name")
+        conns = [c for c in reader.connections if c.topic in wanted]
+        meta = getattr(getattr(reader, "storage", None), "metadata", None)
+        custom = (getattr(meta, "custom", None) or {}).get(SCENE_INFO_KEY)
+        try:
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                raw_items[conn.topic].append((int(log_ns), raw))
+        except Exception as err:
+            raise _corrupt(path, err) from None
+    finally:
+        try:
+            reader.close()
+        except Exception:
+            pass
+
+    # decode
+    decoded: dict[str, list] = {t: [] for t in wanted}
+    for topic, items in raw_items.items():
+        msgtype = wanted[topic]
+        for log_ns, raw in items:
+            try:
+                msg = ts.deserialize_cdr(raw, msgtype)
+            except Exception as err:
+                raise BagError(f"{path}: a {msgtype} message on {topic} at log time {log_ns / 1e9:.9f} s "
+                               f"does not decode ({type(err).__name__}: {err}); the bag is corrupt") from None
+            decoded[topic].append((log_ns, msg))
+    del raw_items
+
+    # scene info
+    info = None
+    text = decoded[topics.scene_info][0][1].data if decoded[topics.scene_info] else custom
+    if decoded[topics.scene_info]:
+        report.scene_info = "topic"
+    elif custom:
+        report.scene_info = "custom_data"
+    else:
+        report.scene_info = "absent"
+    if text:
+        try:
+            info = json.loads(text)
+            for key in ("dt", "materials", "particle_material", "container_walls", "gripper_shapes", "spacing"):
+                info[key]
+        except (ValueError, KeyError, TypeError) as err:
+            raise BagError(f"{path}: scene info on {topics.scene_info} is not valid ({type(err).__name__}: {err}); "
+                           f"re-record the bag") from None
+
+    # ground truth: stamps
+    gt = decoded[topics.gt]
+    if not gt:
+        raise BagError(f"{path}: topic {topics.gt} has no messages; nothing to read")
+
+    def stamped(items, what):
+        out = [(_ns(m.header.stamp), m) for _, m in items]
+        if len(out) > 1 and len({s for s, _ in out}) == 1 and len({ln for ln, _ in items}) > 1:
+            report.notes.append(f"{what} header stamps are all equal: used log times")
+            out = list(items)
+        return out
+
+    clouds = _stamps_sorted(stamped(gt, topics.gt), topics.gt, report)
+    frame_ns = np.array([s for s, _ in clouds], dtype=np.int64)
+
+    if info is not None:
+        dt = float(info["dt"])
+    elif options.dt:
+        dt = float(options.dt)
+    elif len(frame_ns) > 1:
+        dt = float(np.median(np.diff(frame_ns))) / 1e9
+        report.notes.append(f"dt {dt:.6g} s inferred from stamps")
+    else:
+        dt = 1.0
+        report.notes.append("one frame only: dt set to 1 s")
+    if not dt > 0:
+        raise BagError(f"{path}: dt must be positive, got {dt}")
+    dt_ns = dt * 1e9
+
+    # inputs matched by stamp
+    n_grippers = len(info["gripper_shapes"]) if info is not None else None
+    poses_items = _stamps_sorted(stamped(decoded[topics.grippers], topics.grippers), topics.grippers, report) \
+        if decoded[topics.grippers] else []
+    cont_items = _stamps_sorted(stamped(decoded[topics.container], topics.container), topics.container, report) \
+        if decoded[topics.container] else []
+    if not poses_items:
+        if n_grippers:
+            raise BagError(f"{path}: the scene has {n_grippers} gripper(s) but topic {topics.grippers} is missing "
+                           f"or empty (topics: {listing}); pass the right name (--gripper-topic)")
+        n_grippers = 0
+        if info is None:
+            report.notes.append(f"no {topics.grippers}: no grippers")
+    if not cont_items:
+        if info is not None and info["container_walls"]:
+            raise BagError(f"{path}: the scene has container walls but topic {topics.container} is missing or empty "
+                           f"(topics: {listing}); pass the right name (--container-topic)")
+        report.notes.append(f"no {topics.container}: container at the origin")
+    tol = dt_ns / 2
+    g_match = _match(frame_ns, poses_items, tol) if poses_items else [None] * len(frame_ns)
+    c_match = _match(frame_ns, cont_items, tol) if cont_items else [None] * len(frame_ns)
+    keep = np.ones(len(frame_ns), dtype=bool)
+    for i in range(len(frame_ns)):
+        if (poses_items and g_match[i] is None) or (cont_items and c_match[i] is None):
+            keep[i] = False
+            report.frames_without_inputs.append(frame_ns[i] / 1e9)
+
+    # frame grid, gaps, longest contiguous run
+    k = np.round((frame_ns - frame_ns[0]) / dt_ns).astype(np.int64)
+    same = np.zeros(len(k), dtype=bool)
+    same[1:] = k[1:] == k[:-1]
+    if same.any():  # two stamps within one frame period: keep the first
+        report.duplicates[topics.gt] = report.duplicates.get(topics.gt, 0) + int(same.sum())
+        keep &= ~same
+    for i in range(1, len(k)):
+        if k[i] - k[i - 1] > 1:
+            report.gaps.append((frame_ns[i - 1] / 1e9, frame_ns[i] / 1e9, int(k[i] - k[i - 1] - 1)))
+    idx = np.flatnonzero(keep)
+    if len(idx) == 0:
+        raise BagError(f"{path}: no frame of {topics.gt} has matching input poses within dt/2; "
+                       f"check the stamps of {topics.grippers} and {topics.container}")
+    runs, start = [], 0
+    for j in range(1, len(idx) + 1):
+        if j == len(idx) or k[idx[j]] != k[idx[j - 1]] + 1:
+            runs.append(idx[start:j])
+            start = j
+    run = max(runs, key=len)  # max keeps the first of equal-length runs
+    report.dropped_frames = int(len(frame_ns) - int(same.sum()) - len(run))
+
+    # clouds -> arrays
+    need_material = info is None  # with scene info the labels come from it
+    pos_l, vel_l, mat0 = [], [], None
+    n0 = None
+    has_vel = True
+    for i in run:
+        stamp_s = frame_ns[i] / 1e9
+        try:
+            p, v, m = unpack_cloud(clouds[i][1], require_material=need_material)
+        except CloudError as err:
+            raise BagError(f"{path}: {topics.gt} at t={stamp_s:.6f} s: {err}") from None
+        if n0 is None:
+            n0 = len(p)
+        elif len(p) != n0:
+            raise BagError(f"{path}: inconsistent particle counts: {topics.gt} has {len(p)} points at "
+                           f"t={stamp_s:.6f} s but {n0} in the first frame; the model needs a fixed particle set")
+        if not np.isfinite(p).all() or (v is not None and not np.isfinite(v).all()):
+            raise BagError(f"{path}: {topics.gt} at t={stamp_s:.6f} s holds NaN or inf values; "
+                           f"re-record or drop this bag")
+        if m is not None:
+            if mat0 is None:
+                mat0 = m
+            elif not np.array_equal(m, mat0):
+                raise BagError(f"{path}: material labels change between frames (t={stamp_s:.6f} s); "
+                               f"particles must keep their material")
+        has_vel &= v is not None
+        pos_l.append(p)
+        vel_l.append(v)
+    positions = np.stack(pos_l).astype(np.float32)
+    if has_vel:
+        velocities = np.stack(vel_l).astype(np.float32)
+    else:
+        report.velocities_from_differences = True
+        velocities = (np.gradient(positions, dt, axis=0) if len(positions) > 1
+                      else np.zeros_like(positions)).astype(np.float32)
+
+    # poses -> arrays
+    if poses_items and n_grippers is None:
+        n_grippers = len(g_match[run[0]].poses)
+    gp = np.zeros((len(run), n_grippers, 7))
+    if poses_items:
+        for j, i in enumerate(run):
+            arr = g_match[i].poses
+            if len(arr) != n_grippers:
+                raise BagError(f"{path}: {topics.grippers} has {len(arr)} pose(s) at t={frame_ns[i] / 1e9:.6f} s, "
+                               f"expected {n_grippers} (one per gripper)")
+            if n_grippers:
+                gp[j] = [_pose_array(q) for q in arr]
+    cp = np.zeros((len(run), 7))
+    cp[:, 6] = 1.0
+    if cont_items:
+        for j, i in enumerate(run):
+            cp[j] = _pose_array(c_match[i].pose)
+    if not (np.isfinite(gp).all() and np.isfinite(cp).all()):
+        raise BagError(f"{path}: {topics.grippers} or {topics.container} holds NaN or inf values; "
+                       f"re-record or drop this bag")
+
+    start_ns = int(frame_ns[run[0]])
+    n = positions.shape[1]
+    if info is not None:
+        materials = materials_from_info(info["materials"])
+        particle_material = np.asarray(info["particle_material"], dtype=np.int32)
+        if len(particle_material) != n:
+            raise BagError(f"{path}: scene info lists {len(particle_material)} particles but {topics.gt} has {n}; "
+                           f"the bag is inconsistent, re-record it")
+        if mat0 is not None and not np.array_equal(mat0, particle_material):
+            raise BagError(f"{path}: material labels in {topics.gt} differ from the scene info; re-record the bag")
+        start_time = float(info.get("start_time", start_ns / 1e9))
+        if round(start_time * 1e9) != start_ns:
+            start_time = start_ns / 1e9
+        if "num_frames" in info and int(info["num_frames"]) != len(run):
+            report.notes.append(f"scene info says {info['num_frames']} frames, read {len(run)}")
+        episode = Episode(
+            domain=str(info.get("domain", options.domain)), dt=dt, materials=materials,
+            particle_material=particle_material, positions=positions, velocities=velocities,
+            container_poses=cp, container_walls=shapes_from_info(info["container_walls"]), gripper_poses=gp,
+            gripper_shapes=shapes_from_info(info["gripper_shapes"]), spacing=float(info["spacing"]),
+            start_time=start_time, meta=dict(info.get("meta") or {}))
+    else:
+        if options.material_kind not in MATERIAL_KINDS:
+            raise BagError(f"material kind {options.material_kind!r} is not one of {', '.join(MATERIAL_KINDS)}")
+        labels = mat0 if mat0 is not None else np.zeros(n, dtype=np.int32)
+        count = int(labels.max()) + 1 if n else 1
+        shapes = options.gripper_shapes
+        if shapes is None:
+            shapes = [BoxShape(f"gripper_{g}", [0.0, 0.0, 0.0]) for g in range(n_grippers)]
+            if n_grippers:
+                report.notes.append("gripper shapes unknown: zero-size placeholders")
+        elif len(shapes) != n_grippers:
+            raise BagError(f"{path}: {len(shapes)} gripper shape(s) given but the bag has {n_grippers} gripper(s)")
+        spacing = options.spacing
+        if spacing is None:
+            spacing = _nn_spacing(positions[0])
+            report.notes.append(f"spacing {spacing:.4g} m estimated from frame 0")
+        episode = Episode(
+            domain=options.domain, dt=dt, materials=[Material(f"material_{i}", options.material_kind)
+                                                     for i in range(count)],
+            particle_material=labels.astype(np.int32), positions=positions, velocities=velocities,
+            container_poses=cp, container_walls=list(options.container_walls or []), gripper_poses=gp,
+            gripper_shapes=list(shapes), spacing=float(spacing), start_time=start_ns / 1e9,
+            meta={"source": str(path), "scene_info": "absent"})
+        report.notes.append("no scene info: built from the bag and read options")
+    try:
+        episode.validate()
+    except ValueError as err:
+        raise BagError(f"{path}: the bag gives an {err}") from None
+    report.frames, report.particles = episode.num_frames, episode.num_particles
+    return episode, report
