@@ -1,0 +1,65 @@
+import numpy as np
+import torch
+
+from tie_ros.neighbours import (dense_mask, edges_to_mask, radius_graph, radius_graph_batched,
+                                radius_graph_bipartite)
+
+
+def _pts(n, seed=0, scale=1.0):
+    return np.random.default_rng(seed).random((n, 3)) * scale
+
+
+def test_radius_graph_matches_brute_force_and_sorted():
+    p = _pts(300)
+    for self_loops in (True, False):
+        r, s = radius_graph(p, 0.15, self_loops=self_loops)
+        assert r.dtype == torch.long and s.dtype == torch.long
+        assert torch.all(r[1:] >= r[:-1])
+        m = edges_to_mask(r, s, len(p))
+        assert torch.equal(m, dense_mask(p, 0.15, self_loops=self_loops))
+        assert len(r) == int(m.sum())  # no duplicates
+
+
+def test_radius_graph_torch_input_and_empty():
+    r, s = radius_graph(torch.zeros(0, 3), 0.1)
+    assert len(r) == 0 and len(s) == 0
+    r, s = radius_graph(torch.tensor([[0.0, 0, 0], [0.05, 0, 0], [1, 1, 1]]), 0.1)
+    assert sorted(zip(r.tolist(), s.tolist())) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 2)]
+
+
+def test_max_neighbours_keeps_nearest():
+    p = _pts(200, 1)
+    k = 5
+    r, s = radius_graph(p, 0.3, max_neighbours=k)
+    counts = torch.bincount(r, minlength=len(p))
+    full = dense_mask(p, 0.3)
+    assert torch.all(counts == torch.minimum(full.sum(1), torch.tensor(k)))
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    for i in range(0, 200, 37):
+        kept = s[r == i].numpy()
+        assert i in kept
+        inside = np.sort(d[i][full[i].numpy()])
+        assert np.all(d[i, kept] <= inside[min(k, len(inside)) - 1] + 1e-12)
+    r2, s2 = radius_graph(p, 0.3, max_neighbours=k, self_loops=False)
+    assert not torch.any(r2 == s2)
+    assert torch.all(torch.bincount(r2, minlength=len(p)) <= k)
+
+
+def test_batched_never_connects_scenes():
+    p = np.concatenate([_pts(100, 2), _pts(80, 3)])  # overlapping in space
+    scene = np.array([0] * 100 + [1] * 80)
+    r, s = radius_graph_batched(p, scene, 0.2)
+    assert torch.all(torch.as_tensor(scene)[r] == torch.as_tensor(scene)[s])
+    assert torch.all(r[1:] >= r[:-1])
+    assert torch.equal(edges_to_mask(r, s, len(p)), dense_mask(p, 0.2, scene=scene))
+
+
+def test_bipartite():
+    a, b = _pts(50, 4), _pts(70, 5)
+    b[0] = a[3]  # coincident point kept
+    r, s = radius_graph_bipartite(a, b, 0.2)
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1) <= 0.2
+    m = np.zeros_like(d)
+    m[r.numpy(), s.numpy()] = True
+    assert np.array_equal(m, d) and len(r) == d.sum()
+    assert torch.all(r[1:] >= r[:-1])

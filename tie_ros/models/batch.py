@@ -1,0 +1,179 @@
+"""Collation of scenes into one token batch (no padding) and (de)normalisation.
+
+Token order per scene: N dynamic particles, then the K' kinematic points that lie
+within R of some particle, then (TIE+ only) one abstract token per material present.
+Scenes are concatenated. Edges (receiver <- sender), sorted by receiver:
+  dynamic <- dynamic (|dp| <= R, self loops), dynamic <- kinematic (|dp| <= R),
+  abstract_k <- every particle of material k, and every particle of material k <- abstract_k.
+Kinematic tokens receive nothing (their outputs are ignored); abstract tokens never
+attend to themselves or to kinematic tokens.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from tie_ros.neighbours import radius_graph, radius_graph_bipartite
+from .config import ModelConfig
+
+DYNAMIC, KINEMATIC, ABSTRACT = 0, 1, 2
+
+
+@dataclass
+class SceneInput:
+    positions: np.ndarray         # (N, 3) metres
+    velocity_history: np.ndarray  # (H, N, 3) m/s, oldest first; last = current v_t
+    material: np.ndarray          # (N,) int index into the model's material list
+    kin_positions: np.ndarray | None = None   # (K, 3)
+    kin_velocities: np.ndarray | None = None  # (K, 3)
+
+
+@dataclass
+class StepBatch:
+    positions: torch.Tensor         # (M, 3) metres (abstract token: material centroid)
+    rel_positions: torch.Tensor     # (M, 3) (p - dynamic centroid of its scene) / R
+    positions_z: torch.Tensor       # (M, 3) z-scored with position_mean/std
+    velocity_history: torch.Tensor  # (H, M, 3) z-scored (kinematic: given velocity repeated)
+    token_type: torch.Tensor        # (M,) material index; num_materials for kinematic;
+                                    # abstract tokens: the material they stand for
+    token_kind: torch.Tensor        # (M,) 0 dynamic, 1 kinematic, 2 abstract
+    scene: torch.Tensor             # (M,) scene index
+    dynamic: torch.Tensor           # (M,) bool
+    receivers: torch.Tensor         # (E,) sorted
+    senders: torch.Tensor           # (E,)
+    current_velocity: torch.Tensor  # (num_dynamic, 3) m/s, unnormalised v_t
+    num_scenes: int = 1
+
+    @property
+    def num_tokens(self) -> int:
+        return int(self.token_type.shape[0])
+
+    def to(self, device) -> "StepBatch":
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for k, v in kw.items():
+            if isinstance(v, torch.Tensor):
+                kw[k] = v.to(device)
+        return StepBatch(**kw)
+
+
+def _stat(stats: dict, key: str) -> np.ndarray:
+    return np.asarray(stats[key], dtype=np.float64).reshape(3)
+
+
+def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
+               num_materials: int) -> StepBatch:
+    """Normalise, build the radius graph and abstract tokens for a list of scenes."""
+    R = float(cfg.radius)
+    H = cfg.history
+    vm, vs = _stat(stats, "velocity_mean"), _stat(stats, "velocity_std")
+    pm, ps = _stat(stats, "position_mean"), _stat(stats, "position_std")
+    pos_l, rel_l, vh_l, type_l, kind_l, scene_l, recv_l, send_l, cur_l = ([] for _ in range(9))
+    offset = 0
+    for b, sc in enumerate(scenes):
+        p = np.asarray(sc.positions, dtype=np.float64).reshape(-1, 3)
+        N = len(p)
+        vh = np.asarray(sc.velocity_history, dtype=np.float64).reshape(-1, N, 3)
+        if vh.shape[0] < H:
+            raise ValueError(f"scene {b}: velocity_history has {vh.shape[0]} frames, model needs {H}")
+        vh = vh[-H:]
+        mat = np.asarray(sc.material, dtype=np.int64).reshape(N)
+        if N and (mat.min() < 0 or mat.max() >= num_materials):
+            raise ValueError(f"scene {b}: material index out of range [0, {num_materials})")
+        r_dd, s_dd = radius_graph(p, R, cfg.max_neighbours, self_loops=True)
+        recv, send = [r_dd.numpy()], [s_dd.numpy()]
+        # kinematic points within R of a particle
+        kp = np.zeros((0, 3)) if sc.kin_positions is None else np.asarray(sc.kin_positions, np.float64).reshape(-1, 3)
+        kv = np.zeros((0, 3)) if sc.kin_velocities is None else np.asarray(sc.kin_velocities, np.float64).reshape(-1, 3)
+        if len(kp) != len(kv):
+            raise ValueError(f"scene {b}: kin_positions and kin_velocities differ in length")
+        r_dk, s_dk = radius_graph_bipartite(p, kp, R, cfg.max_neighbours)
+        r_dk, s_dk = r_dk.numpy(), s_dk.numpy()
+        used = np.unique(s_dk)
+        remap = np.full(len(kp), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        kp, kv = kp[used], kv[used]
+        K = len(kp)
+        recv.append(r_dk)
+        send.append(N + remap[s_dk])
+        tpos = [p, kp]
+        ttype = [mat, np.full(K, num_materials, dtype=np.int64)]
+        tkind = [np.zeros(N, np.int64), np.ones(K, np.int64)]
+        # abstract tokens
+        if cfg.uses_abstract and N:
+            present = np.unique(mat)
+            A = len(present)
+            cent = np.stack([p[mat == m].mean(0) for m in present])
+            a_idx = N + K + np.arange(A)
+            slot = np.searchsorted(present, mat)       # abstract slot of each particle
+            parts = np.arange(N)
+            recv += [a_idx[slot], parts]               # abstract <- particles, particles <- abstract
+            send += [parts, a_idx[slot]]
+            tpos.append(cent)
+            ttype.append(present.astype(np.int64))
+            tkind.append(np.full(A, ABSTRACT, np.int64))
+        tpos = np.concatenate(tpos)
+        M = len(tpos)
+        centre = p.mean(0) if N else np.zeros(3)
+        vel = np.zeros((H, M, 3))
+        vel[:, :N] = vh
+        vel[:, N:N + K] = kv[None]
+        vel[:, :N + K] = (vel[:, :N + K] - vm) / vs
+        pos_l.append(tpos)
+        rel_l.append((tpos - centre) / R)
+        vh_l.append(vel)
+        type_l += ttype
+        kind_l += tkind
+        scene_l.append(np.full(M, b, np.int64))
+        r = np.concatenate(recv) + offset
+        s = np.concatenate(send) + offset
+        recv_l.append(r)
+        send_l.append(s)
+        cur_l.append(vh[-1])
+        offset += M
+    recv = np.concatenate(recv_l).astype(np.int64)
+    send = np.concatenate(send_l).astype(np.int64)
+    order = np.argsort(recv * (offset + 1) + send)
+    kind = np.concatenate(kind_l)
+    pos = np.concatenate(pos_l)
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+    i64 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64))
+    return StepBatch(
+        positions=f32(pos),
+        rel_positions=f32(np.concatenate(rel_l)),
+        positions_z=f32((pos - pm) / ps),
+        velocity_history=f32(np.concatenate(vh_l, axis=1)),
+        token_type=i64(np.concatenate(type_l)),
+        token_kind=i64(kind),
+        scene=i64(np.concatenate(scene_l)),
+        dynamic=torch.from_numpy(kind == DYNAMIC),
+        receivers=i64(recv[order]),
+        senders=i64(send[order]),
+        current_velocity=f32(np.concatenate(cur_l)),
+        num_scenes=len(scenes),
+    )
+
+
+def _t(stats, key, like: torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(stats[key], dtype=np.float32).reshape(3), device=like.device)
+
+
+def normalise_target(next_velocity: torch.Tensor, current_velocity: torch.Tensor,
+                     stats: dict, cfg: ModelConfig) -> torch.Tensor:
+    """Training target for the dynamic particles (num_dynamic, 3)."""
+    if cfg.target == "velocity":
+        return (next_velocity - _t(stats, "velocity_mean", next_velocity)) / _t(stats, "velocity_std", next_velocity)
+    acc = next_velocity - current_velocity
+    return (acc - _t(stats, "acceleration_mean", acc)) / _t(stats, "acceleration_std", acc)
+
+
+def denormalise(pred: torch.Tensor, stats: dict, cfg: ModelConfig,
+                current_velocity: torch.Tensor | None = None) -> torch.Tensor:
+    """Model output (num_dynamic, 3) -> next velocities v_{t+1} in m/s. The
+    acceleration target needs current_velocity (StepBatch.current_velocity)."""
+    if cfg.target == "velocity":
+        return pred * _t(stats, "velocity_std", pred) + _t(stats, "velocity_mean", pred)
+    if current_velocity is None:
+        raise ValueError("target 'acceleration' needs current_velocity to denormalise")
+    return current_velocity + pred * _t(stats, "acceleration_std", pred) + _t(stats, "acceleration_mean", pred)

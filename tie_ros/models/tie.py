@@ -1,0 +1,166 @@
+"""TIE / TIE+ and the vanilla-transformer ablation, over sparse edge lists.
+
+Config A: attention="transformer"; B: "implicit"; C: "tie"; D (TIE+): C + abstract_particles.
+Token x = [one-hot(type: materials + kinematic), state]; state = z-scored velocity
+history (+ z-scored absolute position when not translation_invariant).
+r0 = W_r0 x, s0 = W_s0 x (no bias), v0 = ReLU(Linear(x)); translation invariant mode
+adds r0 += W_p p, s0 -= W_p p with p = (position - scene centroid) / R.
+Block: r = W_r v + W_m r + r, s = W_s v + W_m s + s (W_m shared); attention with
+q = W_q v; heads concatenated, shared affine, 128->128 projection;
+v <- LN(v + attn); v <- LN(v + FFN(v)).  Head: MLP 128-128-128-3 on dynamic tokens.
+"""
+from __future__ import annotations
+
+import contextlib
+import re
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .batch import ABSTRACT, StepBatch
+from .common import (dense_dot_attention, dense_implicit_attention, dot_attention,
+                     implicit_attention, mlp)
+from .config import ModelConfig
+
+
+def material_key(name: str) -> str:
+    """ParameterDict key for a material name (no dots allowed in module keys)."""
+    return "m_" + re.sub(r"[^0-9A-Za-z_]", "_", name)
+
+
+class TIEBlock(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        D, Fh = cfg.hidden, cfg.ffn
+        self.cfg = cfg
+        self.heads = cfg.heads
+        self.mode = cfg.attention
+        if self.mode == "transformer":
+            self.w_qkv = nn.Linear(D, 3 * D, bias=False)
+            if cfg.translation_invariant:
+                # k_j -= W_pk p_j with logit += q_i.W_pk p_i, v_j -= W_pv p_j with out += W_pv p_i:
+                # relative positions in logits and values without edge tensors
+                self.w_pk = nn.Linear(3, D, bias=False)
+                self.w_pv = nn.Linear(3, D, bias=False)
+        else:
+            self.w_qrs = nn.Linear(D, 3 * D, bias=False)    # [W_q; W_r; W_s]
+            self.b_rs = nn.Parameter(torch.zeros(2 * D))    # W_q has no bias
+            self.w_m = nn.Linear(D, D, bias=False)          # shared by r and s
+            if cfg.rs_layernorm:
+                self.ln_r = nn.LayerNorm(D)
+                self.ln_s = nn.LayerNorm(D)
+        self.affine_w = nn.Parameter(torch.ones(D))
+        self.affine_b = nn.Parameter(torch.zeros(D))
+        self.proj = nn.Linear(D, D)
+        self.ln1 = nn.LayerNorm(D)
+        self.ln2 = nn.LayerNorm(D)
+        self.ffn = nn.Sequential(nn.Linear(D, Fh), nn.ReLU(), nn.Linear(Fh, D))
+
+    def forward(self, v, r, s, recv, send, pos, mask=None):
+        M, D = v.shape
+        H = self.heads
+        d = D // H
+        if self.mode == "transformer":
+            q, k, val = self.w_qkv(v).float().chunk(3, -1)
+            if self.cfg.translation_invariant:
+                pk, pv = self.w_pk(pos).float(), self.w_pv(pos).float()
+                k, val = k - pk, val - pv
+            qh, kh, vh = q.reshape(M, H, d), k.reshape(M, H, d), val.reshape(M, H, d)
+            if mask is None:
+                att = dot_attention(qh, kh, vh, recv, send)
+            else:
+                att = dense_dot_attention(qh, kh, vh, mask)
+            if self.cfg.translation_invariant:
+                # sum_j a_ij (q_i.W_pk p_i) is a per-receiver constant in the logits: it
+                # cancels in the softmax, so only the value correction remains
+                has = torch.zeros(M, device=v.device).index_fill_(0, recv, 1.0) if mask is None \
+                    else mask.any(1).float()
+                att = att + has[:, None, None] * pv.reshape(M, H, d)
+        else:
+            qrs = self.w_qrs(v)
+            q = qrs[:, :D]
+            wr, ws = (qrs[:, D:] + self.b_rs).chunk(2, -1)
+            m = self.w_m(torch.cat([r, s], 0))
+            r = wr + m[:M] + r
+            s = ws + m[M:] + s
+            if self.cfg.rs_layernorm:
+                r, s = self.ln_r(r), self.ln_s(s)
+            qh = q.float().reshape(M, H, d)
+            rh, sh = r.float().reshape(M, H, d), s.float().reshape(M, H, d)
+            normalise = self.mode == "tie"
+            if mask is None:
+                att = implicit_attention(qh, rh, sh, recv, send, normalise, self.cfg.eps)
+            else:
+                att = dense_implicit_attention(qh, rh, sh, mask, normalise, self.cfg.eps)
+        att = att.reshape(M, D) * self.affine_w + self.affine_b
+        v = self.ln1(v + self.proj(att))
+        v = self.ln2(v + self.ffn(v))
+        return v, r, s
+
+
+class TIE(nn.Module):
+    def __init__(self, cfg: ModelConfig, materials: list[str]):
+        super().__init__()
+        if cfg.kind != "tie":
+            raise ValueError("TIE needs cfg.kind == 'tie'")
+        self.cfg = cfg
+        self.materials = list(materials)
+        self.num_materials = len(self.materials)
+        D = cfg.hidden
+        self.in_dim = self.num_materials + 1 + 3 * cfg.history + (0 if cfg.translation_invariant else 3)
+        self.implicit = cfg.attention != "transformer"
+        if self.implicit:
+            self.w_r0 = nn.Linear(self.in_dim, D, bias=False)
+            self.w_s0 = nn.Linear(self.in_dim, D, bias=False)
+            if cfg.translation_invariant:
+                self.w_p = nn.Linear(3, D, bias=False)
+        self.v0 = nn.Linear(self.in_dim, D)
+        self.blocks = nn.ModuleList(TIEBlock(cfg) for _ in range(cfg.blocks))
+        self.head = mlp([D, D, D, 3])
+        if cfg.abstract_particles:
+            keys = [material_key(n) for n in self.materials]
+            if len(set(keys)) != len(keys):
+                raise ValueError(f"material names collide after sanitising: {self.materials}")
+            self.abstract = nn.ParameterDict({k: nn.Parameter(torch.zeros(self.in_dim)) for k in keys})
+
+    def input_tokens(self, batch: StepBatch) -> torch.Tensor:
+        vh = batch.velocity_history                       # (H, M, 3)
+        M = vh.shape[1]
+        parts = [F.one_hot(batch.token_type.clamp_max(self.num_materials), self.num_materials + 1).float(),
+                 vh.permute(1, 0, 2).reshape(M, -1)]
+        if not self.cfg.translation_invariant:
+            parts.append(batch.positions_z)
+        x = torch.cat(parts, 1)
+        if self.cfg.abstract_particles:
+            a_idx = torch.nonzero(batch.token_kind == ABSTRACT).flatten()
+            if len(a_idx):
+                mats = batch.token_type[a_idx].tolist()
+                vals = torch.stack([self.abstract[material_key(self.materials[m])] for m in mats])
+                x = x.index_put((a_idx,), vals)
+        return x
+
+    def forward(self, batch: StepBatch, dense: bool = False) -> torch.Tensor:
+        """-> (num_dynamic, 3) normalised prediction. dense=True runs the authors'
+        N x N masked formulation with the same weights (reference only)."""
+        recv, send = batch.receivers, batch.senders
+        M = batch.num_tokens
+        mask = None
+        if dense:
+            mask = torch.zeros(M, M, dtype=torch.bool, device=recv.device)
+            mask[recv, send] = True
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.bf16 else contextlib.nullcontext()
+        with ctx:
+            x = self.input_tokens(batch)
+            pos = batch.rel_positions
+            v = F.relu(self.v0(x))
+            r = s = None
+            if self.implicit:
+                r, s = self.w_r0(x).float(), self.w_s0(x).float()
+                if self.cfg.translation_invariant:
+                    wp = self.w_p(pos).float()
+                    r, s = r + wp, s - wp
+            for blk in self.blocks:
+                v, r, s = blk(v, r, s, recv, send, pos, mask)
+            out = self.head(v[batch.dynamic])
+        return out.float()
