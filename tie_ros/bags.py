@@ -565,3 +565,53 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
         raise BagError(f"{path}: the bag gives an {err}") from None
     report.frames, report.particles = episode.num_frames, episode.num_particles
     return episode, report
+
+
+# --------------------------------------------------------------------------- finding bags
+
+def _is_bag(path: Path) -> bool:
+    return (path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))) or \
+        (path.is_file() and path.suffix == ".mcap")
+
+
+def find_bags(inputs, problems: list[str] | None = None) -> list[Path]:
+    """Resolve inputs to bag paths, in order, without duplicates.
+
+    Each input is a bag (rosbag2 folder or .mcap file), a folder of bags (its
+    sub-folders holding metadata.yaml or .mcap files, and its .mcap files, sorted by
+    name) or a glob pattern.  An input that yields no bag raises BagError, or, when
+    `problems` is a list, appends the error line there and goes on.
+    """
+    import glob as globlib
+    found: list[Path] = []
+    seen: set[Path] = set()
+
+    def fail(line: str):
+        if problems is None:
+            raise BagError(line)
+        problems.append(line)
+
+    for item in inputs:
+        item = str(item)
+        paths: list[Path] = []
+        if any(ch in item for ch in "*?["):
+            matches = [Path(m) for m in sorted(globlib.glob(item))]
+            paths = [m for m in matches if _is_bag(m)]
+            if not paths:
+                fail(f"{item}: the pattern matches no bag ({len(matches)} match(es), none a bag folder or .mcap)")
+        else:
+            path = Path(item)
+            if not path.exists():
+                fail(f"{path}: no such file or folder; pass a rosbag2 folder, a .mcap file or a folder of bags")
+                continue
+            if path.is_file() or (path / "metadata.yaml").is_file():
+                paths = [path]  # read_episode says what is wrong with it
+            else:
+                paths = sorted(p for p in path.iterdir() if not p.name.startswith(".") and _is_bag(p))
+                if not paths:
+                    fail(f"{path}: folder holds no bag (no metadata.yaml, no .mcap, no bag sub-folders)")
+        for p in paths:
+            if p.resolve() not in seen:
+                seen.add(p.resolve())
+                found.append(p)
+    return found

@@ -1,0 +1,278 @@
+"""bag2data: convert recorded bags into a training dataset (see tie_ros.dataset for
+the format: one compressed NPZ per episode + dataset.json with materials, dt,
+splits and train-split normalisation statistics).
+
+    bag2data INPUTS... -o OUT [--force] [--split 0.8 0.1 0.1] [--seed 0]
+             [--gt-topic /particles_gt] [--gripper-topic /gripper_poses]
+             [--container-topic /container_pose] [--clock-topic /clock]
+
+INPUTS are bags (rosbag2 folders or .mcap files), folders of bags, or glob patterns.
+Episodes are named after their bag (folder name or .mcap stem; a numeric suffix
+makes repeated names unique) and split train/valid/test by episode with --seed.
+
+Safety: an existing OUT is never touched without --force.  The dataset is built in
+OUT.tmp-<pid> and renamed into place at the end (with --force the old dataset is
+renamed away first and deleted last), so an interrupted run leaves no half
+dataset.  --force refuses to replace a non-empty folder that is not a dataset.
+
+Bad bags do not stop the run: the good ones are converted, each bad one is listed
+on stderr as one line ``path: reason``, never with a traceback.  An episode whose
+materials (names and kinds, in order) or dt differ from the first good episode's is
+a bad bag too.
+
+Exit codes:
+    0  every input converted
+    1  nothing written: usage error, OUT exists without --force, no bag converted
+    2  dataset written, but some inputs were bad (listed on stderr)
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK, EXIT_FAIL, EXIT_PARTIAL = 0, 1, 2
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # usage errors exit 1 (2 means "some bags were bad")
+        self.print_usage(sys.stderr)
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from tie_ros.bags import TopicNames
+    t = TopicNames()
+    p = _Parser(prog="bag2data", description="Convert recorded bags (rosbag2 folders or .mcap files) into a "
+                                             "tie_ros training dataset.",
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog="exit codes: 0 all converted; 1 nothing written (usage error, OUT exists, all bags bad); "
+                       "2 dataset written but some inputs were bad")
+    p.add_argument("inputs", nargs="+", metavar="INPUTS", help="bags, folders of bags, or glob patterns")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT", help="dataset folder to create")
+    p.add_argument("--force", action="store_true", help="replace an existing dataset at OUT")
+    p.add_argument("--split", nargs=3, type=float, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VALID", "TEST"),
+                   help="split fractions by episode (default 0.8 0.1 0.1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split shuffle (default 0)")
+    p.add_argument("--gt-topic", default=t.gt, help=f"ground-truth PointCloud2 topic (default {t.gt})")
+    p.add_argument("--gripper-topic", default=t.grippers, help=f"gripper PoseArray topic (default {t.grippers})")
+    p.add_argument("--container-topic", default=t.container,
+                   help=f"container PoseStamped topic (default {t.container})")
+    p.add_argument("--clock-topic", default=t.clock, help=f"clock topic (default {t.clock}; not needed to read)")
+    p.add_argument("--scene-info-topic", default=t.scene_info, help=f"scene info topic (default {t.scene_info})")
+    foreign = p.add_argument_group("bags without scene info")
+    foreign.add_argument("--material-kind", default="fluid", choices=["fluid", "plastic", "rigid"],
+                         help="kind of every material_<k> (default fluid)")
+    foreign.add_argument("--domain", default="unknown", help="domain name (default unknown)")
+    foreign.add_argument("--spacing", type=float, default=None,
+                         help="particle spacing in m (default: estimated from the first frame)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def sha256_of_bag(bag: Path) -> str:
+    """sha256 of the bag's .mcap (of the .mcap files concatenated in name order for a
+    multi-file rosbag2 folder)."""
+    files = [bag] if bag.is_file() else sorted(bag.glob("*.mcap"))
+    digest = hashlib.sha256()
+    for f in files:
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def episode_name(bag: Path, taken: set[str]) -> str:
+    base = re.sub(r"[^A-Za-z0-9_.-]+", "_", bag.stem if bag.is_file() else bag.name).strip("._") or "episode"
+    name, k = base, 2
+    while name in taken:
+        name, k = f"{base}_{k}", k + 1
+    taken.add(name)
+    return name
+
+
+def _line(bag, err) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if text.startswith(str(bag)) else f"{bag}: {text}"
+
+
+def _materials(episode) -> list[dict]:
+    return [{"name": m.name, "kind": m.kind} for m in episode.materials]
+
+
+def _common(values):
+    values = [v for v in values if v is not None]
+    return values[0] if values and all(v == values[0] for v in values) else None
+
+
+def convert(args, work: Path) -> tuple[int, list[str]]:
+    """Convert into `work`; returns (episodes written, bad lines)."""
+    from tqdm import tqdm
+
+    import tie_ros
+    from tie_ros.bags import BagError, ReadOptions, TopicNames, find_bags, read_episode
+    from tie_ros.dataset import FORMAT, FORMAT_VERSION, EpisodeStats, assign_splits, save_episode
+
+    topics = TopicNames(gt=args.gt_topic, grippers=args.gripper_topic, container=args.container_topic,
+                        clock=args.clock_topic, scene_info=args.scene_info_topic)
+    options = ReadOptions(domain=args.domain, material_kind=args.material_kind, spacing=args.spacing)
+    bad: list[str] = []
+    bags = find_bags(args.inputs, problems=bad)
+    (work / "episodes").mkdir(parents=True)
+    entries: dict[str, dict] = {}
+    materials = dt = None
+    taken: set[str] = set()
+    frames_total, seconds = 0, 0.0
+    bar = tqdm(bags, desc="bag2data", unit="bag", file=sys.stderr, disable=args.no_progress or not bags,
+               dynamic_ncols=True)
+    for bag in bar:
+        started = time.perf_counter()
+        try:
+            episode, report = read_episode(bag, topics=topics, options=options)
+            if materials is None:
+                materials, dt = _materials(episode), episode.dt
+            elif _materials(episode) != materials:
+                raise BagError(f"{bag}: materials {_materials(episode)} differ from the dataset's {materials} "
+                               f"(set by the first bag); convert these bags into separate datasets")
+            elif abs(episode.dt - dt) > 1e-9 * dt:
+                raise BagError(f"{bag}: dt {episode.dt} differs from the dataset's {dt}; "
+                               f"convert these bags into separate datasets")
+            name = episode_name(bag, taken)
+            file = f"episodes/{name}.npz"
+            save_episode(episode, work / file)
+            entries[name] = {
+                "file": file, "domain": episode.domain, "frames": episode.num_frames,
+                "particles": episode.num_particles, "grippers": int(episode.gripper_poses.shape[1]),
+                "spacing": episode.spacing, "radius": episode.meta.get("radius"),
+                "source": str(bag), "source_sha256": sha256_of_bag(bag),
+                "report": report.summary(), "clean": report.clean,
+            }
+            frames_total += episode.num_frames
+            del episode
+        except KeyboardInterrupt:
+            raise
+        except BagError as err:
+            bad.append(_line(bag, err))
+        except Exception as err:  # never a traceback for a bad bag
+            bad.append(_line(bag, f"{bag}: unexpected {type(err).__name__}: {err}"))
+        seconds += time.perf_counter() - started
+        bar.set_postfix(frames=frames_total, refresh=False)
+    bar.close()
+    if not entries:
+        return 0, bad
+
+    # splits and train statistics (a second pass over the written episodes)
+    from tie_ros.dataset import load_episode
+    splits_of = assign_splits(list(entries), args.split, args.seed)
+    splits = {s: sorted(n for n, v in splits_of.items() if v == s) for s in ("train", "valid", "test")}
+    stats = EpisodeStats()
+    for name in splits["train"]:
+        stats.add(load_episode(work / entries[name]["file"]))
+    for name, entry in entries.items():
+        entry["split"] = splits_of[name]
+    spacings = [e["spacing"] for e in entries.values()]
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created_by": f"tie_ros {tie_ros.__version__} bag2data",
+        "domains": sorted({e["domain"] for e in entries.values()}),
+        "materials": materials,
+        "dt": dt,
+        "spacing": _common(spacings),
+        "radius": _common([e["radius"] for e in entries.values()]),
+        "topics": {"gt": topics.gt, "grippers": topics.grippers, "container": topics.container,
+                   "clock": topics.clock, "scene_info": topics.scene_info},
+        "seed": args.seed,
+        "split_fractions": list(args.split),
+        "splits": splits,
+        "episodes": entries,
+        "stats": stats.result(),
+        "stats_info": {"split": "train", "episodes": len(splits["train"]), "samples": stats.counts()},
+    }
+    (work / "dataset.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    rate = frames_total / seconds if seconds > 0 else float("inf")
+    print(f"bag2data: converted {len(entries)} of {len(entries) + len(bad)} input(s): {frames_total} frames "
+          f"in {seconds:.2f} s ({rate:.0f} frames/s)")
+    print(f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/{len(splits['test'])} "
+          f"episodes (seed {args.seed}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s")
+    for name, entry in entries.items():
+        if not entry["clean"]:
+            print(f"bag2data: note: {entry['source']}: {entry['report']}")
+    return len(entries), bad
+
+
+def _install(work: Path, out: Path) -> None:
+    old = out.parent / f"{out.name}.old-{os.getpid()}"
+    if out.exists():
+        out.rename(old)
+    try:
+        work.rename(out)
+    except BaseException:
+        if old.exists() and not out.exists():
+            old.rename(out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as err:
+        print(err, file=sys.stderr)
+        return EXIT_FAIL
+    except SystemExit as exc:  # --help (0)
+        return int(exc.code or 0)
+    out: Path = args.output
+    if any(f < 0 for f in args.split) or sum(args.split) <= 0:
+        print(f"bag2data: --split needs 3 non-negative fractions with a positive sum, got {args.split}",
+              file=sys.stderr)
+        return EXIT_FAIL
+    if out.exists():
+        if not args.force:
+            print(f"bag2data: {out} exists; pass --force to replace it", file=sys.stderr)
+            return EXIT_FAIL
+        if not (out / "dataset.json").is_file() and (not out.is_dir() or any(out.iterdir())):
+            print(f"bag2data: {out} exists and is not a dataset; refusing to replace it even with --force",
+                  file=sys.stderr)
+            return EXIT_FAIL
+    if not out.parent.is_dir():
+        print(f"bag2data: parent folder {out.parent} of {out} does not exist", file=sys.stderr)
+        return EXIT_FAIL
+    work = out.parent / f"{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(work, ignore_errors=True)
+    try:
+        written, bad = convert(args, work)
+        for line in bad:
+            print(line, file=sys.stderr)
+        if not written:
+            print(f"bag2data: no bag converted ({len(bad)} bad input(s)); nothing written", file=sys.stderr)
+            return EXIT_FAIL
+        _install(work, out)
+        print(f"bag2data: wrote {out} ({written} episode(s))")
+        if bad:
+            print(f"bag2data: {len(bad)} input(s) were bad (listed above)", file=sys.stderr)
+            return EXIT_PARTIAL
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print("bag2data: interrupted; nothing written", file=sys.stderr)
+        return 130
+    except OSError as err:
+        print(f"bag2data: cannot write {out}: {err}", file=sys.stderr)
+        return EXIT_FAIL
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
