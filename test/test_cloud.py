@@ -64,12 +64,21 @@ def test_make_cloud_rosbags_and_rclpy(state):
     np.testing.assert_array_equal(p, pos)
     np.testing.assert_array_equal(m, mat)
 
-    from rclpy.serialization import serialize_message
+    from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
     rmsg = make_cloud(PointCloud2, PointField, Header(frame_id="world"), pos, vel, mat)
     rmsg.header.stamp.sec, rmsg.header.stamp.nanosec = 1, 5
-    assert serialize_message(rmsg) == bytes(raw)  # rosbags' CDR bytes equal rclpy's
+    rbytes = serialize_message(rmsg)
+    # Same bytes except CDR alignment padding, which rclpy leaves uninitialised (seen here):
+    # so compare decoded messages both ways, and the bytes with rosbags' zero padding masked.
+    assert len(rbytes) == len(raw)
+    assert deserialize_message(bytes(raw), PointCloud2) == rmsg
+    p2, v2, m2 = unpack_cloud(ts.deserialize_cdr(rbytes, "sensor_msgs/msg/PointCloud2"))
+    np.testing.assert_array_equal(p2, pos)
+    np.testing.assert_array_equal(m2, mat)
+    mask = np.frombuffer(bytes(raw), np.uint8) != 0
+    assert (np.frombuffer(rbytes, np.uint8)[mask] == np.frombuffer(bytes(raw), np.uint8)[mask]).all()
     p, v, m = unpack_cloud(rmsg)
     np.testing.assert_array_equal(v, vel)
 
