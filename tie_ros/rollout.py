@@ -111,9 +111,11 @@ class Simulator:
         kin_pos, kin_vel = kinematic_near(self.geometry, state, container_next, grippers_next, self.dt, self.radius)
         scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
                            material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
-        batch = make_batch([scene], self.model_config, self.stats, device=self.device)
+        batch = make_batch([scene], self.model_config, self.stats, num_materials=len(self.material_names))
+        batch = batch.to(self.device)
         pred = self.model(batch)
-        return denormalise(pred, self.stats, self.model_config, batch).cpu().numpy().astype(np.float64)
+        return denormalise(pred, self.stats, self.model_config,
+                           batch.current_velocity).cpu().numpy().astype(np.float64)
 
     def step(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> TwinState:
         velocity = self.predict_velocities(state, container_next, grippers_next)
