@@ -309,3 +309,35 @@ def test_bad_data_length(tmp_path, episode):
     def cut(k, msg, ns):
         return dataclasses.replace(msg, data=msg.data[:-3]) if k == 1 else msg
     one_line_error(write_raw_bag(tmp_path / "ep", _edit_clouds(episode, cut)), "data length")
+
+
+def test_crash_while_writing_leaves_no_bag(tmp_path, episode, monkeypatch):
+    import tie_ros.bags as bags_mod
+    real = bags_mod.episode_messages
+
+    def crashing(ep, topics):
+        for i, item in enumerate(real(ep, topics)):
+            if i == 7:
+                raise OSError(28, "No space left on device")
+            yield item
+    monkeypatch.setattr(bags_mod, "episode_messages", crashing)
+    with pytest.raises(BagError, match="writing the bag failed.*No space left") as info:
+        write_episode_bag(episode, tmp_path / "ep")
+    assert "\n" not in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_find_bags(tmp_path, episode):
+    from tie_ros.bags import find_bags
+    folder = tmp_path / "bags"
+    folder.mkdir()
+    a = write_episode_bag(episode, folder / "a")
+    b = write_bare_mcap(folder / "b.mcap", episode_items(episode))
+    (folder / "notes").mkdir()  # not a bag: ignored in a folder of bags
+    assert find_bags([folder]) == [a, b]
+    assert find_bags([str(folder / "*"), a]) == [a, b]  # glob, no duplicates
+    problems = []
+    assert find_bags([tmp_path / "nope", str(tmp_path / "*.xyz"), folder / "notes", a], problems) == [a]
+    assert len(problems) == 3 and all("\n" not in p for p in problems)
+    with pytest.raises(BagError, match="no such file"):
+        find_bags([tmp_path / "nope"])

@@ -37,6 +37,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 EXIT_OK, EXIT_FAIL, EXIT_PARTIAL = 0, 1, 2
 
 
@@ -115,8 +117,8 @@ def _common(values):
     return values[0] if values and all(v == values[0] for v in values) else None
 
 
-def convert(args, work: Path) -> tuple[int, list[str]]:
-    """Convert into `work`; returns (episodes written, bad lines)."""
+def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
+    """Convert into `work`; returns (episodes written, bad lines, summary lines)."""
     from tqdm import tqdm
 
     import tie_ros
@@ -169,7 +171,7 @@ def convert(args, work: Path) -> tuple[int, list[str]]:
         bar.set_postfix(frames=frames_total, refresh=False)
     bar.close()
     if not entries:
-        return 0, bad
+        return 0, bad, []
 
     # splits and train statistics (a second pass over the written episodes)
     from tie_ros.dataset import load_episode
@@ -188,7 +190,8 @@ def convert(args, work: Path) -> tuple[int, list[str]]:
         "domains": sorted({e["domain"] for e in entries.values()}),
         "materials": materials,
         "dt": dt,
-        "spacing": _common(spacings),
+        "spacing": _common(spacings) if _common(spacings) is not None else float(np.median(spacings)),
+        "spacing_varies": _common(spacings) is None,
         "radius": _common([e["radius"] for e in entries.values()]),
         "topics": {"gt": topics.gt, "grippers": topics.grippers, "container": topics.container,
                    "clock": topics.clock, "scene_info": topics.scene_info},
@@ -201,14 +204,12 @@ def convert(args, work: Path) -> tuple[int, list[str]]:
     }
     (work / "dataset.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     rate = frames_total / seconds if seconds > 0 else float("inf")
-    print(f"bag2data: converted {len(entries)} of {len(entries) + len(bad)} input(s): {frames_total} frames "
-          f"in {seconds:.2f} s ({rate:.0f} frames/s)")
-    print(f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/{len(splits['test'])} "
-          f"episodes (seed {args.seed}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s")
-    for name, entry in entries.items():
-        if not entry["clean"]:
-            print(f"bag2data: note: {entry['source']}: {entry['report']}")
-    return len(entries), bad
+    summary = [f"bag2data: converted {len(entries)} of {len(entries) + len(bad)} input(s): {frames_total} frames "
+          f"in {seconds:.2f} s ({rate:.0f} frames/s)",
+               f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/{len(splits['test'])} "
+          f"episodes (seed {args.seed}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s"]
+    summary += [f"bag2data: note: {e['source']}: {e['report']}" for e in entries.values() if not e["clean"]]
+    return len(entries), bad, summary
 
 
 def _install(work: Path, out: Path) -> None:
@@ -252,27 +253,39 @@ def main(argv=None) -> int:
     work = out.parent / f"{out.name}.tmp-{os.getpid()}"
     shutil.rmtree(work, ignore_errors=True)
     try:
-        written, bad = convert(args, work)
-        for line in bad:
-            print(line, file=sys.stderr)
-        if not written:
-            print(f"bag2data: no bag converted ({len(bad)} bad input(s)); nothing written", file=sys.stderr)
-            return EXIT_FAIL
-        _install(work, out)
-        print(f"bag2data: wrote {out} ({written} episode(s))")
-        if bad:
-            print(f"bag2data: {len(bad)} input(s) were bad (listed above)", file=sys.stderr)
-            return EXIT_PARTIAL
-        return EXIT_OK
+        written, bad, summary = convert(args, work)
+        if written:
+            _install(work, out)
     except KeyboardInterrupt:
-        print("bag2data: interrupted; nothing written", file=sys.stderr)
+        shutil.rmtree(work, ignore_errors=True)
+        _say("bag2data: interrupted; nothing written", sys.stderr)
         return 130
     except OSError as err:
-        print(f"bag2data: cannot write {out}: {err}", file=sys.stderr)
+        shutil.rmtree(work, ignore_errors=True)
+        _say(f"bag2data: cannot write {out}: {err}", sys.stderr)
         return EXIT_FAIL
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    # the dataset is in place: from here on only reporting
+    for line in bad:
+        _say(line, sys.stderr)
+    if not written:
+        _say(f"bag2data: no bag converted ({len(bad)} bad input(s)); nothing written", sys.stderr)
+        return EXIT_FAIL
+    for line in summary + [f"bag2data: wrote {out} ({written} episode(s))"]:
+        _say(line, sys.stdout)
+    if bad:
+        _say(f"bag2data: {len(bad)} input(s) were bad (listed above)", sys.stderr)
+        return EXIT_PARTIAL
+    return EXIT_OK
 
+
+def _say(line: str, stream) -> None:
+    """Print, ignoring a closed pipe (`bag2data ... | head`)."""
+    try:
+        print(line, file=stream, flush=True)
+    except (BrokenPipeError, ValueError):
+        pass
 
 if __name__ == "__main__":
     sys.exit(main())

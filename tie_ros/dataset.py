@@ -25,7 +25,8 @@ self-contained and :meth:`Dataset.episode` rebuilds the Episode exactly.
     domains          sorted list of the episodes' domains
     materials        [{"name", "kind"}, ...] shared by every episode
     dt               seconds per frame, shared by every episode
-    spacing          particle spacing (m) when all episodes agree, else null
+    spacing          particle spacing (m) when all episodes agree, else their median
+    spacing_varies   true when the episodes' spacings differ (see each episode's entry)
     topics           the bag topic names used
     seed, split_fractions   how the split was drawn
     splits           {"train": [names], "valid": [...], "test": [...]}
@@ -67,9 +68,14 @@ class DatasetError(ValueError):
 # ----------------------------------------------------------------- episode files
 
 def save_episode(episode: Episode, path: str | Path) -> None:
+    """Write one episode NPZ (deflate level 1: ~3x faster than savez_compressed's
+    default level at a size within a few per cent for float data; np.load reads it)."""
     arrays = {k: np.ascontiguousarray(getattr(episode, k), dtype=dt) for k, dt in ARRAYS.items()}
-    with open(path, "wb") as f:
-        np.savez_compressed(f, info=np.array(info_to_json(episode.info())), **arrays)
+    arrays["info"] = np.array(info_to_json(episode.info()))
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, value, allow_pickle=False)
 
 
 def load_episode(path: str | Path) -> Episode:
