@@ -5,22 +5,26 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 PACKAGE = "tie_ros"
-HERE = Path(__file__).parent
+HERE = Path(__file__).resolve().parent
 
 # name -> module with a main(); every one is also an `ros2 run tie_ros NAME` executable.
 EXECUTABLES = {
     "record_scenes": "tie_ros.record",
     "bag2data": "tie_ros.bag2data",
+    "predictor": "tie_ros.node",
+    "train": "tie_ros.train",
+    "evaluate": "tie_ros.evaluate",
 }
 
 
-def share_tree(folder: str):
-    """data_files entries that mirror `folder` under share/tie_ros/."""
+def share_tree(folder: str, target: str | None = None):
+    """data_files entries that mirror `folder` under share/tie_ros/`target` (default: same name)."""
     entries = {}
     for path in sorted((HERE / folder).rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
-            rel = path.relative_to(HERE)
-            entries.setdefault(str(Path("share", PACKAGE, rel.parent)), []).append(str(rel))
+            rel = path.relative_to(HERE / folder)
+            dest = Path("share", PACKAGE, target or folder, rel.parent)
+            entries.setdefault(str(dest), []).append(str(path.relative_to(HERE)))
     return list(entries.items())
 
 
@@ -28,12 +32,12 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    package_data={PACKAGE: ["checkpoints/*.pt"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         *share_tree("config"),
         *share_tree("bags"),
+        *share_tree("tie_ros/checkpoints", "checkpoints"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

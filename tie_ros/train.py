@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from tie_ros import checkpoint
-from tie_ros.configs import ConfigError, from_dict, load_yaml, parse_overrides
+from tie_ros.configs import ConfigError, from_dict, parse_overrides
 from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
 from tie_ros.rollout import KinematicGeometry, history_length, kinematic_near, state_from_episode
 
@@ -42,7 +42,6 @@ class TrainConfig:
     lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
     lr_patience: int = 3
     grad_clip: float = 1.0
-    noise_std: float = 3e-4           # random-walk input noise, metres per frame at the last step (0: off)
     valid_samples: int = 256          # validation frames per epoch (fixed subset)
     steps_per_epoch: int = 0          # 0: one pass over the training frames
     seed: int = 0
@@ -78,13 +77,13 @@ class FrameSampler:
         episode = self.episodes[i]
         state = state_from_episode(episode, t, self.history)
         if rng is not None and self.noise_std > 0:
-            # Random walk over the history whose last step has std noise_std (in metres per
-            # frame); the position carries the walk's last value, so the target below asks
+            # Random walk over the velocity history whose last step has std noise_std (m/s);
+            # the position carries the walk's integrated offset, so the target below asks
             # the model to steer back onto the true trajectory (GNS-style correction).
             step_std = self.noise_std / math.sqrt(self.history)
             walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
-            state.velocity_history = state.velocity_history + walk / episode.dt
-            state.positions = state.positions + walk[-1]
+            state.velocity_history = state.velocity_history + walk
+            state.positions = state.positions + walk.sum(axis=0) * episode.dt
         kin_pos, kin_vel = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
                                           episode.gripper_poses[t + 1], episode.dt, self.radius)
         next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
@@ -196,7 +195,7 @@ def train(cfg: TrainConfig) -> dict:
     model_config = dataclasses.replace(cfg.model, radius=radius)
     stats = dataset.stats
     materials = dataset.materials
-    train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, cfg.noise_std)
+    train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise)
     valid_names = dataset.split("valid") or dataset.split("train")[:1]
     valid_set = FrameSampler(dataset, valid_names, model_config, radius, 0.0)
     valid_rng = np.random.default_rng(cfg.seed + 1)

@@ -1,0 +1,223 @@
+"""evaluate: replay bags (or a dataset split) through trained models and score the rollouts.
+
+    evaluate -c rice_grip_tie_plus bags/rice_grip -o out/eval
+    evaluate -c runs/a/best.pt -c runs/b/best.pt data/fluid_shake --split test -o out/eval
+
+Offline mode replays each episode's kinematic inputs in-process through the same
+rollout code the predictor node runs. Every number goes to metrics.json and
+metrics.csv, a markdown table to summary.md, and error-vs-step curves to PNG.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tie_ros import checkpoint, metrics
+from tie_ros.episode import Episode
+from tie_ros.rollout import rollout
+
+
+class EvaluationError(ValueError):
+    pass
+
+
+@dataclass
+class EpisodeSource:
+    name: str
+    episode: Episode
+
+
+def load_sources(inputs: list[str], split: str) -> tuple[list[EpisodeSource], list[str]]:
+    """Episodes from bags (folders, .mcap files, folders of bags) or dataset folders."""
+    from tie_ros.bags import BagError, find_bags, read_episode
+    sources, problems = [], []
+    for item in inputs:
+        path = Path(item)
+        if (path / "dataset.json").is_file():
+            from tie_ros.dataset import load_dataset
+            dataset = load_dataset(path)
+            names = dataset.split(split)
+            if not names:
+                problems.append(f"{path}: split {split!r} is empty")
+            sources += [EpisodeSource(f"{path.name}/{n}", dataset.episode(n)) for n in names]
+            continue
+        try:
+            bags = find_bags([item])
+        except BagError as err:
+            problems.append(str(err))
+            continue
+        for bag in bags:
+            try:
+                episode, _report = read_episode(bag)
+                sources.append(EpisodeSource(Path(bag).name, episode))
+            except BagError as err:
+                problems.append(str(err))
+    return sources, problems
+
+
+def check_compatible(payload: dict, episode: Episode, where: str) -> None:
+    known = {m["name"] for m in payload["materials"]}
+    present = {episode.materials[k].name for k in np.unique(episode.particle_material)}
+    if not present <= known:
+        raise EvaluationError(
+            f"{where}: checkpoint {Path(payload['path']).name} knows materials {sorted(known)}, "
+            f"the episode has {sorted(present)}: use a checkpoint trained on this domain")
+    if abs(payload["dt"] - episode.dt) > 1e-6:
+        raise EvaluationError(f"{where}: checkpoint dt {payload['dt']} != episode dt {episode.dt}")
+
+
+def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: float) -> dict:
+    true_p = episode.positions[: len(pred_p)].astype(np.float64)
+    true_v = episode.velocities[: len(pred_v)].astype(np.float64)
+    material = episode.particle_material
+    names = [m.name for m in episode.materials]
+    per_step = metrics.m3se_per_step(pred_p, true_p, material)
+    lower, upper = true_p.min(axis=(0, 1)), true_p.max(axis=(0, 1))
+    threshold = (10 * spacing) ** 2   # mean particle off by 10 spacings: the twin is no longer useful
+    fail_step, fail_why = metrics.failure_step(pred_p, true_p, material, (lower, upper), spacing, threshold)
+    out = {
+        "frames": len(pred_p),
+        "particles": episode.num_particles,
+        "position_m3se": metrics.m3se(pred_p[1:], true_p[1:], material),
+        "velocity_m3se": metrics.m3se(pred_v[1:], true_v[1:], material),
+        "position_mse_per_material": metrics.per_material_mse(pred_p[1:], true_p[1:], material, names),
+        **{f"position_{k}": v for k, v in metrics.horizon_errors(per_step).items()},
+        "chamfer_last": metrics.chamfer(pred_p[-1], true_p[-1]),
+        "emd_last": metrics.emd(pred_p[-1], true_p[-1]) if episode.num_particles <= 3000 else None,
+        "kinetic_energy_error": metrics.kinetic_energy_error(pred_v, true_v),
+        "finite": bool(np.isfinite(pred_p).all()),
+        "failure_step": fail_step,
+        "failure_reason": fail_why,
+        "ms_per_step_median": 1000 * float(np.median(step_seconds)) if step_seconds else None,
+        "ms_per_step_p95": 1000 * float(np.percentile(step_seconds, 95)) if step_seconds else None,
+        "particle_steps_per_s": episode.num_particles / float(np.mean(step_seconds)) if step_seconds else None,
+    }
+    rigid = [k for k, m in enumerate(episode.materials) if m.kind == "rigid" and (material == k).any()]
+    if rigid:
+        members = material == rigid[0]
+        out["rigid_shape_error"] = metrics.rigid_shape_error(pred_p[:, members], true_p[0, members])
+        out["rigid_centre_error"] = float(np.mean(np.linalg.norm(
+            pred_p[1:, members].mean(1) - true_p[1:, members].mean(1), axis=-1)))
+    out["per_step_m3se"] = per_step.tolist()
+    return out
+
+
+def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu") -> dict:
+    episode = source.episode
+    check_compatible(payload, episode, source.name)
+    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device)
+    stamps: list[float] = []
+    last = [time.perf_counter()]
+
+    def tick(_k):
+        now = time.perf_counter()
+        stamps.append(now - last[0])
+        last[0] = now
+
+    last[0] = time.perf_counter()
+    pred_p, pred_v = rollout(sim, episode, steps=steps, on_step=tick)
+    return score(pred_p, pred_v, episode, stamps, payload["spacing"])
+
+
+SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10", "position_full",
+                "chamfer_last", "emd_last", "kinetic_energy_error", "failure_step", "ms_per_step_median"]
+
+
+def write_outputs(out: Path, rows: list[dict]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(rows, indent=1))
+    flat = [{k: v for k, v in r.items() if not isinstance(v, (list, dict))} for r in rows]
+    keys = sorted({k for r in flat for k in r}, key=lambda k: (k not in ("model", "episode"), k))
+    with (out / "metrics.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(flat)
+    lines = ["| model | episodes | params | " + " | ".join(SUMMARY_KEYS) + " |",
+             "|---" * (len(SUMMARY_KEYS) + 3) + "|"]
+    for model in dict.fromkeys(r["model"] for r in rows):
+        group = [r for r in rows if r["model"] == model]
+        cells = []
+        for key in SUMMARY_KEYS:
+            values = [r[key] for r in group if r.get(key) is not None]
+            if key == "failure_step":
+                cells.append(f"{sum(v is not None for v in (r[key] for r in group))}/{len(group)} failed")
+            else:
+                cells.append(f"{np.mean(values):.4g}" if values else "n/a")
+        lines.append(f"| {model} | {len(group)} | {group[0].get('parameters', '')} | " + " | ".join(cells) + " |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    plot_error_curves(out / "error_vs_step.png", rows)
+
+
+def plot_error_curves(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colours: dict[str, str] = {}
+    for r in rows:
+        first = r["model"] not in colours
+        colour = colours.setdefault(r["model"], f"C{len(colours) % 10}")
+        curve = np.maximum(np.asarray(r["per_step_m3se"]), 1e-12)
+        ax.plot(np.arange(1, len(curve)), curve[1:], color=colour, alpha=0.6, label=r["model"] if first else None)
+        if r["failure_step"] is not None:
+            t = min(r["failure_step"], len(curve) - 1)
+            ax.plot([t], [curve[t]], "x", color=colour, markersize=9)
+    ax.legend(fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xlabel("rollout step")
+    ax.set_ylabel("position M3SE (m²)")
+    ax.set_title("Error vs rollout step (x: failure)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="evaluate", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("inputs", nargs="+", help="bags (rosbag2 folders or .mcap), folders of bags, or datasets")
+    parser.add_argument("-c", "--checkpoint", action="append", required=True,
+                        help="shipped checkpoint name or .pt path (repeat to compare models)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="folder for metrics and charts")
+    parser.add_argument("--split", default="test", help="dataset split to evaluate (default test)")
+    parser.add_argument("--steps", type=int, default=None, help="rollout steps (default: the whole episode)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+    try:
+        payloads = [checkpoint.load(c) for c in args.checkpoint]
+    except checkpoint.CheckpointError as err:
+        print(f"evaluate: {err}", file=sys.stderr)
+        return 2
+    sources, problems = load_sources(args.inputs, args.split)
+    for line in problems:
+        print(f"evaluate: skipped {line}", file=sys.stderr)
+    if not sources:
+        print("evaluate: no episodes to evaluate", file=sys.stderr)
+        return 2
+    rows = []
+    for payload in payloads:
+        model_name = Path(payload["path"]).stem
+        parameters = sum(v.numel() for k, v in payload["state_dict"].items())
+        for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
+            try:
+                result = evaluate_offline(payload, source, args.steps, args.device)
+            except EvaluationError as err:
+                print(f"evaluate: {err}", file=sys.stderr)
+                return 2
+            rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
+    write_outputs(args.output, rows)
+    print((args.output / "summary.md").read_text(), end="")
+    print(f"wrote {args.output}/metrics.json, metrics.csv, summary.md, error_vs_step.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
