@@ -1,8 +1,17 @@
 """Shared fixtures: a small synthetic Episode factory."""
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
+from pathlib import Path
+
+# Caches and logs stay inside the project, whoever runs pytest (make test sets them too).
+_CACHE = Path(__file__).resolve().parents[1] / ".cache"
+os.environ.setdefault("WARP_CACHE_PATH", str(_CACHE / "warp"))
+os.environ.setdefault("ROS_LOG_DIR", str(_CACHE / "ros_log"))
+os.environ.setdefault("MPLCONFIGDIR", str(_CACHE / "matplotlib"))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 from tie_ros.episode import BoxShape, Episode, Material
 
