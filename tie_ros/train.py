@@ -25,7 +25,7 @@ import torch
 
 from tie_ros import checkpoint
 from tie_ros.configs import ConfigError, from_dict, parse_overrides
-from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
+from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch, normalise_target
 from tie_ros.rollout import KinematicGeometry, history_length, kinematic_near, state_from_episode
 
 
@@ -49,11 +49,6 @@ class TrainConfig:
     threads: int = 0                  # torch CPU threads (0: torch's default)
     resume: str = ""                  # path to a last.pt to continue from
     log_every: int = 20
-
-
-def normalise_target(target: np.ndarray, stats: dict, model_config) -> np.ndarray:
-    name = model_config.target
-    return (target - np.asarray(stats[f"{name}_mean"])) / np.asarray(stats[f"{name}_std"])
 
 
 class FrameSampler:
@@ -87,17 +82,17 @@ class FrameSampler:
         kin_pos, kin_vel = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
                                           episode.gripper_poses[t + 1], episode.dt, self.radius)
         next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
-        target = next_velocity if self.model_config.target == "velocity" else next_velocity - state.velocities
         scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
                            material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
-        return scene, target
+        return scene, next_velocity
 
 
-def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, device, rng):
-    scenes, targets = zip(*(sampler.sample(int(k), rng) for k in indices))
-    batch = make_batch(list(scenes), model_config, stats, device=device)
-    target = torch.as_tensor(np.concatenate([normalise_target(t, stats, model_config) for t in targets]),
-                             dtype=torch.float32, device=device)
+def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng):
+    """MSE of the normalised target over the dynamic particles of the concatenated scenes."""
+    scenes, next_velocities = zip(*(sampler.sample(int(k), rng) for k in indices))
+    batch = make_batch(list(scenes), model_config, stats, num_materials=num_materials).to(device)
+    next_velocity = torch.as_tensor(np.concatenate(next_velocities), dtype=torch.float32, device=device)
+    target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
     prediction = model(batch)
     return torch.mean((prediction - target) ** 2)
 
@@ -247,7 +242,7 @@ def train(cfg: TrainConfig) -> dict:
         losses = []
         for i in bar:
             chunk = order[(i * cfg.batch_size) % len(order):][:cfg.batch_size]
-            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, device, rng)
+            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, len(materials), device, rng)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -265,7 +260,7 @@ def train(cfg: TrainConfig) -> dict:
         ddp_model.eval()
         with torch.no_grad():
             valid_losses = [float(batch_loss(model, valid_set, valid_indices[j:j + cfg.batch_size], stats,
-                                             model_config, device, None).item())
+                                             model_config, len(materials), device, None).item())
                             for j in range(0, len(valid_indices), cfg.batch_size)]
         valid_loss = dist.mean(float(np.mean(valid_losses)))
         train_loss = dist.mean(float(np.mean(losses)) if losses else math.nan)
