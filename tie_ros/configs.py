@@ -20,7 +20,7 @@ def from_dict(cls, data: dict | None, where: str = ""):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(
-            f"unknown config key {where}{unknown[0]!r} for {cls.__name__}; valid keys: {', '.join(sorted(fields))}")
+            f"unknown config key {where + unknown[0]!r} for {cls.__name__}; valid keys: {', '.join(sorted(fields))}")
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():
@@ -28,7 +28,10 @@ def from_dict(cls, data: dict | None, where: str = ""):
         if dataclasses.is_dataclass(kind) and isinstance(value, dict):
             value = from_dict(kind, value, f"{where}{name}.")
         kwargs[name] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:  # a dataclass's own validation (__post_init__)
+        raise ConfigError(f"invalid {where.rstrip('.') or cls.__name__} config: {err}") from None
 
 
 def load_yaml(cls, path: str | Path, overrides: dict | None = None):

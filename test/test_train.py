@@ -1,0 +1,90 @@
+"""The trainer end to end on a small real dataset (real bags -> bag2data -> train)."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import make_episode
+from tie_ros import bag2data, checkpoint, train
+from tie_ros.bags import write_episode_bag
+from tie_ros.configs import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
+        "steps_per_epoch=3", "valid_samples=8", "threads=1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    (root / "bags").mkdir()
+    for i in range(4):
+        write_episode_bag(make_episode(frames=8, particles=30, seed=i), root / "bags" / f"ep{i}")
+    assert bag2data.main([str(root / "bags"), "-o", str(root / "data"), "--no-progress"]) == 0
+    return root / "data"
+
+
+def run_train(data, out, *extra):
+    cfg = train.load_config(None, str(data), [f"out={out}", *TINY, *extra])
+    return cfg, train.train(cfg)
+
+
+def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
+    _, result = run_train(dataset, tmp_path / "run", "epochs=2")
+    assert result["epochs"] == 2 and result["steps"] == 6
+    payload = checkpoint.load(tmp_path / "run" / "best.pt")
+    for key in ("model_config", "train_config", "state_dict", "stats", "materials", "domain", "dt",
+                "radius", "spacing", "data_summary", "metrics", "tie_ros_version"):
+        assert key in payload, key
+    assert [m["name"] for m in payload["materials"]] == ["water", "dough"] or len(payload["materials"]) == 2
+    model, cfg = checkpoint.build(payload)  # rebuilt from the file alone
+    assert cfg.hidden == 16
+    assert any(k.startswith("abstract") or "abstract" in k for k in payload["state_dict"])
+    log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
+    assert log[0].startswith("epoch,") and len(log) == 3
+
+
+def test_same_seed_same_weights(dataset, tmp_path):
+    run_train(dataset, tmp_path / "a", "epochs=1")
+    run_train(dataset, tmp_path / "b", "epochs=1")
+    a = checkpoint.load(tmp_path / "a" / "last.pt")["state_dict"]
+    b = checkpoint.load(tmp_path / "b" / "last.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_continues_from_last(dataset, tmp_path):
+    run_train(dataset, tmp_path / "run", "epochs=1")
+    _, result = run_train(dataset, tmp_path / "run", "epochs=2", f"resume={tmp_path / 'run' / 'last.pt'}")
+    assert result["epochs"] == 2 and result["steps"] == 6
+
+
+def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
+    with pytest.raises(ConfigError, match="unknown config key 'epochz'"):
+        train.load_config(None, str(dataset), ["epochz=3"])
+    with pytest.raises(ConfigError, match="model.hiden"):
+        train.load_config(None, str(dataset), ["model.hiden=3"])
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="not readable"):
+        checkpoint.load(broken)
+    with pytest.raises(checkpoint.CheckpointError, match="not found"):
+        checkpoint.load(tmp_path / "missing.pt")
+    result = subprocess.run([sys.executable, "-m", "tie_ros.train", "--data", str(dataset), "bogus=1"],
+                            capture_output=True, text=True, cwd=REPO)
+    assert result.returncode == 2 and "unknown config key 'bogus'" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_ddp_two_gloo_processes(dataset, tmp_path):
+    torchrun = Path(sys.executable).parent / "torchrun"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [str(torchrun), "--nproc-per-node", "2", "--master-port", str(29500 + os.getpid() % 1000),
+         "-m", "tie_ros.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
+        capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    payload = checkpoint.load(tmp_path / "ddp" / "last.pt")
+    assert payload["metrics"]["step"] == 3
