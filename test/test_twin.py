@@ -1,0 +1,244 @@
+"""Twin: pure logic, no DDS.  A real (random-weight) TIE+ model through checkpoint.save/load."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_episode
+from ros_helpers import save_test_checkpoint, small_scene
+from tie_ros import checkpoint
+from tie_ros.twin import (InputRejected, PlanPoint, PoseTrack, SceneError, Twin, build_twin, interpolate_poses,
+                          plan_schedule, slerp, twin_from_episode)
+
+DT = 1.0 / 60.0
+torch.set_num_threads(1)  # as the node's default torch_threads: 2 threads on a busy 2-core CPU are ~10x slower
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return small_scene(particles=100)
+
+
+@pytest.fixture(scope="module")
+def payload(tmp_path_factory, scene):
+    path = save_test_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", scene, radius=0.04)
+    return checkpoint.load(path)
+
+
+@pytest.fixture
+def twin(payload, scene) -> Twin:
+    return twin_from_episode(payload, scene, scene_name="synthetic", model_name="tiny", input_timeout_s=0.5)
+
+
+def quat_z(angle):
+    return [0.0, 0.0, math.sin(angle / 2), math.cos(angle / 2)]
+
+
+def grippers_at(x, angle=0.0):
+    return np.array([[x, 0.0, 0.1, *quat_z(angle)], [x + 0.05, 0.0, 0.1, *quat_z(angle)]])
+
+
+# ---------------------------------------------------------------- poses
+
+def test_slerp_halfway_and_extrapolation():
+    q0, q1 = np.array(quat_z(0.0)), np.array(quat_z(0.4))
+    np.testing.assert_allclose(slerp(q0, q1, 0.5), quat_z(0.2), atol=1e-12)
+    np.testing.assert_allclose(slerp(q0, q1, 1.5), quat_z(0.6), atol=1e-12)
+    np.testing.assert_allclose(slerp(q0, -q1, 0.5), quat_z(0.2), atol=1e-12)  # shortest arc
+
+
+def test_pose_track_interpolates_by_stamp_not_arrival():
+    track = PoseTrack("g")
+    track.push(10.0, grippers_at(0.0), arrival=100.0, timeout=1.0)
+    track.push(10.1, grippers_at(0.01, 0.2), arrival=100.9, timeout=1.0)  # arrival gap 0.9 s, stamp gap 0.1 s
+    mid = track.at(10.05, now=100.9, timeout=1.0, max_extrapolation=0.1)
+    np.testing.assert_allclose(mid, interpolate_poses(grippers_at(0.0), grippers_at(0.01, 0.2), 0.5), atol=1e-12)
+    np.testing.assert_allclose(mid[0, 0], 0.005, atol=1e-12)
+    # extrapolation is capped at max_extrapolation past the latest stamp
+    far = track.at(20.0, now=100.9, timeout=1.0, max_extrapolation=0.1)
+    np.testing.assert_allclose(far[0, 0], 0.02, atol=1e-12)
+    # before the older sample: clamped to it
+    np.testing.assert_allclose(track.at(0.0, now=100.9, timeout=1.0, max_extrapolation=0.1)[0, 0], 0.0)
+
+
+def test_timeout_holds_still_and_restarts_track():
+    track = PoseTrack("g")
+    track.push(1.0, grippers_at(0.0), arrival=1.0, timeout=0.5)
+    track.push(1.1, grippers_at(0.01), arrival=1.1, timeout=0.5)
+    assert track.stale(now=2.0, timeout=0.5)
+    np.testing.assert_allclose(track.at(2.0, now=2.0, timeout=0.5, max_extrapolation=0.1), grippers_at(0.01))
+    track.push(3.0, grippers_at(0.5), arrival=3.0, timeout=0.5)  # resumes: no interpolation across the gap
+    assert len(track.samples) == 1
+
+
+def test_input_validation(twin):
+    good = grippers_at(0.0)
+    twin.set_gripper_poses(1.0, good, arrival=1.0)
+    cases = {
+        "non_finite": grippers_at(np.nan),
+        "gripper_count": good[:1],
+        "bad_quaternion": np.concatenate([good[:, :3], 2 * good[:, 3:]], axis=1),
+    }
+    for reason, poses in cases.items():
+        with pytest.raises(InputRejected) as info:
+            twin.set_gripper_poses(1.1, poses, arrival=1.1)
+        assert info.value.reason == reason
+    with pytest.raises(InputRejected) as info:
+        twin.set_gripper_poses(0.5, good, arrival=1.2)
+    assert info.value.reason == "stamp_backwards"
+    with pytest.raises(InputRejected) as info:
+        twin.set_container_pose(1.0, [0, 0, 0, 0, 0, 0, np.inf], arrival=1.0)
+    assert info.value.reason == "non_finite"
+    assert twin.rejected == {"non_finite": 2, "gripper_count": 1, "bad_quaternion": 1, "stamp_backwards": 1}
+    # nearly-unit quaternions are normalised, not rejected
+    near = good.copy()
+    near[:, 3:] *= 1.0005
+    twin.set_gripper_poses(1.2, near, arrival=1.2)
+    np.testing.assert_allclose(np.linalg.norm(twin.grippers.latest.poses[:, 3:], axis=1), 1.0)
+    status = twin.status(1.3)
+    assert status["rejected_total"] == 5 and status["rejected_stamp_backwards"] == 1
+
+
+# ---------------------------------------------------------------- stepping
+
+def test_tick_anchors_then_steps_at_dt_with_interpolated_poses(twin, scene):
+    assert twin.tick(0.0) == []                      # no clock yet (sim time before /clock)
+    first = twin.tick(5.0)
+    assert len(first) == 1 and first[0].time == 5.0
+    np.testing.assert_array_equal(first[0].positions, scene.positions[0])
+    twin.set_gripper_poses(5.0, grippers_at(0.0), arrival=5.0)
+    twin.set_gripper_poses(5.0 + 4 * DT, grippers_at(0.04), arrival=5.0 + 4 * DT)
+    states = twin.tick(5.0 + 2 * DT)
+    assert [round((s.time - 5.0) / DT, 9) for s in states] == [1, 2]
+    # the poses applied at the step ending at 5 + 2 dt are the interpolation at that time
+    np.testing.assert_allclose(states[-1].gripper_poses[:, 0], [0.02, 0.07], atol=1e-9)
+    assert all(s.is_finite() for s in states)
+    assert twin.steps == 2 and twin.step_time.last > 0
+
+
+def test_lag_resync(twin):
+    twin.tick(1.0)
+    twin.tick(1.0 + DT)
+    out = twin.tick(10.0)  # far behind: re-synchronised to the clock, not 500 steps
+    assert 1 <= len(out) <= twin.max_steps_per_tick
+    assert abs(twin.state.time - 10.0) <= DT
+    assert twin.events["lag_resync"] == 1
+
+
+def test_reset_returns_to_initial_state(twin, scene):
+    twin.tick(1.0)
+    for k in range(1, 4):
+        twin.tick(1.0 + k * DT)
+    assert not np.array_equal(twin.state.positions, scene.positions[0])
+    twin.set_gripper_poses(2.0, grippers_at(0.0), arrival=2.0)
+    twin.reset()
+    assert not twin.anchored and twin.grippers.latest is None
+    np.testing.assert_array_equal(twin.state.positions, scene.positions[0])
+    twin.set_gripper_poses(0.5, grippers_at(0.0), arrival=0.5)  # earlier stamps are fine after a reset
+
+
+def test_set_state_from_observed_cloud(twin):
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-0.05, 0.05, (30, 3))
+    twin.set_state(pos, None, np.arange(30) % 2, stamp=3.0)
+    assert twin.num_particles == 30 and twin.state.time == 3.0
+    assert np.all(twin.state.velocity_history == 0)
+    assert len(twin.tick(3.0 + DT)) == 1
+    for bad, reason in [(dict(material=np.full(30, 7)), "unknown_material"),
+                        (dict(material=None), "bad_cloud"),
+                        (dict(positions=np.zeros((0, 3)), material=np.zeros(0)), "empty_cloud"),
+                        (dict(positions=np.full((30, 3), np.nan)), "non_finite"),
+                        (dict(positions=np.zeros((30000, 3)), material=np.zeros(30000)), "too_many_particles")]:
+        args = dict(positions=pos, velocities=None, material=np.zeros(30))
+        args.update(bad)
+        with pytest.raises(InputRejected) as info:
+            twin.set_state(**args)
+        assert info.value.reason == reason
+    assert twin.num_particles == 30
+
+
+def test_non_finite_state_halts_and_reset_recovers(twin):
+    twin.tick(1.0)
+    assert len(twin.tick(1.0 + DT)) == 1
+    params = [p for p in twin.sim.model.parameters()]
+    saved = [p.detach().clone() for p in params]
+    with torch.no_grad():
+        for p in params:
+            p.fill_(float("nan"))
+    try:
+        good = twin.state
+        assert twin.tick(1.0 + 2 * DT) == []
+        assert twin.halted and twin.state is good and twin.state.is_finite()
+        assert twin.tick(1.0 + 3 * DT) == []              # stays halted: nothing to publish
+        assert twin.status(1.1)["state_finite"] is False
+        with pytest.raises(InputRejected):
+            twin.preview([PlanPoint(0.1, grippers_at(0.0))], max_steps=100)
+    finally:
+        with torch.no_grad():
+            for p, s in zip(params, saved):
+                p.copy_(s)
+    twin.reset()
+    assert not twin.halted
+    twin.tick(2.0)
+    assert len(twin.tick(2.0 + DT)) == 1
+
+
+# ---------------------------------------------------------------- preview
+
+def test_plan_schedule_resamples_at_dt():
+    now_g = grippers_at(0.0)
+    now_c = np.array([0, 0, 0, 0, 0, 0, 1.0])
+    times, g, c = plan_schedule([PlanPoint(10 * DT, grippers_at(0.1))], DT, now_g, now_c, max_steps=100)
+    assert len(times) == 10
+    np.testing.assert_allclose(g[:, 0, 0], 0.01 * np.arange(1, 11), atol=1e-12)
+    np.testing.assert_allclose(c, np.tile(now_c, (10, 1)))
+    for points, reason in [([], "empty_plan"),
+                           ([PlanPoint(0.0, now_g)], "empty_plan"),
+                           ([PlanPoint(0.2, now_g), PlanPoint(0.1, now_g)], "bad_plan"),
+                           ([PlanPoint(10.0, now_g)], "plan_too_long"),
+                           ([PlanPoint(0.1, now_g[:1])], "gripper_count"),
+                           ([PlanPoint(0.1, grippers_at(np.inf))], "non_finite")]:
+        with pytest.raises(InputRejected) as info:
+            plan_schedule(points, DT, now_g, now_c, max_steps=100)
+        assert info.value.reason == reason
+
+
+def test_preview_does_not_disturb_the_twin(twin):
+    twin.tick(1.0)
+    twin.tick(1.0 + DT)
+    before = twin.state.copy()
+    seen = []
+    result = twin.preview([PlanPoint(0.5, grippers_at(0.02)), PlanPoint(100 * DT, grippers_at(0.05))],
+                          max_steps=200, on_state=lambda k, t, s: seen.append((k, t)))
+    assert len(result.states) == 100 and len(seen) == 100
+    np.testing.assert_allclose(result.times_from_start, DT * np.arange(1, 101))
+    assert result.states[-1].time == pytest.approx(before.time + 100 * DT)
+    np.testing.assert_allclose(result.states[-1].gripper_poses[:, 0], [0.05, 0.10])
+    assert twin.state.time == before.time
+    np.testing.assert_array_equal(twin.state.positions, before.positions)
+    np.testing.assert_array_equal(twin.state.velocity_history, before.velocity_history)
+    np.testing.assert_array_equal(twin.state.gripper_poses, before.gripper_poses)
+    assert not np.array_equal(result.states[-1].positions, before.positions)
+    print(f"preview of 100 steps, 100 particles: {1000 * result.elapsed_s:.0f} ms "
+          f"({10 * result.elapsed_s:.1f} ms/step)")
+
+
+# ---------------------------------------------------------------- building from checkpoint + scene
+
+def test_build_twin_from_bag_and_mismatches(tmp_path, payload, scene):
+    from tie_ros.bags import write_episode_bag
+    bag = write_episode_bag(scene, tmp_path / "scene_bag")
+    twin = build_twin(payload["path"], str(bag))
+    assert twin.num_particles == 100 and twin.gripper_names == ["finger_0", "finger_1"]
+    np.testing.assert_allclose(twin.state.positions, scene.positions[0], atol=1e-7)
+    with pytest.raises(SceneError, match="not found"):
+        build_twin(payload["path"], str(tmp_path / "no_such_bag"))
+    other = make_episode(frames=3, particles=20)
+    other.materials[1].name = "honey"
+    with pytest.raises(SceneError, match="honey"):
+        twin_from_episode(payload, other)
+    with pytest.raises(checkpoint.CheckpointError):
+        build_twin(str(tmp_path / "missing.pt"), str(bag))

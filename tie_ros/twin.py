@@ -1,0 +1,594 @@
+"""The live digital twin, as pure logic (no rclpy): a Simulator plus an initial state,
+driven by stamped kinematic inputs.  The predictor node (tie_ros.node) is a thin
+shell around :class:`Twin`; everything here is testable without DDS.
+
+Time
+----
+All times are seconds on the node's clock (ROS time: wall time, or /clock under
+use_sim_time).  The twin's state carries the time it describes (``state.time``).
+After construction, :meth:`Twin.reset` or an un-stamped :meth:`Twin.set_state` the
+twin is *unanchored*: the first :meth:`Twin.tick` with a clock (``now > 0``) declares
+the state to be the state at ``now`` and returns it unchanged.  From then on every
+tick advances the state in whole steps of the model's ``dt`` until it is within half a
+step of ``now`` (at most ``max_steps_per_tick`` steps per tick).  A twin that falls
+more than ``max_lag_s`` behind the clock (a model slower than real time, a paused
+process) is re-synchronised: its time jumps to ``now`` (counted as ``lag_resync``);
+the particles keep their state, so the published stamps stay close to the clock.
+
+Kinematic inputs (gripper poses, container pose)
+------------------------------------------------
+Each input keeps its two latest stamped samples.  The poses used for the step that
+ends at time t are interpolated between those samples at t (linear in position,
+slerp in orientation), or extrapolated past the latest sample by at most
+``max_extrapolation_s``.  The Simulator derives the kinematic velocities from the
+state's poses and these next poses over ``dt``: velocities come from stamps, never
+from arrival times.  A zero stamp means "now" (the arrival time).
+
+Input timeout policy: an input not received for ``input_timeout_s`` (node clock) is
+*held still* at its latest pose (no extrapolation); the twin keeps stepping and
+:meth:`Twin.status` reports the input as stale.  When the input resumes, its track
+restarts from the new sample (no interpolation across the gap).  An input never
+received holds the scene's initial pose, which is not an error.
+
+Rejections (each raises :class:`InputRejected` with a short ``reason`` key and is
+counted in ``Twin.rejected``): ``non_finite`` (NaN/inf), ``bad_quaternion`` (norm
+off 1 by more than 1e-3; within that it is normalised), ``gripper_count``,
+``stamp_backwards``, ``bad_cloud``, ``empty_cloud``, ``too_many_particles``,
+``unknown_material``, ``bad_plan`` / ``empty_plan`` / ``plan_too_long``.
+
+Non-finite state: if a step produces NaN/inf the twin *halts*: it keeps its last
+finite state, ticks return nothing (the node publishes nothing), ``status()`` says
+so, and :meth:`reset` or :meth:`set_state` recovers.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+QUAT_TOLERANCE = 1e-3          # |‖q‖ - 1| up to this is normalised, beyond it rejected
+DEFAULT_INPUT_TIMEOUT_S = 0.5
+DEFAULT_MAX_EXTRAPOLATION_S = 0.1
+DEFAULT_MAX_LAG_S = 0.5
+DEFAULT_MAX_STEPS_PER_TICK = 3
+DEFAULT_MAX_PARTICLES = 20000
+CONTAINER_JOINT = "container"   # joint name of the container in a preview plan
+
+
+class InputRejected(ValueError):
+    """An input the twin refuses; ``reason`` is a short key for counters."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class SceneError(ValueError):
+    """A scene (bag, config) that cannot be loaded or does not match the checkpoint."""
+
+
+# ---------------------------------------------------------------- poses and quaternions
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of [x, y, z, w] quaternions (broadcasting)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u) -> np.ndarray:
+    """Spherical interpolation along the shortest arc; u outside [0, 1] extrapolates."""
+    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
+    u = np.asarray(u, np.float64)
+    q1 = np.where((np.sum(q0 * q1, axis=-1) < 0)[..., None], -q1, q1)
+    rel = quat_mul(quat_conj(q0), q1)
+    v, w = rel[..., :3], rel[..., 3]
+    n = np.linalg.norm(v, axis=-1)
+    half = np.arctan2(n, w) * u
+    scale = np.where(n > 1e-12, np.sin(half) / np.maximum(n, 1e-12), u)
+    step = np.concatenate([v * scale[..., None], np.cos(half)[..., None]], axis=-1)
+    out = quat_mul(q0, step)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def interpolate_poses(p0: np.ndarray, p1: np.ndarray, u: float) -> np.ndarray:
+    """Poses [x y z qx qy qz qw] (..., 7) at fraction u from p0 to p1 (u may exceed 1)."""
+    pos = p0[..., :3] + u * (p1[..., :3] - p0[..., :3])
+    return np.concatenate([pos, slerp(p0[..., 3:], p1[..., 3:], u)], axis=-1)
+
+
+def check_poses(poses, what: str, count: int | None = None) -> np.ndarray:
+    """Validated (n, 7) float64 poses: finite, unit quaternions (normalised when within
+    QUAT_TOLERANCE), `count` of them if given.  Raises InputRejected."""
+    arr = np.array(poses, dtype=np.float64)
+    single = arr.shape == (7,)
+    arr = arr.reshape(0, 7) if arr.size == 0 else np.atleast_2d(arr)
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise InputRejected("bad_pose", f"{what}: poses must be (n, 7), got shape {np.shape(poses)}")
+    if count is not None and arr.shape[0] != count:
+        raise InputRejected("gripper_count", f"{what}: {arr.shape[0]} poses, the scene has {count} gripper(s)")
+    if not np.isfinite(arr).all():
+        raise InputRejected("non_finite", f"{what}: NaN or inf in pose")
+    norm = np.linalg.norm(arr[:, 3:], axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_TOLERANCE
+    if bad.any():
+        raise InputRejected("bad_quaternion", f"{what}: quaternion norm {norm[bad][0]:.4g} is not 1 "
+                            f"(tolerance {QUAT_TOLERANCE})")
+    arr[:, 3:] /= norm[:, None]
+    return arr[0] if single else arr
+
+
+@dataclass
+class _Sample:
+    stamp: float
+    poses: np.ndarray
+    arrival: float
+
+
+class PoseTrack:
+    """The two latest stamped samples of one kinematic input, interpolated in time."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.samples: list[_Sample] = []
+        self.received = 0
+
+    @property
+    def latest(self) -> _Sample | None:
+        return self.samples[-1] if self.samples else None
+
+    def clear(self) -> None:
+        self.samples = []
+
+    def push(self, stamp: float, poses: np.ndarray, arrival: float, timeout: float) -> None:
+        last = self.latest
+        if last is not None and stamp < last.stamp:
+            raise InputRejected("stamp_backwards", f"{self.name}: stamp {stamp:.6f} is before the previous "
+                                f"{last.stamp:.6f}")
+        sample = _Sample(float(stamp), poses, float(arrival))
+        if last is not None and arrival - last.arrival > timeout:
+            self.samples = [sample]          # resumed after a timeout: no interpolation across the gap
+        elif last is not None and stamp == last.stamp:
+            self.samples[-1] = sample        # same instant again: the newer message wins
+        else:
+            self.samples = (self.samples + [sample])[-2:]
+        self.received += 1
+
+    def stale(self, now: float, timeout: float) -> bool:
+        return self.latest is not None and now - self.latest.arrival > timeout
+
+    def age(self, now: float) -> float | None:
+        return None if self.latest is None else now - self.latest.arrival
+
+    def at(self, t: float, now: float, timeout: float, max_extrapolation: float) -> np.ndarray | None:
+        """Poses at time t (None if never received)."""
+        if not self.samples:
+            return None
+        if len(self.samples) == 1 or self.stale(now, timeout):
+            return self.latest.poses.copy()
+        a, b = self.samples
+        span = b.stamp - a.stamp
+        u = (t - a.stamp) / span
+        u = min(max(u, 0.0), 1.0 + max_extrapolation / span)
+        return interpolate_poses(a.poses, b.poses, u)
+
+
+# ---------------------------------------------------------------- plans
+
+@dataclass
+class PlanPoint:
+    time_from_start: float
+    grippers: np.ndarray                 # (G, 7)
+    container: np.ndarray | None = None  # (7,) or None: hold the current container pose
+
+
+def plan_schedule(points: list[PlanPoint], dt: float, grippers_now: np.ndarray, container_now: np.ndarray,
+                  max_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resample a plan at dt.  Time 0 is the current state (its poses, unless the plan
+    has a point at 0).  Returns step times (n,), gripper poses (n, G, 7) and container
+    poses (n, 7) for the n steps ending at dt, 2 dt, ..., the last clamped to the plan's
+    last time.  Raises InputRejected."""
+    if not points:
+        raise InputRejected("empty_plan", "preview plan has no points")
+    times = [float(p.time_from_start) for p in points]
+    if not all(math.isfinite(t) for t in times) or times[0] < 0:
+        raise InputRejected("bad_plan", "plan times must be finite and >= 0")
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise InputRejected("bad_plan", "plan times_from_start must be strictly increasing")
+    if times[-1] <= 0:
+        raise InputRejected("empty_plan", "plan ends at time_from_start 0: nothing to preview")
+    g = grippers_now.shape[0]
+    steps = int(math.ceil(times[-1] / dt - 1e-6))
+    if steps > max_steps:
+        raise InputRejected("plan_too_long", f"plan spans {steps} steps of {dt:.4g} s, the limit is {max_steps} "
+                            "(parameter preview_max_steps)")
+    knots_t, knots_g, knots_c = [], [], []
+    if times[0] > 0:
+        knots_t.append(0.0)
+        knots_g.append(grippers_now)
+        knots_c.append(container_now)
+    held = container_now
+    for p in points:
+        knots_t.append(float(p.time_from_start))
+        knots_g.append(check_poses(p.grippers, f"plan point at {p.time_from_start:.3f} s", g))
+        if p.container is not None:
+            held = check_poses(p.container, f"plan container at {p.time_from_start:.3f} s")
+        knots_c.append(held)
+    step_times = np.minimum(dt * np.arange(1, steps + 1), times[-1])
+    out_g = np.empty((steps, g, 7))
+    out_c = np.empty((steps, 7))
+    for k, t in enumerate(step_times):
+        i = min(int(np.searchsorted(knots_t, t, side="left")), len(knots_t) - 1)
+        i = max(i, 1)
+        u = (t - knots_t[i - 1]) / (knots_t[i] - knots_t[i - 1])
+        out_g[k] = interpolate_poses(knots_g[i - 1], knots_g[i], u) if g else knots_g[i]
+        out_c[k] = interpolate_poses(knots_c[i - 1], knots_c[i], u)
+    return step_times, out_g, out_c
+
+
+# ---------------------------------------------------------------- the twin
+
+@dataclass
+class PreviewResult:
+    states: list                # TwinState per step, the plan's poses applied
+    times_from_start: np.ndarray
+    elapsed_s: float
+
+
+@dataclass
+class _Timing:
+    window: deque = field(default_factory=lambda: deque(maxlen=120))
+
+    def add(self, value: float) -> None:
+        self.window.append(value)
+
+    @property
+    def last(self) -> float:
+        return self.window[-1] if self.window else float("nan")
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.window)) if self.window else float("nan")
+
+
+class Twin:
+    """A Simulator and its scene's initial state, stepped in time with the latest inputs.
+
+    `simulator` needs ``step(state, container_next, grippers_next) -> state``,
+    ``set_rest_shapes(state)``, ``dt``, ``geometry.num_grippers`` and
+    ``material_names`` (what :class:`tie_ros.rollout.Simulator` has)."""
+
+    def __init__(self, simulator, initial_state, *, gripper_names: list[str] | None = None,
+                 model_name: str = "", scene_name: str = "",
+                 input_timeout_s: float = DEFAULT_INPUT_TIMEOUT_S,
+                 max_extrapolation_s: float = DEFAULT_MAX_EXTRAPOLATION_S,
+                 max_lag_s: float = DEFAULT_MAX_LAG_S,
+                 max_steps_per_tick: int = DEFAULT_MAX_STEPS_PER_TICK,
+                 max_particles: int = DEFAULT_MAX_PARTICLES):
+        self.sim = simulator
+        self.initial = initial_state.copy()
+        self.num_grippers = int(simulator.geometry.num_grippers)
+        if self.initial.gripper_poses.shape != (self.num_grippers, 7):
+            raise SceneError(f"initial state has {len(self.initial.gripper_poses)} gripper poses, "
+                             f"the simulator {self.num_grippers}")
+        self.gripper_names = list(gripper_names or [f"gripper_{i}" for i in range(self.num_grippers)])
+        self.model_name, self.scene_name = model_name, scene_name
+        self.input_timeout_s = float(input_timeout_s)
+        self.max_extrapolation_s = float(max_extrapolation_s)
+        self.max_lag_s = float(max_lag_s)
+        self.max_steps_per_tick = int(max_steps_per_tick)
+        self.max_particles = int(max_particles)
+        self.rejected: Counter = Counter()
+        self.events: Counter = Counter()          # resets, lag_resync, halts, previews, ...
+        self.last_rejection = ""
+        self.step_time = _Timing()
+        self.preview_time = _Timing()
+        self._step_clock: deque = deque(maxlen=240)   # node-clock times of recent steps
+        self.steps = 0
+        self.reset(count=False)
+
+    # ------------------------------------------------------------ properties
+    @property
+    def dt(self) -> float:
+        return float(self.sim.dt)
+
+    @property
+    def material_names(self) -> list[str]:
+        return list(self.sim.material_names)
+
+    @property
+    def num_particles(self) -> int:
+        return int(self.state.positions.shape[0])
+
+    @property
+    def anchored(self) -> bool:
+        return self._anchored
+
+    # ------------------------------------------------------------ state changes
+    def reset(self, count: bool = True) -> None:
+        """Back to the scene's initial state (unanchored; inputs forgotten)."""
+        self.state = self.initial.copy()
+        self.sim.set_rest_shapes(self.state)
+        self._anchored = False
+        self.halted = ""
+        self.grippers = PoseTrack("gripper_poses")
+        self.container = PoseTrack("container_pose")
+        if count:
+            self.events["reset"] += 1
+
+    def set_state(self, positions, velocities=None, material=None, stamp: float | None = None) -> None:
+        """Re-initialise from an observed cloud.  Kinematic objects keep their current
+        poses; inputs are kept.  A stamp (> 0) sets the state's time, else the next tick does."""
+        try:
+            pos = np.asarray(positions, dtype=np.float64)
+            if pos.ndim != 2 or pos.shape[1] != 3:
+                raise InputRejected("bad_cloud", f"positions must be (N, 3), got {pos.shape}")
+            n = pos.shape[0]
+            if n == 0:
+                raise InputRejected("empty_cloud", "observed state has no particles")
+            if n > self.max_particles:
+                raise InputRejected("too_many_particles", f"{n} particles > max_particles {self.max_particles}")
+            if material is None:
+                raise InputRejected("bad_cloud", "observed state has no material labels")
+            mat = np.asarray(material).astype(np.int64)
+            if mat.shape != (n,):
+                raise InputRejected("bad_cloud", f"material must be ({n},), got {mat.shape}")
+            known = len(self.sim.material_names)
+            if mat.min() < 0 or mat.max() >= known:
+                bad = int(mat[(mat < 0) | (mat >= known)][0])
+                names = ", ".join(f"{i}={m}" for i, m in enumerate(self.sim.material_names))
+                raise InputRejected("unknown_material", f"material label {bad} unknown to the model ({names})")
+            vel = np.zeros_like(pos) if velocities is None else np.asarray(velocities, dtype=np.float64)
+            if vel.shape != pos.shape:
+                raise InputRejected("bad_cloud", f"velocities must be {pos.shape}, got {vel.shape}")
+            if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+                raise InputRejected("non_finite", "observed state has NaN or inf")
+        except InputRejected as err:
+            self._reject(err)
+            raise
+        history = self.state.velocity_history.shape[0]
+        new = dataclasses.replace(self.state, positions=pos, velocity_history=np.repeat(vel[None], history, axis=0),
+                                  material=mat, container_pose=self.state.container_pose.copy(),
+                                  gripper_poses=self.state.gripper_poses.copy())
+        self.state = new
+        self.sim.set_rest_shapes(new)
+        self.halted = ""
+        if stamp is not None and stamp > 0:
+            self.state.time = float(stamp)
+            self._anchored = True
+        else:
+            self._anchored = False
+        self.events["set_state"] += 1
+
+    # ------------------------------------------------------------ inputs
+    def count_rejection(self, err: InputRejected) -> None:
+        """Count a rejection (the twin's own ones are counted where they are raised)."""
+        self.rejected[err.reason] += 1
+        self.last_rejection = str(err)
+        err.counted = True
+
+    _reject = count_rejection
+
+    def set_gripper_poses(self, stamp: float, poses, arrival: float) -> None:
+        try:
+            arr = check_poses(np.reshape(poses, (-1, 7)) if np.size(poses) % 7 == 0 else poses,
+                              "gripper_poses", self.num_grippers)
+            self.grippers.push(stamp if stamp > 0 else arrival, arr, arrival, self.input_timeout_s)
+        except InputRejected as err:
+            self._reject(err)
+            raise
+
+    def set_container_pose(self, stamp: float, pose, arrival: float) -> None:
+        try:
+            arr = check_poses(pose, "container_pose")
+            if arr.shape != (7,):
+                raise InputRejected("bad_pose", "container_pose: need one pose")
+            self.container.push(stamp if stamp > 0 else arrival, arr, arrival, self.input_timeout_s)
+        except InputRejected as err:
+            self._reject(err)
+            raise
+
+    def next_poses(self, t: float, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Container (7,) and gripper (G, 7) poses for a step ending at time t."""
+        c = self.container.at(t, now, self.input_timeout_s, self.max_extrapolation_s)
+        g = self.grippers.at(t, now, self.input_timeout_s, self.max_extrapolation_s)
+        return (self.state.container_pose.copy() if c is None else c,
+                self.state.gripper_poses.copy() if g is None else g)
+
+    # ------------------------------------------------------------ stepping
+    def step(self, now: float | None = None):
+        """One model step of dt with the poses at the new time.  Returns the new state,
+        or None if it came out non-finite (then the twin halts on its last good state)."""
+        if self.halted:
+            return None
+        t = self.state.time + self.dt
+        container_next, grippers_next = self.next_poses(t, t if now is None else now)
+        start = time.perf_counter()
+        new = self.sim.step(self.state, container_next, grippers_next)
+        self.step_time.add(time.perf_counter() - start)
+        new.time = t
+        if not new.is_finite():
+            self.halted = f"model state became non-finite at t={t:.3f} s (step {self.steps + 1}); reset to recover"
+            self.events["non_finite"] += 1
+            return None
+        self.state = new
+        self.steps += 1
+        self._step_clock.append(t if now is None else now)
+        return new
+
+    def tick(self, now: float) -> list:
+        """Advance to the node clock `now`; returns the states to publish, oldest first."""
+        if self.halted or now <= 0:
+            return []
+        if not self._anchored:
+            self.state.time = float(now)
+            self._anchored = True
+            return [self.state]
+        lag = now - self.state.time
+        if abs(lag) > self.max_lag_s:
+            self.state.time = float(now) - self.dt
+            self.events["lag_resync"] += 1
+        out = []
+        while now >= self.state.time + 0.5 * self.dt and len(out) < self.max_steps_per_tick:
+            new = self.step(now)
+            if new is None:
+                break
+            out.append(new)
+        return out
+
+    # ------------------------------------------------------------ preview
+    def preview(self, points: list[PlanPoint], max_steps: int, on_state=None) -> PreviewResult:
+        """Roll a plan out from a copy of the current state; the twin is not touched.
+        `on_state(k, time_from_start, state)` is called per step as it is computed."""
+        start_state = self.state.copy()
+        try:
+            if self.halted:
+                raise InputRejected("halted", f"twin is halted: {self.halted}")
+            times, grippers, containers = plan_schedule(points, self.dt, start_state.gripper_poses,
+                                                        start_state.container_pose, max_steps)
+        except InputRejected as err:
+            self._reject(err)
+            raise
+        began = time.perf_counter()
+        state, states = start_state, []
+        for k in range(len(times)):
+            state = self.sim.step(state, containers[k], grippers[k])
+            state.time = start_state.time + float(times[k])
+            if not state.is_finite():
+                err = InputRejected("preview_non_finite", f"preview state became non-finite at step {k + 1}")
+                self._reject(err)
+                raise err
+            states.append(state)
+            if on_state is not None:
+                on_state(k, float(times[k]), state)
+        elapsed = time.perf_counter() - began
+        self.preview_time.add(elapsed)
+        self.events["preview"] += 1
+        return PreviewResult(states, times, elapsed)
+
+    # ------------------------------------------------------------ reporting
+    def achieved_rate(self, window_s: float = 2.0) -> float:
+        """Steps per second of node-clock time over the last `window_s` of steps."""
+        if len(self._step_clock) < 2:
+            return 0.0
+        end = self._step_clock[-1]
+        span = min(window_s, end - self._step_clock[0])
+        if span <= 0:
+            return 0.0
+        return sum(1 for t in self._step_clock if end - t < span) / span
+
+    def status(self, now: float) -> dict:
+        """What diagnostics report: plain JSON-able values."""
+        def age(track):
+            a = track.age(now)
+            return "never" if a is None else round(a, 3)
+        stale = [tr.name for tr in (self.grippers, self.container) if tr.stale(now, self.input_timeout_s)]
+        return {
+            "model": self.model_name,
+            "scene": self.scene_name,
+            "particles": self.num_particles,
+            "materials": ",".join(f"{i}={m}" for i, m in enumerate(self.material_names)),
+            "grippers": ",".join(self.gripper_names),
+            "dt_s": self.dt,
+            "state_time_s": round(self.state.time, 6),
+            "state_finite": not self.halted,
+            "halted": self.halted,
+            "steps": self.steps,
+            "step_time_ms_last": round(1000 * self.step_time.last, 3),
+            "step_time_ms_mean": round(1000 * self.step_time.mean, 3),
+            "achieved_rate_hz": round(self.achieved_rate(), 2),
+            "lag_s": round(now - self.state.time, 4) if self._anchored else 0.0,
+            "gripper_input_age_s": age(self.grippers),
+            "container_input_age_s": age(self.container),
+            "stale_inputs": ",".join(stale) or "none",
+            "input_timeout_policy": "hold still",
+            "rejected_total": sum(self.rejected.values()),
+            **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())},
+            "last_rejection": self.last_rejection,
+            **{f"events_{k}": v for k, v in sorted(self.events.items())},
+            "preview_ms_last": round(1000 * self.preview_time.last, 2),
+        }
+
+
+# ---------------------------------------------------------------- building a twin
+
+def _episode_for_scene(scene: str):
+    """(Episode with at least frame 0, label) for a bag path, a shipped bag name, or a
+    config/scenes name/file (the teacher simulates the first frames: slow)."""
+    path = Path(scene)
+    looks_like_path = path.parent != Path(".") or path.suffix != ""
+    if looks_like_path and not path.exists():
+        raise SceneError(f"scene not found: {path} (a rosbag2 folder, a .mcap file, a shipped bag name "
+                         "or a config/scenes name)")
+    candidates = [path] if looks_like_path else [d / scene for d in shipped_bag_dirs()]
+    for c in candidates:
+        if c.exists() and (c.is_dir() or c.suffix == ".mcap"):
+            from tie_ros.bags import read_episode
+            try:
+                episode, _report = read_episode(c)
+            except Exception as err:  # noqa: BLE001 - bag readers raise many types
+                raise SceneError(f"scene bag {c} is not readable: {err}") from None
+            return episode, str(c)
+    if path.suffix in ("", ".yaml", ".yml"):
+        try:
+            from tie_ros import scenes
+            cfg = scenes.load_scene(scene)
+        except Exception as err:  # noqa: BLE001
+            raise SceneError(f"scene {scene!r} is neither a bag nor a scene config: {err}") from None
+        return scenes.simulate(cfg, seed=0, num_frames=2), f"{scene} (teacher, seed 0)"
+    raise SceneError(f"scene {scene!r} not found (a rosbag2 folder, a .mcap file, a shipped bag name "
+                     "or a config/scenes name)")
+
+
+def shipped_bag_dirs() -> list[Path]:
+    dirs = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        dirs.append(Path(get_package_share_directory("tie_ros")) / "bags")
+    except Exception:  # noqa: BLE001 - not in a sourced workspace
+        pass
+    return dirs + [Path(__file__).resolve().parent.parent / "bags"]
+
+
+def build_twin(checkpoint: str, scene: str, device: str = "cpu", **twin_options) -> Twin:
+    """Load a checkpoint (CheckpointError) and a scene (SceneError), check they match,
+    and return the Twin at the scene's first frame."""
+    from tie_ros import checkpoint as ckpt
+    payload = ckpt.load(checkpoint)
+    episode, label = _episode_for_scene(scene)
+    return twin_from_episode(payload, episode, device=device, scene_name=label,
+                             model_name=Path(payload["path"]).stem, **twin_options)
+
+
+def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
+                      **twin_options) -> Twin:
+    from tie_ros import checkpoint as ckpt
+    from tie_ros.rollout import history_length, state_from_episode
+    known = [m["name"] for m in payload["materials"]]
+    missing = [m.name for m in episode.materials if m.name not in known]
+    if missing:
+        raise SceneError(f"scene {scene_name} has material(s) {', '.join(missing)} the checkpoint does not know "
+                         f"(it knows {', '.join(known)})")
+    max_particles = twin_options.get("max_particles", DEFAULT_MAX_PARTICLES)
+    if episode.num_particles > max_particles:
+        raise SceneError(f"scene {scene_name} has {episode.num_particles} particles > max_particles {max_particles}")
+    if episode.num_particles == 0:
+        raise SceneError(f"scene {scene_name} has no particles")
+    sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, device=device)
+    state = state_from_episode(episode, 0, history_length(sim.model_config))
+    remap = np.array([known.index(m.name) for m in episode.materials], dtype=np.int64)
+    state.material = remap[state.material]
+    names = [g.name for g in episode.gripper_shapes]
+    return Twin(sim, state, gripper_names=names, scene_name=scene_name, model_name=model_name, **twin_options)
