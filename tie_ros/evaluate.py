@@ -21,6 +21,7 @@ import numpy as np
 
 from tie_ros import checkpoint, metrics
 from tie_ros.episode import Episode
+from tie_ros.live import LiveError
 from tie_ros.rollout import rollout
 
 
@@ -32,6 +33,7 @@ class EvaluationError(ValueError):
 class EpisodeSource:
     name: str
     episode: Episode
+    bag: str | None = None   # where it came from, when it is a bag (live mode replays it)
 
 
 def load_sources(inputs: list[str], split: str) -> tuple[list[EpisodeSource], list[str]]:
@@ -56,7 +58,7 @@ def load_sources(inputs: list[str], split: str) -> tuple[list[EpisodeSource], li
         for bag in bags:
             try:
                 episode, _report = read_episode(bag)
-                sources.append(EpisodeSource(Path(bag).name, episode))
+                sources.append(EpisodeSource(Path(bag).name, episode, str(bag)))
             except BagError as err:
                 problems.append(str(err))
     return sources, problems
@@ -126,6 +128,26 @@ def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, de
     return score(pred_p, pred_v, episode, stamps, payload["spacing"])
 
 
+def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu") -> dict:
+    """Replay the bag into a running predictor node over ROS 2 topics and score what it published."""
+    from tie_ros.live import replay
+    if source.bag is None:
+        raise EvaluationError(f"{source.name}: live mode replays bags, not dataset episodes")
+    check_compatible(payload, source.episode, source.name)
+    result = replay(source.bag, payload["path"], steps=steps, extra_params={"device": device})
+    out = score(result.positions, result.velocities, source.episode, [], payload["spacing"])
+    out.update({
+        "latency_ms_median": 1000 * float(np.median(result.latency_s)),
+        "latency_ms_p95": 1000 * float(np.percentile(result.latency_s, 95)),
+        "replay_rate_hz": len(result.latency_s) / result.wall_s,
+        "node_diagnostics": result.diagnostics,
+    })
+    step_ms = result.diagnostics.get("step_time_ms_median") or result.diagnostics.get("step_time_ms_mean")
+    if step_ms is not None:
+        out["ms_per_step_median"] = float(step_ms)
+    return out
+
+
 SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10", "position_full",
                 "chamfer_last", "emd_last", "kinetic_energy_error", "failure_step", "ms_per_step_median"]
 
@@ -189,6 +211,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="test", help="dataset split to evaluate (default test)")
     parser.add_argument("--steps", type=int, default=None, help="rollout steps (default: the whole episode)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--live", action="store_true",
+                        help="replay bags over ROS 2 topics into a running predictor node instead of in-process")
     args = parser.parse_args(argv)
     from tqdm import tqdm
     try:
@@ -208,8 +232,9 @@ def main(argv=None) -> int:
         parameters = sum(v.numel() for k, v in payload["state_dict"].items())
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
-                result = evaluate_offline(payload, source, args.steps, args.device)
-            except EvaluationError as err:
+                run = evaluate_live if args.live else evaluate_offline
+                result = run(payload, source, args.steps, args.device)
+            except (EvaluationError, LiveError) as err:
                 print(f"evaluate: {err}", file=sys.stderr)
                 return 2
             rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
