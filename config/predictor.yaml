@@ -1,0 +1,15 @@
+# Parameters of the tie_ros predictor node (the defaults; every key is optional).
+#   ros2 run tie_ros predictor --ros-args --params-file config/predictor.yaml
+# Floating-point parameters must be written with a decimal point (rclpy types are strict).
+predictor:
+  ros__parameters:
+    checkpoint: rice_grip_tie_plus   # shipped checkpoint name, or a path to a .pt file
+    scene: rice_grip                 # shipped bag name, a rosbag2 folder / .mcap, or a config/scenes name
+    rate_hz: 60.0                    # timer rate; the twin steps in the model's dt up to the clock
+    frame_id: world                  # frame of published clouds (inputs in another frame are rejected)
+    device: cpu                      # cpu | cuda
+    torch_threads: 1                 # 0 = torch's default; 1 is fastest for small scenes / busy CPUs
+    max_particles: 20000             # largest scene or observed cloud accepted
+    publish_velocities: true         # vx vy vz fields in published clouds
+    input_timeout_s: 0.5             # inputs older than this are held still (stale in diagnostics)
+    preview_max_steps: 600           # longest preview plan, in model steps

@@ -1,0 +1,318 @@
+"""The installed predictor executable as a real process over Fast DDS, driven by a test
+node on this process's own ROS_DOMAIN_ID (see ros_helpers).  Needs `make setup`."""
+from __future__ import annotations
+
+import json
+import math
+import signal
+
+import numpy as np
+import pytest
+
+from ros_helpers import NodeProcess, Probe, save_test_checkpoint, small_scene, write_params
+from tie_ros.cloud import unpack_cloud
+
+DT = 1.0 / 60.0
+FIELDS = ["x", "y", "z", "vx", "vy", "vz", "material"]
+
+
+def stamp_s(stamp) -> float:
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+def pose_msg(p):
+    from geometry_msgs.msg import Pose
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = map(float, p[:3])
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = map(float, p[3:])
+    return pose
+
+
+def gripper_msg(probe, poses, stamp=None, frame="world"):
+    from geometry_msgs.msg import PoseArray
+    msg = PoseArray(poses=[pose_msg(p) for p in poses])
+    msg.header.frame_id = frame
+    msg.header.stamp = probe.node.get_clock().now().to_msg() if stamp is None else stamp
+    return msg
+
+
+def plan_msg(points, names=("finger_0", "finger_1")):
+    """points: list of (time_from_start, (G, 7) poses)."""
+    from geometry_msgs.msg import Transform
+    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+    msg = MultiDOFJointTrajectory(joint_names=list(names))
+    msg.header.frame_id = "world"
+    for t, poses in points:
+        pt = MultiDOFJointTrajectoryPoint()
+        pt.time_from_start.sec, pt.time_from_start.nanosec = int(t), int(round((t - int(t)) * 1e9))
+        for p in poses:
+            tf = Transform()
+            tf.translation.x, tf.translation.y, tf.translation.z = map(float, p[:3])
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = map(float, p[3:])
+            pt.transforms.append(tf)
+        msg.points.append(pt)
+    return msg
+
+
+def cloud_msg(positions, material=None, velocities=None, stamp=None):
+    from sensor_msgs.msg import PointCloud2, PointField
+    from std_msgs.msg import Header
+    from tie_ros.cloud import make_cloud
+    header = Header(frame_id="world")
+    if stamp is not None:
+        header.stamp = stamp
+    return make_cloud(PointCloud2, PointField, header, positions, velocities, material)
+
+
+@pytest.fixture(scope="module")
+def scene_files(tmp_path_factory):
+    from tie_ros.bags import write_episode_bag
+    folder = tmp_path_factory.mktemp("predictor")
+    episode = small_scene(particles=100)
+    ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
+    bag = write_episode_bag(episode, folder / "scene_bag")
+    return folder, episode, ckpt, bag
+
+
+def base_params(ckpt, bag, **extra):
+    params = dict(checkpoint=str(ckpt), scene=str(bag), rate_hz=60.0, frame_id="world", torch_threads=1,
+                  input_timeout_s=0.5, preview_max_steps=150, publish_velocities=True)
+    params.update(extra)
+    return params
+
+
+@pytest.fixture(scope="module")
+def probe():
+    p = Probe()
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def predictor(scene_files, probe):
+    folder, episode, ckpt, bag = scene_files
+    params = write_params(folder / "predictor.yaml", "predictor", base_params(ckpt, bag))
+    proc = NodeProcess("predictor", folder / "run", params_file=params)
+    try:
+        assert probe.wait_connected(timeout=30), f"predictor did not come up:\n{proc.output()}"
+        assert probe.spin_until(lambda: len(probe.particles) > 0, 15), proc.output()
+        yield proc
+    finally:
+        rc = proc.stop()
+        assert rc == 0, f"exit code {rc} after SIGINT:\n{proc.output()}"
+        assert "Traceback" not in proc.output()
+
+
+def recent_clouds(probe, count, timeout=10.0):
+    start = len(probe.particles)
+    assert probe.spin_until(lambda: len(probe.particles) >= start + count, timeout), \
+        f"got {len(probe.particles) - start} of {count} clouds"
+    return probe.particles[start:start + count]
+
+
+def wait_diag(probe, predicate, timeout=6.0):
+    """The latest diagnostics once `predicate(values)` holds (fails otherwise)."""
+    ok = probe.spin_until(lambda: bool(probe.latest_diagnostics()) and predicate(probe.latest_diagnostics()), timeout)
+    values = probe.latest_diagnostics()
+    assert ok, f"diagnostics never satisfied the condition: {values}"
+    return values
+
+
+# ---------------------------------------------------------------- the normal path
+
+def test_publishes_particles_with_fields_and_stamps(predictor, probe, scene_files):
+    clouds = recent_clouds(probe, 10)
+    for msg in clouds:
+        assert [f.name for f in msg.fields] == FIELDS
+        assert msg.header.frame_id == "world" and msg.width == 100 and msg.height == 1
+        pos, vel, mat = unpack_cloud(msg, require_velocity=True, require_material=True)
+        assert np.isfinite(pos).all() and np.isfinite(vel).all()
+        np.testing.assert_array_equal(mat, scene_files[1].particle_material)
+    stamps = np.array([stamp_s(m.header.stamp) for m in clouds])
+    assert (np.diff(stamps) > 0).all()
+    np.testing.assert_allclose(np.diff(stamps), DT, atol=1e-6)      # the state's time advances by dt
+    now = probe.node.get_clock().now().nanoseconds * 1e-9
+    assert abs(now - stamps[-1]) < 1.0                            # in the node clock's time base
+    values = wait_diag(probe, lambda v: v.get("particles") == "100")
+    assert values["model"] == "tiny" and values["state_finite"] == "True"
+    assert float(values["step_time_ms_mean"]) > 0 and float(values["achieved_rate_hz"]) > 5
+
+
+def test_follows_stamped_gripper_poses(predictor, probe):
+    base = wait_diag(probe, lambda v: True)
+    rejected = int(base["rejected_total"])
+    k = 0
+
+    def fresh():
+        nonlocal k
+        x = 0.05 + 0.001 * k
+        k += 1
+        probe.grippers.publish(gripper_msg(probe, [[x, 0, 0.1, 0, 0, 0, 1], [x + 0.05, 0, 0.1, 0, 0, 0, 1]]))
+        probe.spin_for(1 / 30)
+        values = probe.latest_diagnostics()
+        return values.get("gripper_input_age_s", "never") != "never" and float(values["gripper_input_age_s"]) < 0.3
+    assert probe.spin_until(fresh, 10), probe.latest_diagnostics()
+    values = probe.latest_diagnostics()
+    assert int(values["rejected_total"]) == rejected, values["last_rejection"]
+    assert values["stale_inputs"] == "none"
+    probe.spin_for(1.0)  # inputs stop: held still, reported stale, still publishing
+    values = wait_diag(probe, lambda v: "gripper_poses" in v["stale_inputs"])
+    assert values["level"] == 1  # WARN
+    recent_clouds(probe, 3)
+
+
+def test_reset_and_initial_state(predictor, probe, scene_files):
+    episode = scene_files[1]
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-0.05, 0.05, (40, 3)).astype(np.float32)
+    probe.initial_state.publish(cloud_msg(pos, material=np.arange(40) % 2))
+    assert probe.spin_until(lambda: probe.particles[-1].width == 40, 5), "initial_state not applied"
+    first = next(m for m in probe.particles if m.width == 40)
+    np.testing.assert_allclose(unpack_cloud(first)[0], pos, atol=1e-6)  # the observed state itself, first
+    answer = probe.reset()
+    assert answer.success and "100 particles" in answer.message
+    assert probe.spin_until(lambda: probe.particles[-1].width == 100, 5)
+    after = next(m for m in reversed(probe.particles) if m.width == 100 and
+                 np.array_equal(unpack_cloud(m)[0], episode.positions[0]))
+    assert after is not None  # the scene's first frame is published again right after the reset
+
+
+def test_preview_round_trip(predictor, probe):
+    before = len(probe.particles)
+    start_preview = len(probe.preview)
+    g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
+    g1 = g0.copy()
+    g1[:, 0] += 0.03
+    msg = plan_msg([(0.5, g0), (100 * DT, g1)])
+    msg.header.stamp = probe.node.get_clock().now().to_msg()
+    probe.plan.publish(msg)
+    assert probe.spin_until(lambda: len(probe.done) > 0, 30), "no ~/preview/done"
+    done = json.loads(probe.done[-1].data)
+    assert done["ok"] and done["steps"] == 100, done
+    assert probe.spin_until(lambda: len(probe.preview) >= start_preview + 100, 5)
+    clouds = probe.preview[start_preview:start_preview + 100]
+    stamps = np.array([stamp_s(m.header.stamp) for m in clouds])
+    np.testing.assert_allclose(stamps - stamp_s(msg.header.stamp), DT * np.arange(1, 101), atol=1e-6)
+    assert stamps[-1] == pytest.approx(done["last_stamp"], abs=1e-6)  # the documented end marker
+    assert all([f.name for f in m.fields] == FIELDS and m.width == 100 for m in clouds)
+    assert len(probe.particles) > before  # the live twin kept publishing
+    print(f"\npreview 100 steps / 100 particles over DDS: {done['elapsed_ms']:.0f} ms "
+          f"(rollout {done['rollout_ms']:.0f} ms)")
+
+
+def test_parameter_validation(predictor, probe, scene_files):
+    cases = {"rate_hz": -5.0, "device": "tpu", "preview_max_steps": 0, "checkpoint": "/no/such/file.pt",
+             "scene": "/no/such/bag", "input_timeout_s": "fast"}
+    for name, value in cases.items():
+        (result,) = probe.set_parameters(**{name: value})
+        assert not result.successful, name
+        assert result.reason, name
+    (result,) = probe.set_parameters(checkpoint="/no/such/file.pt")
+    assert "not found" in result.reason
+    (result,) = probe.set_parameters(rate_hz=30.0)
+    assert result.successful, result.reason
+    (result,) = probe.set_parameters(rate_hz=60.0)
+    assert result.successful
+    recent_clouds(probe, 5)
+    assert predictor.alive()
+
+
+# ---------------------------------------------------------------- bad input: never dies, never lies
+
+def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
+    from sensor_msgs.msg import PointCloud2
+    base = wait_diag(probe, lambda v: True)
+    good = [[0.05, 0, 0.1, 0, 0, 0, 1], [0.1, 0, 0.1, 0, 0, 0, 1]]
+    now = probe.node.get_clock().now()
+    probe.grippers.publish(gripper_msg(probe, good, stamp=now.to_msg()))
+    probe.spin_for(0.1)
+    probe.grippers.publish(gripper_msg(probe, [[math.nan, 0, 0.1, 0, 0, 0, 1], good[1]]))    # NaN
+    probe.grippers.publish(gripper_msg(probe, good[:1]))                                       # 1 of 2 grippers
+    probe.grippers.publish(gripper_msg(probe, [[0.05, 0, 0.1, 0, 0, 0, 2.0], good[1]]))       # |q| = 2
+    old = (now - __import__("rclpy").duration.Duration(seconds=5)).to_msg()
+    probe.grippers.publish(gripper_msg(probe, good, stamp=old))                                # backwards
+    probe.grippers.publish(gripper_msg(probe, good, frame="map"))                              # other frame
+    bad = cloud_msg(np.zeros((10, 3), np.float32), material=np.zeros(10))
+    bad.data = bad.data[:-4]                                                                   # short data
+    probe.initial_state.publish(bad)
+    probe.initial_state.publish(cloud_msg(np.zeros((10, 3), np.float32)))                     # no material
+    probe.initial_state.publish(cloud_msg(np.zeros((10, 3), np.float32), material=np.full(10, 9)))
+    probe.initial_state.publish(PointCloud2())                                                 # no fields
+    probe.initial_state.publish(cloud_msg(np.zeros((0, 3), np.float32), material=np.zeros(0)))  # no points
+    probe.plan.publish(plan_msg([]))                                                           # empty plan
+    probe.plan.publish(plan_msg([(10.0, good)]))                                               # 600 > 150 steps
+    probe.plan.publish(plan_msg([(0.5, good)], names=("finger_0", "elbow")))                   # unknown joint
+    expected = {"non_finite": 1, "gripper_count": 1, "bad_quaternion": 1, "stamp_backwards": 1,
+                "frame_mismatch": 1, "bad_cloud": 3, "unknown_material": 1, "empty_cloud": 1,
+                "empty_plan": 1, "plan_too_long": 1, "bad_plan": 1}
+
+    def counted(v):
+        return all(int(v.get(f"rejected_{k}", 0)) - int(base.get(f"rejected_{k}", 0)) >= n
+                   for k, n in expected.items())
+    values = wait_diag(probe, counted, timeout=10)
+    assert values["last_rejection"]
+    assert probe.spin_until(lambda: len(probe.done) >= 3, 10)
+    reasons = [json.loads(m.data)["reason"] for m in probe.done[-3:]]
+    assert all(not json.loads(m.data)["ok"] for m in probe.done[-3:]), reasons
+    assert any(r.startswith("plan_too_long") for r in reasons), reasons
+    assert predictor.alive()
+    clouds = recent_clouds(probe, 5)
+    assert all(m.width == 100 for m in clouds)
+    log = predictor.output()
+    assert log.count("rejected input (bad_cloud)") <= 1  # throttled: one line per reason per 5 s
+
+
+# ---------------------------------------------------------------- separate processes
+
+def test_sim_time_backwards_jump_resets_and_sigint_exits_cleanly(scene_files, probe, tmp_path):
+    from rosgraph_msgs.msg import Clock
+    from builtin_interfaces.msg import Time
+    folder, episode, ckpt, bag = scene_files
+    # own node name and output topic: the module's predictor may run beside it on this domain
+    params = write_params(tmp_path / "sim.yaml", "predictor_sim", base_params(ckpt, bag, use_sim_time=True))
+    proc = NodeProcess("predictor", tmp_path / "run", params_file=params,
+                       ros_args=["-r", "__node:=predictor_sim", "-r", "particles:=sim_particles"])
+    from sensor_msgs.msg import PointCloud2
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    got = []
+    sub = probe.node.create_subscription(PointCloud2, "/sim_particles", got.append,
+                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        assert probe.spin_until(lambda: probe.clock.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1,
+                                30), proc.output()
+
+        def play(t0, frames):
+            for k in range(frames):
+                t = t0 + k * DT
+                probe.clock.publish(Clock(clock=Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))))
+                probe.spin_for(0.02)
+        play(10.0, 30)
+        assert probe.spin_until(lambda: len(got) >= 10, 10), proc.output()
+        stamps = [stamp_s(m.header.stamp) for m in got]
+        assert 10.0 - 1e-6 <= min(stamps) and max(stamps) <= 10.0 + 30 * DT + 1e-6  # sim time, not wall time
+        n_before = len(got)
+        play(2.0, 10)   # the bag looped: time jumps back
+        assert probe.spin_until(lambda: any(stamp_s(m.header.stamp) < 5 for m in got[n_before:]), 10)
+        first_after = next(m for m in got[n_before:] if stamp_s(m.header.stamp) < 5)
+        np.testing.assert_array_equal(unpack_cloud(first_after)[0], episode.positions[0])  # reset to frame 0
+        assert proc.alive()
+    finally:
+        probe.node.destroy_subscription(sub)
+        rc = proc.stop(signal.SIGINT)
+    assert rc == 0, proc.output()
+    assert "Traceback" not in proc.output()
+
+
+@pytest.mark.parametrize("problem", ["missing", "corrupt"])
+def test_bad_checkpoint_is_one_line_error(scene_files, tmp_path, problem):
+    folder, episode, ckpt, bag = scene_files
+    path = tmp_path / "broken.pt"
+    if problem == "corrupt":
+        path.write_bytes(b"not a checkpoint")
+    params = write_params(tmp_path / "p.yaml", "predictor", base_params(path, bag))
+    proc = NodeProcess("predictor", tmp_path / "run", params_file=params)
+    rc = proc.wait(timeout=60)
+    err = proc.stderr().strip().splitlines()
+    assert rc != 0
+    assert len(err) == 1 and err[0].startswith("predictor: error:") and "broken.pt" in err[0], err
+    assert "Traceback" not in proc.output()

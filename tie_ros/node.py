@@ -1,0 +1,417 @@
+"""predictor: the tie_ros digital-twin node (`ros2 run tie_ros predictor`).
+
+A thin rclpy shell around tie_ros.twin.Twin: parameters, topics, a timer, a service.
+No physics and no model code here.  Run with --help for parameters and topics."""
+from __future__ import annotations
+
+import functools
+import sys
+import threading
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType, JumpThreshold
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from tie_ros import ros_convert as rc
+from tie_ros.twin import InputRejected, build_twin
+
+# ---------------------------------------------------------------- defaults (one place)
+DEFAULT_CHECKPOINT = "rice_grip_tie_plus"   # shipped in tie_ros/checkpoints/
+DEFAULT_SCENE = "rice_grip"                 # shipped bag bags/rice_grip (share/tie_ros/bags/)
+NODE_NAME = "predictor"
+LOG_THROTTLE_S = 5.0
+DIAGNOSTICS_PERIOD_S = 1.0
+PREVIEW_QUEUE_DEPTH = 256                   # reliable keep-last depth of ~/preview/particles
+
+# name: (default, description, range (lo, hi) or choices or None)
+PARAMETERS = {
+    "checkpoint": (DEFAULT_CHECKPOINT, "shipped checkpoint name or path to a .pt file", None),
+    "scene": (DEFAULT_SCENE, "initial state and geometry: a rosbag2 folder or .mcap (frame 0), a shipped bag "
+              "name, or a config/scenes name/file (simulated by the teacher: slow)", None),
+    "rate_hz": (60.0, "timer rate; each tick steps the twin (in steps of the model's dt) up to the clock",
+                (0.1, 1000.0)),
+    "frame_id": ("world", "frame of published clouds; inputs with another non-empty frame_id are rejected", None),
+    "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
+    "torch_threads": (1, "torch intra-op threads (0 = torch's default); 1 is fastest for small scenes and on a "
+                      "busy CPU", (0, 256)),
+    "max_particles": (20000, "largest scene / observed cloud accepted", (1, 10_000_000)),
+    "publish_velocities": (True, "add vx vy vz fields to published clouds", None),
+    "input_timeout_s": (0.5, "inputs older than this are held still (reported as stale)", (0.001, 3600.0)),
+    "preview_max_steps": (600, "longest preview plan accepted, in model steps", (1, 100_000)),
+}
+RELOAD = ("checkpoint", "scene", "device")
+
+USAGE = f"""usage: ros2 run tie_ros predictor [--ros-args --params-file config/predictor.yaml -p NAME:=VALUE ...]
+
+TIE+ particle digital twin: steps a learned simulator at the model's dt following the
+latest gripper/container poses and publishes the predicted particles.
+
+parameters (node "{NODE_NAME}"):
+""" + "\n".join(f"  {name:<19} {default!r:<22} {desc}" + (f" [{rng[0]}..{rng[1]}]" if isinstance(rng, tuple)
+                 and not isinstance(rng[0], str) else f" {{{'|'.join(rng)}}}" if rng else "")
+                 for name, (default, desc, rng) in PARAMETERS.items()) + """
+  use_sim_time        False                  follow /clock (replayed bags); a backwards jump resets the twin
+
+topics (relative names, remappable):
+  in  gripper_poses        geometry_msgs/PoseArray       one pose per gripper, scene order (sensor-data QoS)
+  in  container_pose       geometry_msgs/PoseStamped     container frame pose (sensor-data QoS)
+  in  ~/initial_state      sensor_msgs/PointCloud2       re-initialise from an observed cloud (x y z material [vx vy vz])
+  in  ~/preview/plan       trajectory_msgs/MultiDOFJointTrajectory  planner "what if": joint_names = grippers
+                                                         (+ optional "container"), one transform per joint per point
+  out particles            sensor_msgs/PointCloud2       x y z [vx vy vz] float32 + material uint32; stamp = state time
+  out ~/preview/particles  sensor_msgs/PointCloud2       one cloud per preview step, stamp = plan start + time_from_start
+  out ~/preview/done       std_msgs/String               JSON {ok, steps, elapsed_ms, start_stamp, last_stamp, reason}:
+                                                         ends every preview (the cloud stamped last_stamp was the last)
+  out /diagnostics         diagnostic_msgs/DiagnosticArray  step time, rate, input ages, rejections, model, finiteness
+  srv ~/reset              std_srvs/Trigger              back to the scene's initial state
+"""
+
+
+class StartupError(RuntimeError):
+    """Start-up problem reported as one line; the process exits non-zero."""
+
+
+def validate_value(name: str, value) -> str | None:
+    """Reason a parameter value is refused, or None."""
+    default, _desc, rng = PARAMETERS[name]
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else f"{name} must be a bool"
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            return f"{name} must be a string"
+        if rng and value not in rng:
+            return f"{name} must be one of {', '.join(rng)}, got {value!r}"
+        if name in ("checkpoint", "scene", "frame_id") and not value.strip():
+            return f"{name} must not be empty"
+        if name == "device" and value == "cuda":
+            import torch
+            if not torch.cuda.is_available():
+                return "device cuda requested but torch.cuda.is_available() is False"
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{name} must be a number"
+    if isinstance(default, int) and not isinstance(value, int):
+        return f"{name} must be an integer"
+    if rng and not (rng[0] <= value <= rng[1]):
+        return f"{name}={value} is outside [{rng[0]}, {rng[1]}]"
+    return None
+
+
+def guarded(method):
+    """A callback that never raises into the executor (that would end the process):
+    errors become a throttled error line and a diagnostics counter."""
+    @functools.wraps(method)
+    def wrapper(self, *args):
+        try:
+            return method(self, *args)
+        except Exception as err:  # noqa: BLE001 - the node never dies
+            try:
+                self.twin.events["callback_error"] += 1
+                self.twin.last_rejection = f"{method.__name__} failed: {type(err).__name__}: {err}"
+                self._warn(f"error_{method.__name__}", self.twin.last_rejection, "error")
+            except Exception:  # noqa: BLE001
+                print(f"predictor: {method.__name__} failed: {err}", file=sys.stderr)
+            if len(args) == 2 and hasattr(args[1], "success"):  # a service: answer anyway
+                args[1].success, args[1].message = False, f"{type(err).__name__}: {err}"
+                return args[1]
+            return None
+    return wrapper
+
+
+class PredictorNode(Node):
+    """The predictor node; see the module's USAGE for its interface."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self._throttle: dict[str, list] = {}
+        self._declare_parameters()
+        self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        for name, value in self.p.items():
+            reason = validate_value(name, value)
+            if reason:
+                raise StartupError(f"parameter {reason}")
+        self._apply_torch_threads(self.p["torch_threads"])
+        try:
+            self.twin = self._build(self.p)
+        except ValueError as err:  # CheckpointError, SceneError (torch is imported lazily)
+            raise StartupError(str(err)) from None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._preview_group = MutuallyExclusiveCallbackGroup()
+        sensor = qos_profile_sensor_data
+        reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+        self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor)
+        self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor)
+        self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable)
+        self.create_subscription(MultiDOFJointTrajectory, "~/preview/plan", self._on_plan,
+                                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE),
+                                 callback_group=self._preview_group)
+        self.particles_pub = self.create_publisher(PointCloud2, "particles", reliable)
+        self.preview_pub = self.create_publisher(
+            PointCloud2, "~/preview/particles",
+            QoSProfile(depth=PREVIEW_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
+        self.preview_done_pub = self.create_publisher(String, "~/preview/done", QoSProfile(depth=10))
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self._timer = self.create_timer(1.0 / self.p["rate_hz"], self._on_tick)
+        # diagnostics on the steady clock: reported even while a replayed /clock is paused
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+            post_callback=self._on_time_jump)
+        self._halt_logged = False
+        self._previewing = threading.Event()
+        self._last_rejected_total = 0
+        self.get_logger().info(
+            f"twin ready: model {self.twin.model_name}, scene {self.twin.scene_name}, "
+            f"{self.twin.num_particles} particles, {self.twin.num_grippers} gripper(s), dt {self.twin.dt:.4g} s, "
+            f"rate {self.p['rate_hz']:g} Hz, frame {self.p['frame_id']!r}")
+
+    # -------------------------------------------------------- parameters
+    def _declare_parameters(self):
+        for name, (default, desc, rng) in PARAMETERS.items():
+            d = ParameterDescriptor(description=desc)
+            if isinstance(rng, tuple) and not isinstance(rng[0], str):
+                if isinstance(default, float):
+                    d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]))]
+                else:
+                    d.integer_range = [IntegerRange(from_value=int(rng[0]), to_value=int(rng[1]), step=1)]
+            elif rng:
+                d.additional_constraints = f"one of: {', '.join(rng)}"
+            try:
+                self.declare_parameter(name, default, d)
+            except Exception as err:  # noqa: BLE001 - rclpy's invalid type / value exceptions
+                raise StartupError(f"parameter {name}: {err}") from None
+
+    def _build(self, p: dict):
+        return build_twin(p["checkpoint"], p["scene"], device=p["device"], input_timeout_s=p["input_timeout_s"],
+                          max_particles=p["max_particles"])
+
+    @staticmethod
+    def _apply_torch_threads(n: int):
+        if n > 0:
+            import torch
+            torch.set_num_threads(int(n))
+
+    def _on_set_parameters(self, params):
+        new = dict(self.p)
+        for param in params:
+            if param.name not in PARAMETERS:
+                continue
+            reason = validate_value(param.name, param.value)
+            if reason:
+                self.get_logger().warning(f"refused: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
+            new[param.name] = param.value
+        twin = self.twin
+        if any(new[k] != self.p[k] for k in RELOAD) or new["max_particles"] < twin.num_particles:
+            try:
+                twin = self._build(new)
+            except ValueError as err:  # CheckpointError, SceneError (torch is imported lazily)
+                self.get_logger().warning(f"refused: {err}")
+                return SetParametersResult(successful=False, reason=str(err))
+            self.get_logger().info(f"twin reloaded: model {twin.model_name}, scene {twin.scene_name}, "
+                                   f"{twin.num_particles} particles")
+        twin.input_timeout_s = float(new["input_timeout_s"])
+        twin.max_particles = int(new["max_particles"])
+        if new["torch_threads"] != self.p["torch_threads"]:
+            self._apply_torch_threads(new["torch_threads"])
+        if new["rate_hz"] != self.p["rate_hz"]:
+            self._timer.cancel()
+            self.destroy_timer(self._timer)
+            self._timer = self.create_timer(1.0 / new["rate_hz"], self._on_tick)
+        self.twin, self.p = twin, new
+        return SetParametersResult(successful=True)
+
+    # -------------------------------------------------------- helpers
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _warn(self, key: str, text: str, level: str = "warning"):
+        """At most one line per key per LOG_THROTTLE_S, with the count suppressed since."""
+        now = time.monotonic()
+        last, suppressed = self._throttle.get(key, [-1e9, 0])
+        if now - last < LOG_THROTTLE_S:
+            self._throttle[key] = [last, suppressed + 1]
+            return
+        more = f" (+{suppressed} similar suppressed)" if suppressed else ""
+        # one call site per severity: rclpy refuses a severity change at one call site
+        if level == "info":
+            self.get_logger().info(text + more)
+        elif level == "error":
+            self.get_logger().error(text + more)
+        else:
+            self.get_logger().warning(text + more)
+        self._throttle[key] = [now, 0]
+
+    def _rejected(self, err, twin=None):
+        twin = twin or self.twin
+        if not getattr(err, "counted", False):
+            twin.count_rejection(err)
+        self._warn(f"rejected_{err.reason}", f"rejected input ({err.reason}): {err}")
+
+    # -------------------------------------------------------- inputs
+    @guarded
+    def _on_grippers(self, msg):
+        try:
+            stamp, poses = rc.pose_array_to_numpy(msg, self.p["frame_id"])
+            self.twin.set_gripper_poses(stamp, poses, arrival=self._now())
+        except InputRejected as err:
+            self._rejected(err)
+
+    @guarded
+    def _on_container(self, msg):
+        try:
+            stamp, pose = rc.pose_stamped_to_numpy(msg, self.p["frame_id"])
+            self.twin.set_container_pose(stamp, pose, arrival=self._now())
+        except InputRejected as err:
+            self._rejected(err)
+
+    @guarded
+    def _on_initial_state(self, msg):
+        twin = self.twin
+        try:
+            stamp, pos, vel, mat = rc.cloud_to_numpy(msg, self.p["frame_id"], twin.max_particles)
+            twin.set_state(pos, vel, mat, stamp=stamp)
+        except InputRejected as err:
+            self._rejected(err, twin)
+            return
+        self._halt_logged = False
+        self._warn("initial_state", f"twin re-initialised from ~/initial_state: {len(pos)} particles"
+                   f"{'' if vel is not None else ' (no velocities: zero)'}", "info")
+
+    @guarded
+    def _on_reset(self, request, response):
+        self.twin.reset()
+        self._halt_logged = False
+        response.success = True
+        response.message = f"reset to the initial state of {self.twin.scene_name} ({self.twin.num_particles} particles)"
+        self._warn("reset", response.message, "info")
+        return response
+
+    def _on_time_jump(self, jump):
+        try:
+            if jump.clock_change != 0 or jump.delta.nanoseconds < 0:  # noqa: PLR2004
+                self.twin.reset()
+                self._halt_logged = False
+                self._warn("time_jump", f"clock jumped back {-jump.delta.nanoseconds * 1e-9:.3f} s"
+                           if jump.delta.nanoseconds < 0 else "clock type changed", "info")
+                self._warn("time_jump_reset", "twin reset to the scene's initial state after the time jump", "info")
+        except Exception as err:  # noqa: BLE001 - never let a jump callback kill the clock
+            self._warn("time_jump_error", f"time jump handling failed: {err}", "error")
+
+    # -------------------------------------------------------- stepping
+    @guarded
+    def _on_tick(self):
+        twin = self.twin
+        try:
+            states = twin.tick(self._now())
+        except Exception as err:  # noqa: BLE001 - a model error must not kill the node
+            twin.events["step_error"] += 1
+            twin.last_rejection = f"step failed: {type(err).__name__}: {err}"
+            self._warn("step_error", f"twin step failed: {type(err).__name__}: {err}", "error")
+            return
+        for state in states:
+            self.particles_pub.publish(rc.state_to_cloud(state, self.p["frame_id"], self.p["publish_velocities"]))
+        if twin.halted and not self._halt_logged:
+            self.get_logger().error(f"{twin.halted}; not publishing until ~/reset or ~/initial_state")
+            self._halt_logged = True
+
+    # -------------------------------------------------------- preview
+    @guarded
+    def _on_plan(self, msg):
+        twin, frame, with_vel = self.twin, self.p["frame_id"], self.p["publish_velocities"]
+        began = time.perf_counter()
+        start, steps = 0.0, 0
+        try:
+            stamp, points = rc.plan_to_points(msg, twin.gripper_names, frame)
+            start = stamp if stamp > 0 else twin.state.time
+
+            def on_state(_k, t_from_start, state):
+                self.preview_pub.publish(rc.state_to_cloud(state, frame, with_vel, stamp=start + t_from_start))
+
+            result = twin.preview(points, int(self.p["preview_max_steps"]), on_state)
+            steps = len(result.states)
+            done = dict(ok=True, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
+                        rollout_ms=round(1000 * result.elapsed_s, 2), start_stamp=start,
+                        last_stamp=start + float(result.times_from_start[-1]), dt=twin.dt, reason="")
+        except InputRejected as err:
+            self._rejected(err, twin)
+            done = dict(ok=False, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
+                        start_stamp=start, reason=f"{err.reason}: {err}")
+        except Exception as err:  # noqa: BLE001
+            self._warn("preview_error", f"preview failed: {type(err).__name__}: {err}", "error")
+            done = dict(ok=False, steps=steps, start_stamp=start, reason=f"error: {type(err).__name__}: {err}")
+        self.preview_done_pub.publish(String(data=rc.done_message(**done)))
+
+    # -------------------------------------------------------- diagnostics
+    @guarded
+    def _publish_diagnostics(self):
+        twin = self.twin
+        now = self._now()
+        status = twin.status(now)
+        status.update(checkpoint_path=self.p["checkpoint"], rate_hz_target=self.p["rate_hz"],
+                      frame_id=self.p["frame_id"], use_sim_time=self.get_parameter("use_sim_time").value)
+        new_rejections = status["rejected_total"] - self._last_rejected_total
+        self._last_rejected_total = status["rejected_total"]
+        if twin.halted:
+            level, message = "error", "state non-finite: not publishing; call ~/reset"
+        elif status["stale_inputs"] != "none":
+            level, message = "warn", f"inputs stale ({status['stale_inputs']}): holding them still"
+        elif new_rejections > 0:
+            level, message = "warn", f"{new_rejections} input(s) rejected: {twin.last_rejection}"
+        elif now <= 0:
+            level, message = "warn", "waiting for /clock (use_sim_time)"
+        else:
+            level, message = "ok", f"stepping at {status['achieved_rate_hz']} Hz, {status['step_time_ms_mean']} ms/step"
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [rc.diagnostic_status(f"{self.get_name()}: twin", twin.model_name, level, message, status)]
+        self.diag_pub.publish(array)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    user_args = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
+    if "-h" in user_args or "--help" in user_args:
+        print(USAGE)
+        return 0
+    rclpy.init(args=["predictor"] + argv)
+    node = None
+    try:
+        node = PredictorNode()
+    except StartupError as err:
+        print(f"predictor: error: {err}", file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 1
+    except KeyboardInterrupt:
+        rclpy.try_shutdown()
+        return 0
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
