@@ -74,13 +74,13 @@ class FluidFallConfig(SceneConfig):
     domain: str = "FluidFall"
     num_frames: int = 121
     water: MPMMaterial = field(default_factory=MPMMaterial)
-    box_half_extents: list = field(default_factory=lambda: [0.15, 0.15])   # inner half size x, y
+    box_half_extents: list = field(default_factory=lambda: [0.1, 0.1])     # inner half size x, y
     box_height: float = 0.4
     count_range: list = field(default_factory=lambda: [170, 210])           # total particles
     drop_radius_range: list = field(default_factory=lambda: [2.55, 2.95])   # in spacings
     low_drop_height_range: list = field(default_factory=lambda: [0.08, 0.14])   # centre height of the lower drop
     height_gap_range: list = field(default_factory=lambda: [0.12, 0.2])        # extra height of the upper drop
-    drop_xy_range: list = field(default_factory=lambda: [-0.05, 0.05])         # horizontal centre offsets
+    drop_xy_range: list = field(default_factory=lambda: [-0.015, 0.015])       # horizontal centre offsets
 
 
 @dataclass
