@@ -124,3 +124,122 @@ def dense_dot_attention(q, k, v, mask):
     logits = (q.transpose(0, 1) @ k.permute(1, 2, 0)) / math.sqrt(d)
     a = torch.softmax(logits.masked_fill(~mask, -torch.inf), -1).nan_to_num(0.0)
     return (a @ v.transpose(0, 1)).transpose(0, 1)
+
+
+# ---- fast path: receivers of bounded degree in a padded (ELL) neighbour table
+
+class EllGraph:
+    """Edges split into a padded table for `rows` (receivers of bounded degree, e.g.
+    particles: ~30 neighbours) and a plain edge list for the other receivers (abstract
+    tokens, whose degree is a whole material). Built once per forward from the sorted
+    edge list; pads point at the row itself and are masked with -inf."""
+
+    def __init__(self, receivers, senders, ell_nodes: torch.Tensor, num_nodes: int):
+        in_ell = ell_nodes[receivers]
+        r, s = receivers[in_ell], senders[in_ell]
+        self.num_nodes = num_nodes
+        self.rest_recv, self.rest_send = receivers[~in_ell], senders[~in_ell]
+        self.rest_rows = torch.unique_consecutive(self.rest_recv)
+        if len(r) == 0:
+            self.rows = r
+            self.K = 0
+            return
+        rows, counts = torch.unique_consecutive(r, return_counts=True)
+        R, K = len(rows), int(counts.max())
+        row_of_edge = torch.repeat_interleave(torch.arange(R, device=r.device), counts)
+        start = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(len(r), device=r.device) - start[row_of_edge]
+        nbr = rows.unsqueeze(1).repeat(1, K)
+        nbr[row_of_edge, slot] = s
+        bias = torch.full((R, K), -torch.inf, device=r.device)
+        bias[row_of_edge, slot] = 0.0
+        self.rows, self.K, self.nbr, self.bias = rows, K, nbr.reshape(-1), bias
+
+
+def ell_implicit_attention(q, r, s, g: EllGraph, normalise: bool = True, eps: float = 1e-5):
+    """Implicit-edge attention for the ELL rows. q, r, s: (M, H, d) -> (R, H, d).
+
+    One gather per block of the sender table T_j = [s_j, 1, mean(s_j), |s_j|^2/d]
+    (head-major). Everything per edge that is linear in T_j comes out of one batched
+    matmul with a 3-row matrix per receiver and head:
+      num_ij  = (q_i.s_j + q_i.r_i - sum(q_i) mu_ij) / sqrt(d)  = q_i.(e_ij - mu_ij)/sqrt(d)
+      mu_ij   = mean(r_i) + mean(s_j)
+      v_ij    = (|r_i|^2 + |s_j|^2 + 2 r_i.s_j)/d + eps
+    then sigma^2 = max(v - mu^2, eps) (= clamp(var, 0) + eps), logits = num / sigma,
+    a softmax over the padded neighbour axis, and a second matmul gives
+    sum_j w_ij T_j = [sum w s_j, sum w, sum w mean(s_j)] with w = a / sigma:
+      out_i = r_i sum w + sum w s_j - mean(r_i) sum w - sum w mean(s_j).
+    No scatter; the only (E, .) tensors are the gathered table and (E, H) scalars."""
+    M, H, d = r.shape
+    R, K = len(g.rows), g.K
+    scale = 1.0 / math.sqrt(d)
+    sT = s.transpose(0, 1)                                            # (H, M, d) view
+    ones = torch.ones(H, M, 1, dtype=s.dtype, device=s.device)
+    if normalise:
+        ext = torch.cat([sT, ones, sT.mean(-1, keepdim=True), (sT * sT).sum(-1, keepdim=True) / d], -1)
+    else:
+        ext = torch.cat([sT, ones], -1)
+    X = ext.shape[-1]
+    tab = ext.index_select(1, g.nbr).view(H, R, K, X)                  # the one gather
+    qi = q.index_select(0, g.rows).transpose(0, 1)                     # (H, R, d)
+    ri = r.index_select(0, g.rows).transpose(0, 1)
+    qr = (qi * ri).sum(-1, keepdim=True)
+    if normalise:
+        mr = ri.mean(-1, keepdim=True)
+        rr = (ri * ri).sum(-1, keepdim=True)
+        qsum = qi.sum(-1, keepdim=True)
+        zero = torch.zeros_like(mr)
+        one = torch.ones_like(mr)
+        rows = torch.stack([
+            torch.cat([qi * scale, (qr - qsum * mr) * scale, -qsum * scale, zero], -1),
+            torch.cat([torch.zeros_like(qi), mr, one, zero], -1),
+            torch.cat([ri * (2.0 / d), rr / d + eps, zero, one], -1),
+        ], 2)                                                          # (H, R, 3, X)
+        num, mu, v = torch.matmul(rows, tab.transpose(-1, -2)).unbind(2)   # (H, R, K) each
+        inv = torch.rsqrt(torch.addcmul(v, mu, mu, value=-1.0).clamp_min(eps))
+        w = torch.softmax(torch.addcmul(g.bias, num, inv), -1) * inv
+        o = torch.matmul(w.unsqueeze(2), tab).squeeze(2)                # (H, R, X)
+        W = o[..., d:d + 1]
+        out = (ri - mr) * W + o[..., :d] - o[..., d + 1:d + 2]
+    else:
+        row = torch.cat([qi * scale, qr * scale], -1).unsqueeze(2)     # (H, R, 1, X)
+        a = torch.softmax(torch.matmul(row, tab.transpose(-1, -2)).squeeze(2) + g.bias, -1)
+        o = torch.matmul(a.unsqueeze(2), tab).squeeze(2)
+        out = ri * o[..., d:d + 1] + o[..., :d]
+    return out.transpose(0, 1)
+
+
+def ell_dot_attention(q, k, v, g: EllGraph):
+    """Vanilla attention for the ELL rows. q, k, v: (M, H, d) -> (R, H, d)."""
+    M, H, d = q.shape
+    R, K = len(g.rows), g.K
+    tab = torch.cat([k, v], -1).transpose(0, 1).contiguous().index_select(1, g.nbr).view(H, R, K, 2 * d)
+    qi = q.index_select(0, g.rows).transpose(0, 1).unsqueeze(2)    # (H, R, 1, d)
+    lg = torch.matmul(qi, tab[..., :d].transpose(-1, -2)).squeeze(2) / math.sqrt(d)
+    a = torch.softmax(lg + g.bias, -1)
+    return torch.matmul(a.unsqueeze(2), tab[..., d:]).squeeze(2).transpose(0, 1)
+
+
+def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
+    """Dispatch over the ELL rows and the remaining (abstract) receivers; rows that
+    receive nothing get 0. kind: 'tie' | 'implicit' | 'transformer'; (a, b, c) are
+    (q, r, s) or (q, k, v), each (M, H, d)."""
+    M, H, d = a.shape
+    parts, idx = [], []
+    if g.K:
+        if kind == "transformer":
+            parts.append(ell_dot_attention(a, b, c, g))
+        else:
+            parts.append(ell_implicit_attention(a, b, c, g, kind == "tie", eps))
+        idx.append(g.rows)
+    if len(g.rest_recv):
+        if kind == "transformer":
+            o = dot_attention(a, b, c, g.rest_recv, g.rest_send)
+        else:
+            o = implicit_attention(a, b, c, g.rest_recv, g.rest_send, kind == "tie", eps)
+        parts.append(o.index_select(0, g.rest_rows))
+        idx.append(g.rest_rows)
+    out = torch.zeros(M, H, d, dtype=a.dtype, device=a.device)
+    if parts:
+        out = out.index_copy(0, torch.cat(idx), torch.cat(parts))
+    return out

@@ -19,8 +19,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from .batch import ABSTRACT, StepBatch
-from .common import (dense_dot_attention, dense_implicit_attention, dot_attention,
-                     implicit_attention, mlp)
+from .common import (EllGraph, dense_dot_attention, dense_implicit_attention,
+                     graph_attention, mlp)
 from .config import ModelConfig
 
 
@@ -57,7 +57,7 @@ class TIEBlock(nn.Module):
         self.ln2 = nn.LayerNorm(D)
         self.ffn = nn.Sequential(nn.Linear(D, Fh), nn.ReLU(), nn.Linear(Fh, D))
 
-    def forward(self, v, r, s, recv, send, pos, mask=None):
+    def forward(self, v, r, s, graph, has_edges, pos, mask=None):
         M, D = v.shape
         H = self.heads
         d = D // H
@@ -68,15 +68,13 @@ class TIEBlock(nn.Module):
                 k, val = k - pk, val - pv
             qh, kh, vh = q.reshape(M, H, d), k.reshape(M, H, d), val.reshape(M, H, d)
             if mask is None:
-                att = dot_attention(qh, kh, vh, recv, send)
+                att = graph_attention("transformer", qh, kh, vh, graph)
             else:
                 att = dense_dot_attention(qh, kh, vh, mask)
             if self.cfg.translation_invariant:
                 # sum_j a_ij (q_i.W_pk p_i) is a per-receiver constant in the logits: it
                 # cancels in the softmax, so only the value correction remains
-                has = torch.zeros(M, device=v.device).index_fill_(0, recv, 1.0) if mask is None \
-                    else mask.any(1).float()
-                att = att + has[:, None, None] * pv.reshape(M, H, d)
+                att = att + has_edges[:, None, None] * pv.reshape(M, H, d)
         else:
             qrs = self.w_qrs(v)
             q = qrs[:, :D]
@@ -90,7 +88,7 @@ class TIEBlock(nn.Module):
             rh, sh = r.float().reshape(M, H, d), s.float().reshape(M, H, d)
             normalise = self.mode == "tie"
             if mask is None:
-                att = implicit_attention(qh, rh, sh, recv, send, normalise, self.cfg.eps)
+                att = graph_attention(self.mode, qh, rh, sh, graph, self.cfg.eps)
             else:
                 att = dense_implicit_attention(qh, rh, sh, mask, normalise, self.cfg.eps)
         att = att.reshape(M, D) * self.affine_w + self.affine_b
@@ -145,8 +143,11 @@ class TIE(nn.Module):
         N x N masked formulation with the same weights (reference only)."""
         recv, send = batch.receivers, batch.senders
         M = batch.num_tokens
-        mask = None
-        if dense:
+        mask = graph = None
+        has_edges = torch.zeros(M, device=recv.device).index_fill_(0, recv, 1.0)
+        if not dense:
+            graph = EllGraph(recv, send, batch.token_kind != ABSTRACT, M)
+        else:
             mask = torch.zeros(M, M, dtype=torch.bool, device=recv.device)
             mask[recv, send] = True
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.bf16 else contextlib.nullcontext()
@@ -161,6 +162,6 @@ class TIE(nn.Module):
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
             for blk in self.blocks:
-                v, r, s = blk(v, r, s, recv, send, pos, mask)
+                v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
             out = self.head(v[batch.dynamic])
         return out.float()
