@@ -118,6 +118,20 @@ def wait_diag(probe, predicate, timeout=6.0):
     return values
 
 
+def publish_until_fresh(probe, poses_at, timeout=10.0):
+    """Publish gripper poses at 30 Hz (best effort: any one may be lost) until the
+    diagnostics report an input younger than the node's input timeout."""
+    count = [0]
+
+    def fresh():
+        probe.grippers.publish(gripper_msg(probe, poses_at(count[0])))
+        count[0] += 1
+        probe.spin_for(1 / 30)
+        age = probe.latest_diagnostics().get("gripper_input_age_s", "never")
+        return age != "never" and float(age) < 0.45
+    assert probe.spin_until(fresh, timeout), str(probe.latest_diagnostics())
+
+
 # ---------------------------------------------------------------- the normal path
 
 def test_publishes_particles_with_fields_and_stamps(predictor, probe, scene_files):
@@ -141,17 +155,8 @@ def test_publishes_particles_with_fields_and_stamps(predictor, probe, scene_file
 def test_follows_stamped_gripper_poses(predictor, probe):
     base = wait_diag(probe, lambda v: True)
     rejected = int(base["rejected_total"])
-    k = 0
-
-    def fresh():
-        nonlocal k
-        x = 0.05 + 0.001 * k
-        k += 1
-        probe.grippers.publish(gripper_msg(probe, [[x, 0, 0.1, 0, 0, 0, 1], [x + 0.05, 0, 0.1, 0, 0, 0, 1]]))
-        probe.spin_for(1 / 30)
-        values = probe.latest_diagnostics()
-        return values.get("gripper_input_age_s", "never") != "never" and float(values["gripper_input_age_s"]) < 0.3
-    assert probe.spin_until(fresh, 10), probe.latest_diagnostics()
+    publish_until_fresh(probe, lambda k: [[0.05 + 0.001 * k, 0, 0.1, 0, 0, 0, 1],
+                                          [0.10 + 0.001 * k, 0, 0.1, 0, 0, 0, 1]])
     values = probe.latest_diagnostics()
     assert int(values["rejected_total"]) == rejected, values["last_rejection"]
     assert values["stale_inputs"] == "none"
@@ -223,15 +228,17 @@ def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
     from sensor_msgs.msg import PointCloud2
     base = wait_diag(probe, lambda v: True)
     good = [[0.05, 0, 0.1, 0, 0, 0, 1], [0.1, 0, 0.1, 0, 0, 0, 1]]
+    publish_until_fresh(probe, lambda k: good)
     now = probe.node.get_clock().now()
-    probe.grippers.publish(gripper_msg(probe, good, stamp=now.to_msg()))
-    probe.spin_for(0.1)
-    probe.grippers.publish(gripper_msg(probe, [[math.nan, 0, 0.1, 0, 0, 0, 1], good[1]]))    # NaN
-    probe.grippers.publish(gripper_msg(probe, good[:1]))                                       # 1 of 2 grippers
-    probe.grippers.publish(gripper_msg(probe, [[0.05, 0, 0.1, 0, 0, 0, 2.0], good[1]]))       # |q| = 2
+    # sensor-data QoS keeps 5 messages: let the node take each one before the next
     old = (now - __import__("rclpy").duration.Duration(seconds=5)).to_msg()
-    probe.grippers.publish(gripper_msg(probe, good, stamp=old))                                # backwards
-    probe.grippers.publish(gripper_msg(probe, good, frame="map"))                              # other frame
+    for poses, kw in [([[math.nan, 0, 0.1, 0, 0, 0, 1], good[1]], {}),     # NaN
+                      (good[:1], {}),                                     # 1 of 2 grippers
+                      ([[0.05, 0, 0.1, 0, 0, 0, 2.0], good[1]], {}),      # |q| = 2
+                      (good, dict(stamp=old)),                            # stamp backwards
+                      (good, dict(frame="map"))]:                         # another frame
+        probe.grippers.publish(gripper_msg(probe, poses, **kw))
+        probe.spin_for(0.05)
     bad = cloud_msg(np.zeros((10, 3), np.float32), material=np.zeros(10))
     bad.data = bad.data[:-4]                                                                   # short data
     probe.initial_state.publish(bad)

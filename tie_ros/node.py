@@ -117,6 +117,8 @@ def guarded(method):
         try:
             return method(self, *args)
         except Exception as err:  # noqa: BLE001 - the node never dies
+            if not self.context.ok():  # shutting down (SIGINT): handles go away under running callbacks
+                return None
             try:
                 self.twin.events["callback_error"] += 1
                 self.twin.last_rejection = f"{method.__name__} failed: {type(err).__name__}: {err}"
