@@ -17,11 +17,20 @@ Per substep (h = dt / substeps), at sim time t:
      margin m = 0.5 spacing (floor z >= m and, for boxed scenes, |x| <= hx - m,
      |y| <= hy - m in the container frame), the clamped normal
      velocity made non-penetrating relative to the container — a safety net against
-     seam leaks, as in newton's dam-break example;
+     seam leaks, as in newton's dam-break example (the x-y clamp also applies above
+     the wall tops; walls are tall enough that water never gets there);
   4. rigid particles (BoxBath) are replaced by the best rigid fit of their rest
      shape (Kabsch), velocities by the fitted rigid motion (shape matching).
 Frames are recorded every `substeps` substeps; velocities are backward
 differences of the recorded positions.
+
+Solver choice (measured): with newton's defaults for water (P0 strain, APIC
+transfer) a resting column in a box loses ~35-50 % of its height within a few
+seconds (particles compact at the bottom; colliders without margin also let
+centres reach wall surfaces). P1d strain + PIC transfer + a half-spacing collider
+margin keep it (height within ~1 %, mean height ~10 % lower after 200 frames), at
+the cost of some numerical viscosity and ~1.5-2x the step time.
+Container motion is translation-only (the clamp ignores container rotation).
 """
 from __future__ import annotations
 
