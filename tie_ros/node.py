@@ -399,6 +399,10 @@ def main(argv=None) -> int:
         print(f"predictor: error: {err}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 1
+    except Exception as err:  # noqa: BLE001 - still one line, never a traceback at start-up
+        print(f"predictor: error: start-up failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 1
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0

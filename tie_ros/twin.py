@@ -547,7 +547,10 @@ def _episode_for_scene(scene: str):
             cfg = scenes.load_scene(scene)
         except Exception as err:  # noqa: BLE001
             raise SceneError(f"scene {scene!r} is neither a bag nor a scene config: {err}") from None
-        return scenes.simulate(cfg, seed=0, num_frames=2), f"{scene} (teacher, seed 0)"
+        try:
+            return scenes.simulate(cfg, seed=0, num_frames=2), f"{scene} (teacher, seed 0)"
+        except Exception as err:  # noqa: BLE001 - the teacher raises many types
+            raise SceneError(f"scene {scene!r}: the teacher simulation failed: {type(err).__name__}: {err}") from None
     raise SceneError(f"scene {scene!r} not found (a rosbag2 folder, a .mcap file, a shipped bag name "
                      "or a config/scenes name)")
 
