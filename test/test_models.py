@@ -320,3 +320,19 @@ def test_bf16_close_to_fp32():
         model.cfg.bf16 = True
         o16 = model(b)
     assert (o - o16).abs().max() < 0.1 * o.abs().max() + 1e-2
+
+
+def test_ell_path_equals_generic_edge_list():
+    from tie_ros.models.common import EllGraph, dot_attention, graph_attention
+    cfg = ModelConfig(**SMALL)
+    b = make_batch([scene(seed=11), scene(seed=12)], cfg, STATS, 2)
+    M = b.num_tokens
+    g = EllGraph(b.receivers, b.senders, b.token_kind != ABSTRACT, M)
+    assert g.K > 0 and len(g.rest_rows) == 4 and g.row_range is None  # 2 scenes x 2 abstract
+    torch.manual_seed(0)
+    q, r, s = (torch.randn(M, 4, 8, dtype=torch.float64) for _ in range(3))
+    for kind in ("tie", "implicit"):
+        ref = implicit_attention(q, r, s, b.receivers, b.senders, kind == "tie")
+        torch.testing.assert_close(graph_attention(kind, q, r, s, g), ref)
+    torch.testing.assert_close(graph_attention("transformer", q, r, s, g),
+                               dot_attention(q, r, s, b.receivers, b.senders))

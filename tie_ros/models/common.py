@@ -13,6 +13,30 @@ import torch
 from torch import nn
 
 
+def _version(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # inference tensors (made under inference_mode) have no counter
+        return -1
+
+
+def linear(mod: nn.Linear, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """mod(x); with bf16 and no autograd, runs in bfloat16 (AMX on this CPU) with a
+    cached bf16 copy of the weights (refreshed when the weights change) and returns
+    float32. With autograd on, bf16 is left to torch.autocast."""
+    if not bf16 or torch.is_grad_enabled():
+        return mod(x)
+    w = mod.weight
+    key = (_version(w), w.data_ptr(), None if mod.bias is None else _version(mod.bias))
+    cache = getattr(mod, "_bf16_cache", None)
+    if cache is None or cache[0] != key:
+        with torch.no_grad():
+            cache = (key, w.detach().to(torch.bfloat16),
+                     None if mod.bias is None else mod.bias.detach().to(torch.bfloat16))
+        object.__setattr__(mod, "_bf16_cache", cache)
+    return torch.nn.functional.linear(x.to(torch.bfloat16), cache[1], cache[2]).float()
+
+
 def mlp(sizes: list[int], layernorm: bool = False, act=nn.ReLU) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
@@ -42,7 +66,8 @@ def _seg_sum(values: torch.Tensor, receivers: torch.Tensor, num_nodes: int) -> t
 
 def implicit_attention(q, r, s, receivers, senders, normalise: bool = True, eps: float = 1e-5,
                        return_details: bool = False):
-    """Implicit-edge attention (TIE). q, r, s: (M, H, d).
+    """Implicit-edge attention (TIE). q, r: (M, H, d) indexed by `receivers`;
+    s: (M', H, d) indexed by `senders` (usually the same node set).
 
     e_ij = r_i + s_j; with normalise (eq. 15-17):
       mu_ij = mean(r_i) + mean(s_j), sigma_ij^2 = (|r_i|^2 + |s_j|^2 + 2 r_i.s_j)/d - mu_ij^2 + eps,
@@ -86,7 +111,8 @@ def implicit_attention(q, r, s, receivers, senders, normalise: bool = True, eps:
 
 
 def dot_attention(q, k, v, receivers, senders):
-    """Vanilla masked multi-head attention over an edge list. q, k, v: (M, H, d)."""
+    """Vanilla masked multi-head attention over an edge list. q: (M, H, d) indexed by
+    receivers; k, v: (M', H, d) indexed by senders."""
     M, H, d = q.shape
     logits = (q.index_select(0, receivers) * k.index_select(0, senders)).sum(-1) / math.sqrt(d)
     a = segment_softmax(logits, receivers, M)
@@ -139,7 +165,7 @@ class EllGraph:
         r, s = receivers[in_ell], senders[in_ell]
         self.num_nodes = num_nodes
         self.rest_recv, self.rest_send = receivers[~in_ell], senders[~in_ell]
-        self.rest_rows = torch.unique_consecutive(self.rest_recv)
+        self.rest_rows, self.rest_local = torch.unique_consecutive(self.rest_recv, return_inverse=True)
         if len(r) == 0:
             self.rows = r
             self.K = 0
@@ -154,6 +180,13 @@ class EllGraph:
         bias = torch.full((R, K), -torch.inf, device=r.device)
         bias[row_of_edge, slot] = 0.0
         self.rows, self.K, self.nbr, self.bias = rows, K, nbr.reshape(-1), bias
+        # rows form one contiguous range (one scene): slice instead of gather
+        self.row_range = (int(rows[0]), R) if int(rows[-1]) - int(rows[0]) + 1 == R else None
+
+    def take_rows(self, x: torch.Tensor) -> torch.Tensor:
+        if self.row_range is not None:
+            return x.narrow(0, *self.row_range)
+        return x.index_select(0, self.rows)
 
 
 def ell_implicit_attention(q, r, s, g: EllGraph, normalise: bool = True, eps: float = 1e-5):
@@ -181,8 +214,7 @@ def ell_implicit_attention(q, r, s, g: EllGraph, normalise: bool = True, eps: fl
         ext = torch.cat([sT, ones], -1)
     X = ext.shape[-1]
     tab = ext.index_select(1, g.nbr).view(H, R, K, X)                  # the one gather
-    qi = q.index_select(0, g.rows).transpose(0, 1)                     # (H, R, d)
-    ri = r.index_select(0, g.rows).transpose(0, 1)
+    qi, ri = g.take_rows(q).transpose(0, 1), g.take_rows(r).transpose(0, 1)   # (H, R, d)
     qr = (qi * ri).sum(-1, keepdim=True)
     if normalise:
         mr = ri.mean(-1, keepdim=True)
@@ -214,7 +246,7 @@ def ell_dot_attention(q, k, v, g: EllGraph):
     M, H, d = q.shape
     R, K = len(g.rows), g.K
     tab = torch.cat([k, v], -1).transpose(0, 1).contiguous().index_select(1, g.nbr).view(H, R, K, 2 * d)
-    qi = q.index_select(0, g.rows).transpose(0, 1).unsqueeze(2)    # (H, R, 1, d)
+    qi = g.take_rows(q).transpose(0, 1).unsqueeze(2)                # (H, R, 1, d)
     lg = torch.matmul(qi, tab[..., :d].transpose(-1, -2)).squeeze(2) / math.sqrt(d)
     a = torch.softmax(lg + g.bias, -1)
     return torch.matmul(a.unsqueeze(2), tab[..., d:]).squeeze(2).transpose(0, 1)
@@ -233,11 +265,13 @@ def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
             parts.append(ell_implicit_attention(a, b, c, g, kind == "tie", eps))
         idx.append(g.rows)
     if len(g.rest_recv):
+        # few receivers (abstract tokens): receiver-side tensors compacted to those rows
         if kind == "transformer":
-            o = dot_attention(a, b, c, g.rest_recv, g.rest_send)
+            o = dot_attention(a.index_select(0, g.rest_rows), b, c, g.rest_local, g.rest_send)
         else:
-            o = implicit_attention(a, b, c, g.rest_recv, g.rest_send, kind == "tie", eps)
-        parts.append(o.index_select(0, g.rest_rows))
+            o = implicit_attention(a.index_select(0, g.rest_rows), b.index_select(0, g.rest_rows), c,
+                                   g.rest_local, g.rest_send, kind == "tie", eps)
+        parts.append(o)
         idx.append(g.rest_rows)
     out = torch.zeros(M, H, d, dtype=a.dtype, device=a.device)
     if parts:

@@ -20,7 +20,7 @@ from torch.nn import functional as F
 
 from .batch import ABSTRACT, StepBatch
 from .common import (EllGraph, dense_dot_attention, dense_implicit_attention,
-                     graph_attention, mlp)
+                     graph_attention, linear, mlp)
 from .config import ModelConfig
 
 
@@ -59,10 +59,11 @@ class TIEBlock(nn.Module):
 
     def forward(self, v, r, s, graph, has_edges, pos, mask=None):
         M, D = v.shape
+        lp = self.cfg.bf16
         H = self.heads
         d = D // H
         if self.mode == "transformer":
-            q, k, val = self.w_qkv(v).float().chunk(3, -1)
+            q, k, val = linear(self.w_qkv, v, lp).float().chunk(3, -1)
             if self.cfg.translation_invariant:
                 pk, pv = self.w_pk(pos).float(), self.w_pv(pos).float()
                 k, val = k - pk, val - pv
@@ -76,10 +77,10 @@ class TIEBlock(nn.Module):
                 # cancels in the softmax, so only the value correction remains
                 att = att + has_edges[:, None, None] * pv.reshape(M, H, d)
         else:
-            qrs = self.w_qrs(v)
+            qrs = linear(self.w_qrs, v, lp).float()
             q = qrs[:, :D]
             wr, ws = (qrs[:, D:] + self.b_rs).chunk(2, -1)
-            m = self.w_m(torch.cat([r, s], 0))
+            m = linear(self.w_m, torch.cat([r, s], 0), lp).float()
             r = wr + m[:M] + r
             s = ws + m[M:] + s
             if self.cfg.rs_layernorm:
@@ -91,9 +92,10 @@ class TIEBlock(nn.Module):
                 att = graph_attention(self.mode, qh, rh, sh, graph, self.cfg.eps)
             else:
                 att = dense_implicit_attention(qh, rh, sh, mask, normalise, self.cfg.eps)
-        att = att.reshape(M, D) * self.affine_w + self.affine_b
-        v = self.ln1(v + self.proj(att))
-        v = self.ln2(v + self.ffn(v))
+        att = torch.addcmul(self.affine_b, att.reshape(M, D), self.affine_w)
+        v = self.ln1(v + linear(self.proj, att, lp).float())
+        h = F.relu(linear(self.ffn[0], v, lp))
+        v = self.ln2(v + linear(self.ffn[2], h, lp).float())
         return v, r, s
 
 
@@ -150,7 +152,9 @@ class TIE(nn.Module):
         else:
             mask = torch.zeros(M, M, dtype=torch.bool, device=recv.device)
             mask[recv, send] = True
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.bf16 else contextlib.nullcontext()
+        # bf16: pre-cast weights without autograd (inference), autocast with autograd
+        auto = self.cfg.bf16 and torch.is_grad_enabled()
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if auto else contextlib.nullcontext()
         with ctx:
             x = self.input_tokens(batch)
             pos = batch.rel_positions
