@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tie_ros import checkpoint, metrics
+from tie_ros import charts, checkpoint, metrics
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
 from tie_ros.rollout import rollout
@@ -125,7 +125,7 @@ def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, de
 
     last[0] = time.perf_counter()
     pred_p, pred_v = rollout(sim, episode, steps=steps, on_step=tick)
-    return score(pred_p, pred_v, episode, stamps, payload["spacing"])
+    return score(pred_p, pred_v, episode, stamps, payload["spacing"]), pred_p
 
 
 def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu") -> dict:
@@ -145,7 +145,7 @@ def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, devic
     step_ms = result.diagnostics.get("step_time_ms_median") or result.diagnostics.get("step_time_ms_mean")
     if step_ms is not None:
         out["ms_per_step_median"] = float(step_ms)
-    return out
+    return out, result.positions
 
 
 SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10", "position_full",
@@ -211,6 +211,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="test", help="dataset split to evaluate (default test)")
     parser.add_argument("--steps", type=int, default=None, help="rollout steps (default: the whole episode)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--pictures", type=int, default=1,
+                        help="snapshot figures (truth vs prediction) for this many model/episode pairs (default 1)")
     parser.add_argument("--live", action="store_true",
                         help="replay bags over ROS 2 topics into a running predictor node instead of in-process")
     args = parser.parse_args(argv)
@@ -226,21 +228,30 @@ def main(argv=None) -> int:
     if not sources:
         print("evaluate: no episodes to evaluate", file=sys.stderr)
         return 2
-    rows = []
+    rows, pictures = [], {}
     for payload in payloads:
         model_name = Path(payload["path"]).stem
         parameters = sum(v.numel() for k, v in payload["state_dict"].items())
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
                 run = evaluate_live if args.live else evaluate_offline
-                result = run(payload, source, args.steps, args.device)
+                result, pred_p = run(payload, source, args.steps, args.device)
             except (EvaluationError, LiveError) as err:
                 print(f"evaluate: {err}", file=sys.stderr)
                 return 2
             rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
+            if len(pictures) < args.pictures and (model_name, source.name) not in pictures:
+                pictures[(model_name, source.name)] = pred_p
+    args.output.mkdir(parents=True, exist_ok=True)
+    for (model_name, episode_name), pred_p in pictures.items():
+        source = next(s for s in sources if s.name == episode_name)
+        true_p = source.episode.positions[: len(pred_p)]
+        charts.snapshots(args.output / f"snapshots_{model_name}_{Path(episode_name).name}.png", true_p, pred_p,
+                         source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction")
     write_outputs(args.output, rows)
     print((args.output / "summary.md").read_text(), end="")
-    print(f"wrote {args.output}/metrics.json, metrics.csv, summary.md, error_vs_step.png")
+    print(f"wrote {args.output}/: metrics.json, metrics.csv, summary.md, error_vs_step.png"
+          + (", snapshots_*.png" if pictures else ""))
     return 0
 
 

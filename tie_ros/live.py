@@ -26,19 +26,21 @@ class LiveError(RuntimeError):
     pass
 
 
-def predictor_executable() -> Path:
-    """lib/tie_ros/predictor via the ament index (a sourced workspace), else this checkout's install/."""
+def predictor_command() -> list[str]:
+    """How to start lib/tie_ros/predictor: directly in a sourced workspace (found through the
+    ament index, as `ros2 run` does), else through this checkout's install/setup.bash."""
     try:
         from ament_index_python.packages import get_package_prefix
         exe = Path(get_package_prefix("tie_ros")) / "lib" / "tie_ros" / "predictor"
         if exe.is_file():
-            return exe
-    except Exception:  # not sourced: fall back to the colcon install next to the sources
+            return [str(exe)]
+    except Exception:  # not sourced: use the colcon install next to the sources
         pass
+    setup = REPO / "install" / "setup.bash"
     exe = REPO / "install" / "tie_ros" / "lib" / "tie_ros" / "predictor"
-    if not exe.is_file():
+    if not exe.is_file() or not setup.is_file():
         raise LiveError("predictor executable not found: run `make setup` (colcon build) or source install/setup.bash")
-    return exe
+    return ["bash", "-c", f'source "{setup}" && exec "$0" "$@"', str(exe)]
 
 
 @dataclass
@@ -46,7 +48,7 @@ class LiveResult:
     positions: np.ndarray          # (T, N, 3) predicted, frame 0 = the bag's initial state
     velocities: np.ndarray
     latency_s: list[float]         # /clock publish -> cloud received, per frame
-    wall_s: float                  # whole replay
+    wall_s: float                  # frames 1..T after the twin was anchored
     diagnostics: dict = field(default_factory=dict)  # last values the node reported
 
 
@@ -79,7 +81,7 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     log_dir.mkdir(parents=True, exist_ok=True)
     params = {"checkpoint": str(checkpoint), "scene": str(Path(bag).resolve()), "use_sim_time": True,
               **(extra_params or {})}
-    argv = [str(predictor_executable()), "--ros-args"] + [a for k, v in params.items()
+    argv = predictor_command() + ["--ros-args"] + [a for k, v in params.items()
                                                           for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
     env = {**os.environ, "ROS_LOG_DIR": os.environ.get("ROS_LOG_DIR", str(REPO / ".cache" / "ros_log"))}
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
@@ -141,6 +143,7 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
             return spin_until(lambda: 0 in clouds, 0.2)
         if not spin_until(anchored, 30):
             raise LiveError("predictor published no state for the bag's first frame within 30 s")
+        started = time.perf_counter()
         for k in range(1, last + 1):
             publish_inputs(k)
             sent = time.perf_counter()
