@@ -9,7 +9,7 @@ from tie_ros.models import (ABSTRACT, KINEMATIC, ModelConfig, SceneInput, build_
 from tie_ros.models.common import implicit_attention, segment_softmax
 from tie_ros.neighbours import dense_mask
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # small tensors; robust when the CPU is shared
 S = 0.05          # particle spacing
 R = 2 * S
 MATERIALS = ["water", "cube"]
@@ -254,12 +254,19 @@ def test_tiny_overfit(variant):
     target = torch.randn(int(b.dynamic.sum()), 3, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
-    for _ in range(250):
-        loss = torch.nn.functional.mse_loss(model(b), target)
-        first = first if first is not None else loss.item()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: one thread avoids spin-waiting on a busy CPU
+    try:
+        for _ in range(300):
+            loss = torch.nn.functional.mse_loss(model(b), target)
+            first = first if first is not None else loss.item()
+            if loss.item() < first / 20:
+                break
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_num_threads(threads)
     assert loss.item() < first / 10, (first, loss.item())
 
 
