@@ -14,6 +14,7 @@ EXECUTABLES = {
     "predictor": "tie_ros.node",
     "train": "tie_ros.train",
     "evaluate": "tie_ros.evaluate",
+    "benchmark": "tie_ros.benchmark",
 }
 
 

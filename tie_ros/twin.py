@@ -524,7 +524,7 @@ class Twin:
 
 # ---------------------------------------------------------------- building a twin
 
-def _episode_for_scene(scene: str):
+def episode_for_scene(scene: str):
     """(Episode with at least frame 0, label) for a bag path, a shipped bag name, or a
     config/scenes name/file (the teacher simulates the first frames: slow)."""
     path = Path(scene)
@@ -570,7 +570,7 @@ def build_twin(checkpoint: str, scene: str, device: str = "cpu", **twin_options)
     and return the Twin at the scene's first frame."""
     from tie_ros import checkpoint as ckpt
     payload = ckpt.load(checkpoint)
-    episode, label = _episode_for_scene(scene)
+    episode, label = episode_for_scene(scene)
     return twin_from_episode(payload, episode, device=device, scene_name=label,
                              model_name=Path(payload["path"]).stem, **twin_options)
 

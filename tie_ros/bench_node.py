@@ -1,0 +1,170 @@
+"""Node benchmark: the predictor as its own process over Fast DDS, in real time.
+
+For each scene size a RiceGrip-like bag (a dough block of N particles between the
+scene's two grippers) is written, the predictor is started on it with the given
+checkpoint, gripper poses are published at 60 Hz for a few seconds, and we measure:
+  - pose -> cloud latency: publish time of the pose stamped t to the arrival of the
+    first cloud stamped >= t (the whole path: DDS in, twin step, packing, DDS out);
+  - achieved rate: clouds received per second;
+  - node step time (its diagnostics);
+  - preview: a 100-point plan round trip (publish plan -> ~/preview/done received).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def block_episode(template, n: int):
+    """`template` (an Episode) with its dough replaced by a block of about n particles."""
+    from tie_ros.episode import Episode
+    s = template.spacing
+    p0 = template.positions[0]
+    side = max(2, round((n / 2) ** (1 / 3)))
+    counts = (2 * side, side, side) if n > 8 else (2, 2, 2)
+    grid = np.stack(np.meshgrid(*[np.arange(c) for c in counts], indexing="ij"), -1).reshape(-1, 3)[:n]
+    centre = np.array([p0[:, 0].mean(), p0[:, 1].mean(), 0.0])
+    block = (grid - (np.array(counts) - 1) / 2 * np.array([1, 1, 0])) * s + centre + [0, 0, 0.5 * s]
+    frames = 2
+    positions = np.repeat(block[None].astype(np.float32), frames, axis=0)
+    return Episode(domain=template.domain, dt=template.dt, materials=template.materials,
+                   particle_material=np.zeros(len(block), np.int32), positions=positions,
+                   velocities=np.zeros_like(positions), container_poses=template.container_poses[:frames],
+                   container_walls=template.container_walls, gripper_poses=template.gripper_poses[:frames],
+                   gripper_shapes=template.gripper_shapes, spacing=s, start_time=template.start_time,
+                   meta={"benchmark": f"block of {len(block)} particles"})
+
+
+def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path) -> dict:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Pose, PoseArray, Transform
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header, String
+    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+
+    from tie_ros.bags import read_episode
+    from tie_ros.live import _pose, predictor_command
+    from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
+
+    episode, _ = read_episode(bag)
+    argv = predictor_command() + ["--ros-args", "-p", f"checkpoint:={checkpoint}", "-p", f"scene:={bag}"]
+    out = open(log, "w+")
+    process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env={**os.environ})
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(f"tie_ros_bench_{os.getpid()}", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    clouds, done, diag = [], [], {}
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(PointCloud2, "/particles",
+                             lambda m: clouds.append((time.perf_counter(), stamp_to_seconds(m.header.stamp))), reliable)
+    node.create_subscription(String, "/predictor/preview/done", lambda m: done.append((time.perf_counter(), m.data)),
+                             reliable)
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(
+        {kv.key: kv.value for st in m.status for kv in st.values}), reliable)
+    grippers = node.create_publisher(PoseArray, "/gripper_poses", qos_profile_sensor_data)
+    plan_pub = node.create_publisher(MultiDOFJointTrajectory, "/predictor/preview/plan", reliable)
+
+    def spin(seconds_, until=None):
+        end = time.monotonic() + seconds_
+        while time.monotonic() < end:
+            if process.poll() is not None:
+                out.seek(0)
+                raise RuntimeError(f"predictor exited: {out.read().strip().splitlines()[-1:]}")
+            executor.spin_once(timeout_sec=0.002)
+            if until is not None and until():
+                return True
+        return False
+
+    sent = []
+    try:
+        spin(60, lambda: grippers.get_subscription_count() > 0 and plan_pub.get_subscription_count() > 0
+             and len(clouds) > 3)
+        base = episode.gripper_poses[0]
+        start = time.perf_counter()
+        period = episode.dt
+        k = 0
+        while time.perf_counter() - start < seconds:
+            now = node.get_clock().now()
+            poses = base.copy()
+            poses[:, 0] += 0.01 * np.sin(k * period) * np.array([1, -1])[: len(poses)]
+            header = Header(stamp=now.to_msg(), frame_id="world")
+            grippers.publish(PoseArray(header=header, poses=[_pose(Pose, p) for p in poses]))
+            sent.append((time.perf_counter(), now.nanoseconds * 1e-9))
+            k += 1
+            spin(max(0.0, start + k * period - time.perf_counter()))
+        window = [c for c in clouds if c[0] >= start]
+        latency = []
+        for wall, stamp in sent[5:]:
+            later = [c[0] for c in window if c[1] >= stamp - 1e-6 and c[0] >= wall]
+            if later:
+                latency.append(later[0] - wall)
+        points = [MultiDOFJointTrajectoryPoint(
+            transforms=[Transform() for _ in base], time_from_start=seconds_to_stamp((i + 1) * episode.dt))
+            for i in range(preview_steps)]
+        for point in points:
+            for tf, pose in zip(point.transforms, base):
+                tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3])
+                tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in pose[3:])
+        sent_plan = time.perf_counter()
+        plan_pub.publish(MultiDOFJointTrajectory(header=Header(frame_id="world"), points=points))
+        spin(300, lambda: bool(done))
+        preview = json.loads(done[0][1]) if done else {}
+        preview_round_trip = done[0][0] - sent_plan if done else None
+        spin(1.5)
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        out.close()
+    return {
+        "particles": episode.num_particles,
+        "latency_ms_median": 1000 * statistics.median(latency) if latency else None,
+        "latency_ms_p95": 1000 * float(np.percentile(latency, 95)) if latency else None,
+        "achieved_rate_hz": len(window) / seconds,
+        "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
+        "preview_steps": preview.get("steps"),
+        "preview_ms": preview.get("elapsed_ms"),
+        "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,
+    }
+
+
+def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", template_bag: str = "rice_grip",
+        seconds: float = 4.0, preview_steps: int = 100) -> list[dict]:
+    from tie_ros.bags import write_episode_bag
+    from tie_ros.twin import episode_for_scene
+    template, _ = episode_for_scene(template_bag)
+    folder = Path(tempfile.mkdtemp(prefix="tie_ros_bench_node_"))
+    rows = []
+    for n in sizes:
+        bag = write_episode_bag(block_episode(template, n), folder / f"block_{n}")
+        rows.append(measure(Path(bag), checkpoint, seconds, preview_steps, folder / f"predictor_{n}.log"))
+        print(format_row(rows[-1]), flush=True)
+    return rows
+
+
+def format_row(r: dict) -> str:
+    def f(v, spec=".1f"):
+        return "n/a" if v is None else format(v, spec)
+    return (f"{r['particles']:>6} particles | latency {f(r['latency_ms_median'])} ms median, "
+            f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_mean'])} ms"
+            f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
+            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms)")

@@ -1,0 +1,41 @@
+"""benchmark: speed and memory numbers, printed side by side in one run.
+
+    benchmark models    ms/step of TIE+, TIE, Transformer, GNS and the dense-mask reference
+                        on a 1024-particle BoxBath-like scene; peak memory at 1k/4k/16k
+    benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
+                        step time at 250/1000/4000 particles, and a 100-step preview
+
+Timings depend on the machine and its load: compare numbers from one run only.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    sub = parser.add_subparsers(dest="what", required=True)
+    sub.add_parser("models", help="model cost side by side (extra options: benchmark models -- --help)",
+                   add_help=False)
+    node = sub.add_parser("node", help="predictor node end to end over DDS")
+    node.add_argument("--checkpoint", default="rice_grip_tie_plus")
+    node.add_argument("--sizes", default="250,1000,4000", help="particle counts, comma-separated")
+    node.add_argument("--seconds", type=float, default=4.0, help="real-time streaming per size")
+    node.add_argument("--preview-steps", type=int, default=100)
+    args, rest = parser.parse_known_args(argv)
+    if args.what == "models":
+        from tie_ros import bench_models
+        return bench_models.main([a for a in rest if a != "--"]) or 0
+    if rest:
+        parser.error(f"unrecognised arguments: {' '.join(rest)}")
+    from tie_ros import bench_node
+    print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size:")
+    bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
+                   preview_steps=args.preview_steps)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
