@@ -343,3 +343,13 @@ def test_ell_path_equals_generic_edge_list():
         torch.testing.assert_close(graph_attention(kind, q, r, s, g), ref)
     torch.testing.assert_close(graph_attention("transformer", q, r, s, g),
                                dot_attention(q, r, s, b.receivers, b.senders))
+
+
+def test_ell_row_chunks_equal_one_table(monkeypatch):
+    from tie_ros.models import common
+    cfg, model = make("D")
+    b = make_batch([scene(seed=13), scene(seed=14)], cfg, STATS, 2)
+    with torch.no_grad():
+        ref = model(b)
+        monkeypatch.setattr(common, "ELL_CHUNK_ROWS", 7)
+        torch.testing.assert_close(model(b), ref)

@@ -13,7 +13,6 @@ import argparse
 import gc
 import resource
 import statistics
-import threading
 import time
 
 import numpy as np
@@ -54,43 +53,53 @@ def boxbath_scene(n: int = 1024, seed: int = 0) -> SceneInput:
 
 
 def timeit(fn, repeats: int, warmup: int = 3) -> float:
+    """Median wall ms; also stores median process-CPU ms in timeit.cpu (all threads)."""
     for _ in range(warmup):
         fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
+        c = time.process_time()
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    timeit.cpu = statistics.median(cs) * 1e3
+    timeit.min = min(ts) * 1e3
     return statistics.median(ts) * 1e3
 
 
-class PeakRSS:
-    """Peak resident memory above the level at start, sampled every 2 ms (MiB)."""
+def _peak_child(name: str, n: int, radius: float, threads: int) -> None:
+    """Child process: peak RSS growth (MiB) of one forward, printed as 'PEAK <mib> <ms>'."""
+    torch.set_num_threads(threads)
+    cfg = configs(radius)[name]
+    torch.manual_seed(0)
+    model = build_model(cfg, MATERIALS).eval()
+    bb = make_batch([boxbath_scene(n)], cfg, STATS, len(MATERIALS))
+    import threading
 
-    def __enter__(self):
-        gc.collect()
-        self.base = self._rss()
-        self.peak = self.base
-        self.stop = False
-        self.t = threading.Thread(target=self._run, daemon=True)
-        self.t.start()
-        return self
-
-    @staticmethod
-    def _rss() -> int:
+    def rss() -> int:
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * resource.getpagesize()
 
-    def _run(self):
-        while not self.stop:
-            self.peak = max(self.peak, self._rss())
-            time.sleep(0.002)
+    gc.collect()
+    base = rss()
+    peak = [base]
+    done = threading.Event()
 
-    def __exit__(self, *a):
-        self.stop = True
-        self.t.join()
-        self.peak = max(self.peak, self._rss())
-        self.mib = (self.peak - self.base) / 2 ** 20
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], rss())
+            time.sleep(0.0005)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    with torch.inference_mode():
+        t = time.perf_counter()
+        model(bb)
+        t = (time.perf_counter() - t) * 1e3
+    done.set()
+    th.join()
+    print(f"PEAK {(max(peak[0], rss()) - base) / 2 ** 20:.1f} {t:.1f}")
 
 
 def configs(radius: float) -> dict[str, ModelConfig]:
@@ -129,9 +138,9 @@ def main(argv=None):
           f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     rows = []
     t_nb = timeit(lambda: radius_graph(sc.positions, radius), args.repeats)
+    rows.append(("neighbour search (cKDTree)", "-", t_nb, timeit.cpu, timeit.min))
     t_mb = timeit(lambda: make_batch([sc], cfgs["TIE+ (D) fp32"], STATS, len(MATERIALS)), args.repeats)
-    rows.append(("neighbour search (cKDTree)", "-", t_nb))
-    rows.append(("make_batch (graph+tokens)", "-", t_mb))
+    rows.append(("make_batch (graph+tokens)", "-", t_mb, timeit.cpu, timeit.min))
     times = {}
     with torch.inference_mode():
         for name, cfg in cfgs.items():
@@ -139,41 +148,39 @@ def main(argv=None):
             model = build_model(cfg, MATERIALS).eval()
             bb = make_batch([sc], cfg, STATS, len(MATERIALS))
             times[name] = timeit(lambda: model(bb), args.repeats)
-            rows.append((name, count_parameters(model), times[name]))
+            rows.append((name, count_parameters(model), times[name], timeit.cpu, timeit.min))
         if not args.no_dense:
             torch.manual_seed(0)
             model = build_model(cfgs["TIE+ (D) fp32"], MATERIALS).eval()
             times["dense"] = timeit(lambda: model(b, dense=True), max(3, args.repeats // 5), warmup=1)
-            rows.append(("TIE+ dense N x N mask (reference)", count_parameters(model), times["dense"]))
-    print(f"\n{'model':36s} {'params':>9s} {'ms/step':>9s}")
-    for name, n, t in rows:
-        print(f"{name:36s} {str(n):>9s} {t:9.2f}")
+            rows.append(("TIE+ dense N x N mask (reference)", count_parameters(model), times["dense"],
+                         timeit.cpu, timeit.min))
+    print(f"\n{'model':36s} {'params':>9s} {'ms/step':>9s} {'min ms':>9s} {'cpu ms':>9s}   "
+          "(median wall, min wall, median process CPU time over all threads)")
+    for name, n, t, c, mn in rows:
+        print(f"{name:36s} {str(n):>9s} {t:9.2f} {mn:9.2f} {c:9.2f}")
     print(f"\nGNS fp32 / TIE+ fp32 = {times['GNS-4-128 fp32'] / times['TIE+ (D) fp32']:.2f}x   "
           f"GNS fp32 / TIE+ bf16 = {times['GNS-4-128 fp32'] / times['TIE+ (D) bf16']:.2f}x   "
           f"GNS bf16 / TIE+ bf16 = {times['GNS-4-128 bf16'] / times['TIE+ (D) bf16']:.2f}x")
     if "dense" in times:
         print(f"dense reference / TIE+ fp32 = {times['dense'] / times['TIE+ (D) fp32']:.1f}x")
-    # memory scaling
+    # memory scaling: one fresh process per cell; RSS sampled every 0.5 ms during one forward
+    import subprocess
+    import sys
     sizes = [int(x) for x in args.memory_sizes.split(",") if x]
-    print(f"\n{'peak memory above baseline (MiB), forward':44s}" + "".join(f"{n:>10d}" for n in sizes))
+    print(f"\n{'peak RSS above pre-forward level (MiB)':44s}" + "".join(f"{n:>10d}" for n in sizes))
     for name in ("TIE+ (D) fp32", "TIE+ (D) bf16", "GNS-4-128 fp32"):
         cells, tcells = [], []
         for n in sizes:
-            scn = boxbath_scene(n)
-            cfg = cfgs[name]
-            torch.manual_seed(0)
-            model = build_model(cfg, MATERIALS).eval()
-            bb = make_batch([scn], cfg, STATS, len(MATERIALS))
-            with torch.inference_mode():
-                model(bb)
-                with PeakRSS() as pk:
-                    t = time.perf_counter()
-                    model(bb)
-                    t = (time.perf_counter() - t) * 1e3
-            cells.append(f"{pk.mib:10.1f}")
-            tcells.append(f"{t:10.1f}")
+            code = (f"from tie_ros.bench_models import _peak_child; "
+                    f"_peak_child({name!r}, {n}, {radius!r}, {args.threads})")
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+            line = [ln for ln in out.stdout.splitlines() if ln.startswith("PEAK")]
+            mib, ms = line[0].split()[1:] if line else ("err", "err")
+            cells.append(f"{mib:>10s}")
+            tcells.append(f"{ms:>10s}")
         print(f"{name:44s}" + "".join(cells))
-        print(f"{'  (ms, single run)':44s}" + "".join(tcells))
+        print(f"{'  (ms, first forward in that process)':44s}" + "".join(tcells))
 
 
 if __name__ == "__main__":

@@ -154,6 +154,9 @@ def dense_dot_attention(q, k, v, mask):
 
 # ---- fast path: receivers of bounded degree in a padded (ELL) neighbour table
 
+ELL_CHUNK_ROWS = 4096
+
+
 class EllGraph:
     """Edges split into a padded table for `rows` (receivers of bounded degree, e.g.
     particles: ~30 neighbours) and a plain edge list for the other receivers (abstract
@@ -182,6 +185,21 @@ class EllGraph:
         self.rows, self.K, self.nbr, self.bias = rows, K, nbr.reshape(-1), bias
         # rows form one contiguous range (one scene): slice instead of gather
         self.row_range = (int(rows[0]), R) if int(rows[-1]) - int(rows[0]) + 1 == R else None
+
+    def chunks(self, size: int):
+        """Sub-tables of at most `size` rows (bounds the gathered table's memory)."""
+        if len(self.rows) <= size:
+            yield self
+            return
+        for a in range(0, len(self.rows), size):
+            sub = object.__new__(EllGraph)
+            sub.rows = self.rows[a:a + size]
+            R = len(sub.rows)
+            sub.K, sub.num_nodes = self.K, self.num_nodes
+            sub.nbr = self.nbr[a * self.K:(a + R) * self.K]
+            sub.bias = self.bias[a:a + R]
+            sub.row_range = None if self.row_range is None else (self.row_range[0] + a, R)
+            yield sub
 
     def take_rows(self, x: torch.Tensor) -> torch.Tensor:
         if self.row_range is not None:
@@ -259,11 +277,14 @@ def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
     M, H, d = a.shape
     parts, idx = [], []
     if g.K:
-        if kind == "transformer":
-            parts.append(ell_dot_attention(a, b, c, g))
-        else:
-            parts.append(ell_implicit_attention(a, b, c, g, kind == "tie", eps))
-        idx.append(g.rows)
+        # without autograd, large scenes run in row chunks: memory O(chunk * K), not O(E)
+        size = ELL_CHUNK_ROWS if not torch.is_grad_enabled() else len(g.rows)
+        for sub in g.chunks(size):
+            if kind == "transformer":
+                parts.append(ell_dot_attention(a, b, c, sub))
+            else:
+                parts.append(ell_implicit_attention(a, b, c, sub, kind == "tie", eps))
+            idx.append(sub.rows)
     if len(g.rest_recv):
         # few receivers (abstract tokens): receiver-side tensors compacted to those rows
         if kind == "transformer":
