@@ -66,3 +66,16 @@ def test_shipped_bag_passes_pymcap_doctor_and_reads_back(bag):
         assert episode.domain == BASE_DOMAINS[bag.name]
         assert episode.num_frames == scenes.load_scene(bag.name).num_frames
     assert episode.meta["seed"] == 9000  # held out: training sets use other seeds
+
+
+def _payloads(bag: Path) -> list[tuple[str, int, bytes]]:
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        return [(c.topic, t, raw) for c, t, raw in reader.messages()]
+
+
+def test_same_seed_gives_byte_identical_payloads(tmp_path):
+    for run in ("a", "b"):
+        assert record.main(["rice_grip", "-o", str(tmp_path / run), "--seed", "3", "--frames", "4"]) == 0
+    a, b = (_payloads(tmp_path / run / "rice_grip_00003") for run in ("a", "b"))
+    assert len(a) == len(b) > 0 and a == b
