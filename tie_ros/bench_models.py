@@ -5,7 +5,10 @@
 A block of particles on a jittered grid (spacing s; a 4x4x4 "rigid cube" material
 inside, the rest "fluid"), in a box container whose walls are sampled at spacing s
 (kinematic tokens; only those within R of a particle enter). Prints ms/step
-(median after warm-up, forward only, torch.no_grad) and peak memory.
+(median after warm-up, forward only, torch.inference_mode), the minimum, the process
+CPU time, and the peak RSS of one forward in a fresh process at 1k/4k/16k particles.
+On a shared CPU, --threads 1 gives the steadiest numbers (two OpenMP threads spin
+when the other core is busy).
 """
 from __future__ import annotations
 
