@@ -39,9 +39,11 @@ def test_chamfer_and_emd_by_hand():
 
 
 def test_kinetic_energy_error_by_hand():
-    true_v = np.ones((2, 2, 3))        # KE per frame = 0.5 * 2 * 3 = 3
-    pred_v = 2 * np.ones((2, 2, 3))    # KE = 12, relative error 3
+    true_v = np.ones((3, 2, 3))        # KE per frame = 0.5 * 2 * 3 = 3
+    pred_v = 2 * np.ones((3, 2, 3))    # KE = 12: error 9 against a mean true KE of 3
     assert metrics.kinetic_energy_error(pred_v, true_v) == pytest.approx(3.0)
+    true_v[1] = 0.0                    # truth at rest in one frame: mean true KE 1.5
+    assert metrics.kinetic_energy_error(pred_v, true_v) == pytest.approx((12 + 9) / 2 / 1.5)
 
 
 def test_rigid_shape_error_zero_for_a_rotated_body():

@@ -121,3 +121,22 @@ def simulator(payload: dict, walls, grippers, device: str = "cpu"):
                      material_names=[m["name"] for m in payload["materials"]],
                      material_kinds=[m["kind"] for m in payload["materials"]],
                      geometry=geometry, dt=payload["dt"], radius=payload["radius"], device=device)
+
+
+TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds")
+
+
+def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """A shippable copy: everything needed to run and describe the model, without the
+    optimiser and scheduler state that only resuming needs."""
+    payload = load(source)
+    payload.pop("path")
+    payload["metrics"] = {**payload.get("metrics", {}), "train_seconds": payload.get("train_seconds")}
+    for key in TRAINING_STATE:
+        payload.pop(key, None)
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, target)
+    return target

@@ -6,7 +6,8 @@ the shared initial state.
 - chamfer: mean nearest-neighbour distance, both directions, between the sets.
 - emd: exact earth mover's distance between equal-size sets (optimal matching,
   scipy's linear_sum_assignment), mean matched distance.
-- kinetic-energy error: relative error of sum 0.5 |v|^2 (unit mass per particle).
+- kinetic-energy error: error of sum 0.5 |v|^2 (unit mass per particle), relative to
+  the true episode's mean kinetic energy.
 - rigid-shape error: RMS residual of the best rigid fit of the rest shape.
 - failure: first step where a rollout leaves physical bounds (see failure_step).
 """
@@ -73,9 +74,10 @@ def kinetic_energy(velocities: np.ndarray) -> np.ndarray:
 
 
 def kinetic_energy_error(pred_v: np.ndarray, true_v: np.ndarray) -> float:
-    """Mean relative error of the total kinetic energy over frames 1..T-1."""
+    """Mean absolute error of the total kinetic energy over frames 1..T-1, relative to the
+    true episode's mean kinetic energy (per-frame ratios blow up when the truth is at rest)."""
     kp, kt = kinetic_energy(pred_v[1:]), kinetic_energy(true_v[1:])
-    return float(np.mean(np.abs(kp - kt) / np.maximum(kt, 1e-9)))
+    return float(np.mean(np.abs(kp - kt)) / max(float(np.mean(kt)), 1e-12))
 
 
 def rigid_shape_error(positions: np.ndarray, rest: np.ndarray) -> float:
