@@ -12,10 +12,7 @@ checkpoint, gripper poses are published at 60 Hz for a few seconds, and we measu
 from __future__ import annotations
 
 import json
-import os
-import signal
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -44,29 +41,20 @@ def block_episode(template, n: int):
 
 
 def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path) -> dict:
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import Pose, PoseArray, Transform
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header, String
     from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
     from tie_ros.bags import read_episode
-    from tie_ros.live import _pose, predictor_command
+    from tie_ros.live import PredictorSession, _pose
     from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
-    argv = predictor_command() + ["--ros-args", "-p", f"checkpoint:={checkpoint}", "-p", f"scene:={bag}"]
-    out = open(log, "w+")
-    process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env={**os.environ})
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node(f"tie_ros_bench_{os.getpid()}", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag)}, log, "tie_ros_bench")
+    node = session.node
     clouds, done, diag = [], [], {}
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(PointCloud2, "/particles",
@@ -79,15 +67,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     plan_pub = node.create_publisher(MultiDOFJointTrajectory, "/predictor/preview/plan", reliable)
 
     def spin(seconds_, until=None):
-        end = time.monotonic() + seconds_
-        while time.monotonic() < end:
-            if process.poll() is not None:
-                out.seek(0)
-                raise RuntimeError(f"predictor exited: {out.read().strip().splitlines()[-1:]}")
-            executor.spin_once(timeout_sec=0.002)
-            if until is not None and until():
-                return True
-        return False
+        return session.spin_until(until, seconds_)
 
     sent = []
     try:
@@ -126,15 +106,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         preview_round_trip = done[0][0] - sent_plan if done else None
         spin(1.5)
     finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-        out.close()
+        session.close()
     return {
         "particles": episode.num_particles,
         "latency_ms_median": 1000 * statistics.median(latency) if latency else None,

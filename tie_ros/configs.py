@@ -34,7 +34,8 @@ def from_dict(cls, data: dict | None, where: str = ""):
         raise ConfigError(f"invalid {where.rstrip('.') or cls.__name__} config: {err}") from None
 
 
-def load_yaml(cls, path: str | Path, overrides: dict | None = None):
+def read_mapping(path: str | Path) -> dict:
+    """The top-level mapping of a YAML file, or one ConfigError line saying what is wrong."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
@@ -44,6 +45,11 @@ def load_yaml(cls, path: str | Path, overrides: dict | None = None):
         raise ConfigError(f"config file {path} is not valid YAML: {err}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping at the top level")
+    return data
+
+
+def load_yaml(cls, path: str | Path, overrides: dict | None = None):
+    data = read_mapping(path)
     data.update(overrides or {})
     return from_dict(cls, data)
 

@@ -58,13 +58,58 @@ def _pose(msg_cls, array):
                    orientation=Quaternion(x=float(array[3]), y=float(array[4]), z=float(array[5]), w=float(array[6])))
 
 
+class PredictorSession:
+    """A predictor process started with `params`, plus an in-process rclpy node (its own
+    Context) to talk to it. spin_until() raises LiveError if the process has died."""
+
+    def __init__(self, params: dict, log_path: Path, name: str = "tie_ros_client"):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        argv = predictor_command() + ["--ros-args"]
+        for key, value in params.items():
+            argv += ["-p", f"{key}:={str(value).lower() if isinstance(value, bool) else value}"]
+        env = {**os.environ, "ROS_LOG_DIR": os.environ.get("ROS_LOG_DIR", str(REPO / ".cache" / "ros_log"))}
+        env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+        self.log = open(log_path, "w+")
+        self.process = subprocess.Popen(argv, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(f"{name}_{os.getpid()}", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate=None, timeout: float = 10.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.process.poll() is not None:
+                self.log.seek(0)
+                tail = self.log.read().strip().splitlines()[-1:] or ["(no output)"]
+                raise LiveError(f"predictor exited with code {self.process.returncode}: {tail[0]}")
+            self.executor.spin_once(timeout_sec=0.002)
+            if predicate is not None and predicate():
+                return True
+        return False
+
+    def close(self) -> None:
+        """SIGINT (as Ctrl-C), then kill if it does not exit within 15 s."""
+        import rclpy
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+        self.log.close()
+
+
 def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_timeout_s: float = 10.0,
            extra_params: dict | None = None, log_dir: Path | None = None) -> LiveResult:
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import Pose, PoseArray, PoseStamped
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
@@ -81,18 +126,8 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     log_dir.mkdir(parents=True, exist_ok=True)
     params = {"checkpoint": str(checkpoint), "scene": str(Path(bag).resolve()), "use_sim_time": True,
               **(extra_params or {})}
-    argv = predictor_command() + ["--ros-args"] + [a for k, v in params.items()
-                                                          for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
-    env = {**os.environ, "ROS_LOG_DIR": os.environ.get("ROS_LOG_DIR", str(REPO / ".cache" / "ros_log"))}
-    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
-    errors = open(log_dir / "predictor.log", "w+")
-    process = subprocess.Popen(argv, env=env, stdout=errors, stderr=subprocess.STDOUT)
-
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node(f"tie_ros_replay_{os.getpid()}", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    session = PredictorSession(params, log_dir / "predictor.log", "tie_ros_replay")
+    node, spin_until = session.node, session.spin_until
     clouds: dict[int, tuple[float, PointCloud2]] = {}
     diagnostics: dict = {}
 
@@ -113,18 +148,6 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     grippers = node.create_publisher(PoseArray, "/gripper_poses", qos_profile_sensor_data)
     container = node.create_publisher(PoseStamped, "/container_pose", qos_profile_sensor_data)
     clock = node.create_publisher(Clock, "/clock", reliable)
-
-    def spin_until(predicate, timeout):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if process.poll() is not None:
-                errors.seek(0)
-                tail = errors.read().strip().splitlines()[-1:] or ["(no output)"]
-                raise LiveError(f"predictor exited with code {process.returncode}: {tail[0]}")
-            executor.spin_once(timeout_sec=0.005)
-            if predicate():
-                return True
-        return False
 
     def publish_inputs(k):
         header = Header(stamp=seconds_to_stamp(stamps[k]), frame_id="world")
@@ -154,15 +177,7 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
         spin_until(lambda: bool(diagnostics), 2.0)
     finally:
         wall = time.perf_counter() - started
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-        errors.close()
+        session.close()
     positions, velocities = [], []
     for k in range(last + 1):
         pos, vel, _material = unpack_cloud(clouds[k][1])

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from tie_ros import checkpoint
-from tie_ros.configs import ConfigError, from_dict, parse_overrides
+from tie_ros.configs import ConfigError, from_dict, parse_overrides, read_mapping
 from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch, normalise_target
 from tie_ros.rollout import KinematicGeometry, history_length, kinematic_near, state_from_episode
 
@@ -117,15 +117,7 @@ def merge(base: dict, extra: dict) -> dict:
 
 
 def load_config(config_path: str | None, data: str | None, overrides: list[str]) -> TrainConfig:
-    raw: dict = {}
-    if config_path:
-        path = Path(config_path)
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        import yaml
-        raw = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(raw, dict):
-            raise ConfigError(f"config file {path} must hold a mapping")
+    raw = read_mapping(config_path) if config_path else {}
     raw = merge(raw, apply_overrides(parse_overrides(overrides)))
     if data:
         raw["data"] = data

@@ -51,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tie_ros.kinematics import quat_multiply as quat_mul
+
 QUAT_TOLERANCE = 1e-3          # |‖q‖ - 1| up to this is normalised, beyond it rejected
 DEFAULT_INPUT_TIMEOUT_S = 0.5
 DEFAULT_MAX_EXTRAPOLATION_S = 0.1
@@ -73,16 +75,6 @@ class SceneError(ValueError):
 
 
 # ---------------------------------------------------------------- poses and quaternions
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of [x, y, z, w] quaternions (broadcasting)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([-1.0, -1.0, -1.0, 1.0])

@@ -14,9 +14,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-import yaml
-
-from ..configs import ConfigError, from_dict
+from ..configs import ConfigError, from_dict, read_mapping
 from .config import (CONFIG_CLASSES, DOMAINS, BoxBathConfig, FluidFallConfig, FluidShakeConfig, MPMMaterial,
                      RiceGripConfig, SceneConfig, SolverSettings)
 
@@ -74,14 +72,7 @@ def config_from_dict(data: dict, where: str = "") -> SceneConfig:
 def load_scene(path_or_name, overrides: dict | None = None) -> SceneConfig:
     """Load a scene config by name ("fluid_shake") or YAML path; `overrides` replace top-level keys."""
     path = _resolve(path_or_name)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"config file {path} is not valid YAML: {err}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {path} must hold a mapping at the top level")
+    data = read_mapping(path)
     data.update(overrides or {})
     try:
         return config_from_dict(data)

@@ -43,6 +43,8 @@ from typing import Callable
 import numpy as np
 
 from ..episode import BoxShape, Episode, Material
+from ..kinematics import quat_multiply as quat_mul
+from ..rigid import fit_rigid
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent
 REPO_ROOT = PACKAGE_DIR.parent
@@ -105,18 +107,6 @@ def _quiet_init(wp) -> None:
 # ----------------------------------------------------------------- geometry
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of [x, y, z, w] quaternions (broadcasts)."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)
-
-
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     q = np.asarray(q, float)
     u, w = q[..., :3], q[..., 3:4]
@@ -156,16 +146,6 @@ def sample_dims(rng: np.random.Generator, lo, hi, count_range, tries: int = 1000
 
 def uniform(rng: np.random.Generator, r) -> float:
     return float(rng.uniform(float(r[0]), float(r[1])))
-
-
-def kabsch(rest: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Best rotation R and translation t with current ~ rest @ R.T + t (rest centred)."""
-    c = current.mean(axis=0)
-    h = rest.T @ (current - c)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, c
 
 
 def box_walls(hx: float, hy: float, height: float, t: float) -> list[BoxShape]:
@@ -348,7 +328,7 @@ def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progr
 
     def make_rigid():
         cur = q[rigid].astype(float)
-        r, c = kabsch(rest, cur)
+        r, c = fit_rigid(rest, cur)
         rel = rest @ r.T
         v, w = _rigid_fit_velocity(rel, qd[rigid].astype(float))
         q[rigid] = (rel + c).astype(np.float32)
@@ -380,7 +360,7 @@ def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progr
     def record(k: int):
         p = q.copy()
         if len(rigid):
-            r, c = kabsch(rest, p[rigid].astype(float))
+            r, c = fit_rigid(rest, p[rigid].astype(float))
             p[rigid] = (rest @ r.T + c).astype(np.float32)
         positions[k] = p
 

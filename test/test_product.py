@@ -1,0 +1,52 @@
+"""The product as shipped: the predictor starts with no parameters at all (bundled
+RiceGrip checkpoint and bag), and a shipped bag replayed live through the node scores
+the same as the offline replay of the same rollout code."""
+from pathlib import Path
+
+import numpy as np
+
+from ros_helpers import NodeProcess, Probe, claim_domain_id
+from tie_ros import checkpoint
+from tie_ros.bags import read_episode
+from tie_ros.cloud import unpack_cloud
+from tie_ros.evaluate import EpisodeSource, evaluate_offline, evaluate_live
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED_BAG = REPO / "bags" / "rice_grip"
+
+
+def test_every_base_domain_has_a_shipped_checkpoint():
+    names = checkpoint.shipped_names()
+    for domain in ("fluid_fall", "fluid_shake", "rice_grip", "box_bath"):
+        assert f"{domain}_tie_plus" in names
+        payload = checkpoint.load(f"{domain}_tie_plus")
+        assert payload["model_config"]["abstract_particles"] and "optimizer" not in payload
+        checkpoint.build(payload)
+
+
+def test_predictor_runs_with_no_parameters(tmp_path):
+    probe = Probe()
+    node = NodeProcess("predictor", tmp_path)
+    try:
+        assert probe.wait_connected(timeout=60), node.output()
+        assert probe.spin_until(lambda: len(probe.particles) >= 3, 60), node.output()
+        episode, _ = read_episode(SHIPPED_BAG)
+        pos, vel, material = unpack_cloud(probe.particles[-1], require_velocity=True, require_material=True)
+        assert pos.shape == (episode.num_particles, 3) and np.isfinite(pos).all()
+        assert probe.spin_until(lambda: probe.latest_diagnostics().get("model") == "rice_grip_tie_plus", 10)
+    finally:
+        assert node.stop() == 0, node.output()
+        probe.close()
+
+
+def test_offline_and_live_replay_agree_on_a_shipped_bag():
+    claim_domain_id()
+    payload = checkpoint.load("rice_grip_tie_plus")
+    episode, _ = read_episode(SHIPPED_BAG)
+    source = EpisodeSource("rice_grip", episode, str(SHIPPED_BAG))
+    offline, offline_p = evaluate_offline(payload, source, steps=8)
+    live, live_p = evaluate_live(payload, source, steps=8)
+    assert live_p.shape == offline_p.shape == (9, episode.num_particles, 3)
+    np.testing.assert_allclose(live_p, offline_p, atol=1e-4)  # float32 clouds vs float64 in-process
+    assert abs(live["position_m3se"] - offline["position_m3se"]) <= 1e-3 * offline["position_m3se"] + 1e-9
+    assert live["latency_ms_median"] > 0
