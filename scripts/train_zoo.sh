@@ -3,10 +3,12 @@
 # each, the machine has 2 cores). Every run gets the same budget: MINUTES of wall time,
 # batch 4, Adam 8e-4 with the paper's plateau schedule, validation every 150 steps.
 #   MINUTES=15 scripts/train_zoo.sh            (datasets in data/<domain>, runs in runs/)
+#   LANE_A="fluid_shake:tie_plus_small" LANE_B=none scripts/train_zoo.sh   (one lane, one job)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MINUTES=${MINUTES:-15}
 run() {  # domain config
+  [ "$1" = none ] && return
   local out="runs/$1_$2"
   until [ -f "data/$1/dataset.json" ]; do sleep 20; done
   if [ -f "$out/last.pt" ]; then echo "skip $out (exists)"; return; fi
