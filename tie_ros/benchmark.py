@@ -2,6 +2,9 @@
 
     benchmark models    ms/step of TIE+, TIE, Transformer, GNS and the dense-mask reference
                         on a 1024-particle BoxBath-like scene; peak memory at 1k/4k/16k
+    benchmark scaling   cost vs interactions (paper Fig. 3): training ms/iter at batch 1 and 4 and
+                        inference ms/step at 1k..16k particles, TIE+ vs GNS vs the dense reference;
+                        writes docs/cost_vs_interactions.{png,csv} (options: benchmark scaling --help)
     benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
                         step time at 250/1000/4000 particles, and a 100-step preview
 
@@ -19,6 +22,8 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="what", required=True)
     sub.add_parser("models", help="model cost side by side (extra options: benchmark models -- --help)",
                    add_help=False)
+    sub.add_parser("scaling", help="cost vs interactions, up to 16k particles (options: benchmark scaling --help)",
+                   add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
     node.add_argument("--checkpoint", default="rice_grip_tie_plus")
     node.add_argument("--sizes", default="250,1000,4000", help="particle counts, comma-separated")
@@ -28,6 +33,9 @@ def main(argv=None) -> int:
     if args.what == "models":
         from tie_ros import bench_models
         return bench_models.main([a for a in rest if a != "--"]) or 0
+    if args.what == "scaling":
+        from tie_ros import bench_scaling
+        return bench_scaling.main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     from tie_ros import bench_node

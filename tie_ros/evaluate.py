@@ -84,6 +84,7 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
     lower, upper = true_p.min(axis=(0, 1)), true_p.max(axis=(0, 1))
     threshold = (10 * spacing) ** 2   # mean particle off by 10 spacings: the twin is no longer useful
     fail_step, fail_why = metrics.failure_step(pred_p, true_p, material, (lower, upper), spacing, threshold)
+    last_finite = bool(np.isfinite(pred_p[-1]).all())
     out = {
         "frames": len(pred_p),
         "particles": episode.num_particles,
@@ -91,8 +92,9 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
         "velocity_m3se": metrics.m3se(pred_v[1:], true_v[1:], material),
         "position_mse_per_material": metrics.per_material_mse(pred_p[1:], true_p[1:], material, names),
         **{f"position_{k}": v for k, v in metrics.horizon_errors(per_step).items()},
-        "chamfer_last": metrics.chamfer(pred_p[-1], true_p[-1]),
-        "emd_last": metrics.emd(pred_p[-1], true_p[-1]) if episode.num_particles <= 3000 else None,
+        # distances need a finite last frame (a diverged rollout has none: None)
+        "chamfer_last": metrics.chamfer(pred_p[-1], true_p[-1]) if last_finite else None,
+        "emd_last": metrics.emd(pred_p[-1], true_p[-1]) if last_finite and episode.num_particles <= 3000 else None,
         "kinetic_energy_error": metrics.kinetic_energy_error(pred_v, true_v),
         "finite": bool(np.isfinite(pred_p).all()),
         "failure_step": fail_step,
@@ -104,7 +106,9 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
     rigid = [k for k, m in enumerate(episode.materials) if m.kind == "rigid" and (material == k).any()]
     if rigid:
         members = material == rigid[0]
-        out["rigid_shape_error"] = metrics.rigid_shape_error(pred_p[:, members], true_p[0, members])
+        ok = np.isfinite(pred_p[:, members]).all(axis=(1, 2))   # the rigid fit needs finite frames
+        out["rigid_shape_error"] = (metrics.rigid_shape_error(pred_p[ok][:, members], true_p[0, members])
+                                    if ok.any() else None)
         out["rigid_centre_error"] = float(np.mean(np.linalg.norm(
             pred_p[1:, members].mean(1) - true_p[1:, members].mean(1), axis=-1)))
     out["per_step_m3se"] = per_step.tolist()
