@@ -419,6 +419,26 @@ def budget_sentences(where: str, entries: list[Entry]) -> list[str]:
     return []
 
 
+def case_legend(r: dict) -> str:
+    """What a stability case did, from the parameters stored with its row."""
+    d = r.get("detail") or {}
+    if r["case"] == "long_3x":
+        return (f"teacher run of {d.get('frames')} frames (training episodes: {d.get('training_frames')}), same scene "
+                f"config, seed {d.get('seed')}; scripted motions end where training episodes end (FluidShake keeps "
+                "shaking)")
+    if r["case"] in ("fast_container", "gripper_out_of_range"):
+        return f"teacher run with scene overrides {json.dumps(d.get('overrides'))}, source `{_shown(r['source'], REPO)}`"
+    if r["case"] == "pose_noise":
+        return (f"Gaussian noise on every streamed pose after frame 0: {d.get('std_position_m')} m per axis, "
+                f"{d.get('std_angle_deg')} deg about a random axis; truth = the clean bag")
+    if r["case"] == "dropped_inputs":
+        how = ("the last received pose is held" if d.get("policy") == "hold" else
+               "the predictor's input policy (tie_ros.twin.PoseTrack: interpolate, extrapolate up to 0.1 s, then hold)")
+        return (f"{100 * d.get('fraction', 0):g}% of the pose frames after frame 0 never arrive; {how}"
+                + ("; this domain's poses never change, so nothing is lost" if d.get("static") else ""))
+    return r["case"]
+
+
 def build_markdown(ctx: dict) -> str:
     entries: list[Entry] = ctx["entries"]
     test = ctx["test"]                      # entry name -> rows
@@ -555,8 +575,13 @@ def build_markdown(ctx: dict) -> str:
           "Error = position M3SE over the rolled-out frames (NaN once non-finite; then the error over the finite "
           "frames is given in brackets). Failure = first step where the rollout is non-finite, a particle leaves the "
           "truth's bounding box by 2 spacings, the mean nearest-neighbour distance leaves [0.25, 4] x the truth's, "
-          "or the frame's M3SE exceeds (10 spacings)² (tie_ros.metrics.failure_step). Cases: see "
-          "tie_ros/stability.py.", ""]
+          "or the frame's M3SE exceeds (10 spacings)² (tie_ros.metrics.failure_step). Cases (tie_ros/stability.py):", ""]
+    legend = {}
+    for e in entries:
+        for r in stab.get(e.name, []):
+            if r["case"] != "variant" and r["label"] not in legend:
+                legend[r["label"]] = case_legend(r)
+    L += [f"- {k}: {v}" for k, v in legend.items()] + [""]
     rows4, stab_groups = [], {}
     for e in entries:
         for r in stab.get(e.name, []):

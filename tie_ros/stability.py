@@ -213,6 +213,13 @@ def teacher_episode(scene: str, overrides: dict | None, seed: int, frames: int |
 
 # ----------------------------------------------------------------- building the suite
 
+def inputs_static(episode: Episode) -> bool:
+    """True when no container or gripper pose changes over the episode (dropping such
+    messages cannot change what the twin sees)."""
+    return bool(np.ptp(episode.container_poses, axis=0).max() == 0
+                and (episode.gripper_poses.size == 0 or np.ptp(episode.gripper_poses, axis=0).max() == 0))
+
+
 def build_cases(domain: str, cases=CASES, bag: Episode | None = None, bag_path: str = "",
                 bags_root: Path = REPO / "bags", cache: Path = CACHE, seed: int = HELD_OUT_SEED,
                 noise_position: float = 1e-3, noise_angle_deg: float = 0.5, drop_fraction: float = 0.3,
@@ -258,10 +265,12 @@ def build_cases(domain: str, cases=CASES, bag: Episode | None = None, bag_path: 
         out.append(Case("pose_noise", domain, f"pose noise {1000 * noise_position:g} mm / {noise_angle_deg:g} deg",
                         noisy, bag_path, {"std_position_m": noise_position, "std_angle_deg": noise_angle_deg}))
     if "dropped_inputs" in cases:
+        static = inputs_static(bag)
         for policy in drop_policies:
             dropped = drop_pose_messages(bag, drop_fraction, seed=2, policy=policy)
-            out.append(Case("dropped_inputs", domain, f"{100 * drop_fraction:g}% poses dropped ({policy})",
-                            dropped, bag_path, {"fraction": drop_fraction, "policy": policy}))
+            out.append(Case("dropped_inputs", domain, f"{100 * drop_fraction:g}% poses dropped ({policy})"
+                            + (", static poses" if static else ""),
+                            dropped, bag_path, {"fraction": drop_fraction, "policy": policy, "static": static}))
     return out
 
 
