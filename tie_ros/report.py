@@ -264,9 +264,14 @@ def table(header: list[str], rows: list[list]) -> list[str]:
     return out
 
 
+def rank(x) -> float:
+    """A value for comparisons: None and NaN (a diverged rollout) rank worst."""
+    return math.inf if x is None or not math.isfinite(x) else float(x)
+
+
 def pct(a: float, b: float) -> str:
     """How much lower b is than a, in words."""
-    if a is None or b is None or a <= 0:
+    if rank(a) == math.inf or rank(b) == math.inf or a <= 0:
         return ""
     return f"{100 * (a - b) / a:.0f}% lower" if b < a else f"{b / a:.2g}x higher"
 
@@ -332,7 +337,8 @@ def plot_errors(path: Path, domain: str, summaries: list[Summary], long_rows: di
                             label=s.entry.label)
             if row["failure_step"] is not None:
                 t = min(row["failure_step"], len(curve) - 1)
-                y = curve[t] if math.isfinite(curve[t]) else np.nanmax(curve[np.isfinite(curve)])
+                y = curve[t] if math.isfinite(curve[t]) else (curve[np.isfinite(curve)].max()
+                                                              if np.isfinite(curve).any() else 1.0)
                 axes[0, 1].plot([t], [max(y, 1e-12)], "x", color=colour, markersize=10, mew=2)
     axes[0, 0].set_title(f"{TITLES[domain]}: test episodes (x = failure)", fontsize=10)
     if long_rows:
@@ -388,12 +394,11 @@ def loss_sentences(where: str, summaries: list[Summary]) -> list[str]:
     out = []
     for key, what in (("position_m3se", "rollout M3SE"), ("one_step_m3se", "one-step M3SE")):
         a = mean(ours.values(key))
-        better = [(s, mean(s.values(key))) for s in others if mean(s.values(key)) is not None and a is not None
-                  and mean(s.values(key)) < a]
         if a is None:
             continue
+        better = [(s, mean(s.values(key))) for s in others if rank(mean(s.values(key))) < rank(a)]
         if better:
-            names = ", ".join(f"{s.entry.label} ({sci(v)}, {pct(a, v)}"
+            names = ", ".join(f"{s.entry.label} ({sci(v)}" + (f", {pct(a, v)}" if pct(a, v) else "")
                               + ("; per-episode ranges overlap" if key == "position_m3se" and overlap(ours, s) else "")
                               + ")" for s, v in better)
             out.append(f"{where}: **TIE+ loses on {what}** ({sci(a)}) to {names}.")
@@ -405,17 +410,21 @@ def loss_sentences(where: str, summaries: list[Summary]) -> list[str]:
                    + ", ".join(f"{s.entry.label} ({s.ms:.1f} ms/step)" for s in faster) + ".")
     elif ours.ms is not None:
         out.append(f"{where}: TIE+ is the fastest per step ({ours.ms:.1f} ms/step).")
-    if ours.failures:
-        out.append(f"{where}: TIE+ failed on {ours.failures} of {len(ours.rows)} episode(s).")
+    if any(s.failures for s in summaries):
+        out.append(f"{where}: failed rollouts (metrics.failure_step): "
+                   + ", ".join(f"{s.entry.label} {s.failures}/{len(s.rows)}" for s in summaries) + ".")
     return out
 
 
 def budget_sentences(where: str, entries: list[Entry]) -> list[str]:
+    """Whether the models of one domain had comparable training, from their checkpoints."""
     steps = {e.label: e.budget_facts.get("step") for e in entries if e.budget_facts.get("step") is not None}
+    minutes = {e.budget_facts.get("max_minutes") for e in entries}
     if len(set(steps.values())) > 1:
-        return [f"{where}: the checkpoints did not get the same number of optimiser steps ("
-                + ", ".join(f"{k}: {v}" for k, v in steps.items())
-                + "): same wall-time budget, different step costs; compare with that in mind."]
+        budget = (f"the same wall-time budget ({next(iter(minutes)):g} min)" if len(minutes) == 1 and None not in minutes
+                  and next(iter(minutes)) else "different or unrecorded wall-time budgets")
+        return [f"{where}: the checkpoints had {budget} but reached different numbers of optimiser steps ("
+                + ", ".join(f"{k}: {v}" for k, v in steps.items()) + ")."]
     return []
 
 
@@ -526,7 +535,8 @@ def build_markdown(ctx: dict) -> str:
                     for t in test.get(e.name, []) if len(t["per_step_m3se"]) > n]
             b = mean(base)
             rows2.append([r["label"], TITLES[e.domain], e.label, r["particles"], n, sci(r["position_m3se"]),
-                          sci(b), ("n/a" if b is None or not r["position_m3se"] else f"{r['position_m3se'] / b:.3g}x"),
+                          sci(b), ("n/a" if rank(b) == math.inf or rank(r["position_m3se"]) == math.inf or b == 0
+                               else f"{r['position_m3se'] / b:.3g}x"),
                           r["failure_step"] if r["failure_step"] is not None else "none",
                           "yes" if r["finite"] else "**no**"])
             var_summaries.setdefault(r["label"], []).append(Summary(e, [r]))
@@ -556,12 +566,12 @@ def build_markdown(ctx: dict) -> str:
     letters = [x for x in "ABCD" if x in abl]
     for prev, cur in zip(letters, letters[1:]):
         a, b = abl[prev].rollout, abl[cur].rollout
-        if a is not None and b is not None:
+        if rank(a) < math.inf and rank(b) < math.inf:
             change = "lowers" if b < a else "**raises**"
             s3.append(f"{prev} -> {cur}: rollout M3SE {sci(a)} -> {sci(b)} ({change} it, {pct(a, b)}"
                       + ("; per-episode ranges overlap" if overlap(abl[prev], abl[cur]) else "") + ").")
     if "D" in abl and len(abl) > 1:
-        best = min(abl.items(), key=lambda kv: kv[1].rollout if kv[1].rollout is not None else math.inf)
+        best = min(abl.items(), key=lambda kv: rank(kv[1].rollout))
         if best[0] != "D":
             s3.append(f"**TIE+ (D) is not the best configuration on FluidShake**: {best[0]} "
                       f"({best[1].entry.label}) has the lowest rollout M3SE ({sci(best[1].rollout)} vs {sci(abl['D'].rollout)}).")
@@ -613,7 +623,7 @@ def build_markdown(ctx: dict) -> str:
                 if r2["failure_step"] is None and r["failure_step"] is not None:
                     s4.append(f"{TITLES[d]}, {label}: {e2.label} does not fail where TIE+ does.")
                 a, b = r["position_m3se"], r2["position_m3se"]
-                if a is not None and b is not None and math.isfinite(b) and (not math.isfinite(a) or b < a):
+                if rank(b) < rank(a):
                     s4.append(f"{TITLES[d]}, {label}: **TIE+ loses** to {e2.label} ({sci(a)} vs {sci(b)}).")
     clean = {}
     for e in entries:
