@@ -36,7 +36,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from tie_ros.bench_models import MATERIALS, S, STATS, boxbath_scene
