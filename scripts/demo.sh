@@ -5,7 +5,7 @@
 # score what it publishes against the bag's ground truth (rate, step time, error, picture).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source install/setup.bash
+set +u; source install/setup.bash; set -u  # colcon's setup scripts read unset variables
 python=.venv/bin/python
 prefix=$($python -c "from ament_index_python.packages import get_package_prefix as p; print(p('tie_ros'))")
 out=out/demo

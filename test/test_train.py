@@ -14,7 +14,7 @@ from tie_ros.configs import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
-        "steps_per_epoch=3", "valid_samples=8", "threads=1"]
+        "steps_per_epoch=3", "valid_samples=8", "threads=1", "valid_rollouts=1", "valid_rollout_steps=3"]
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +45,9 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     assert any(k.startswith("abstract") or "abstract" in k for k in payload["state_dict"])
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("epoch,") and len(log) == 3
+    assert log[0].endswith("valid_rollout_m3se") and float(log[1].split(",")[-1]) >= 0
+    ranked = checkpoint.load(tmp_path / "run" / "best_rollout.pt")  # checkpoints ranked by validation rollouts too
+    assert ranked["metrics"]["valid_rollout_m3se"] >= 0
 
 
 def test_same_seed_same_weights(dataset, tmp_path):

@@ -26,7 +26,9 @@ import torch
 from tie_ros import checkpoint
 from tie_ros.configs import ConfigError, from_dict, parse_overrides, read_mapping
 from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch, normalise_target
-from tie_ros.rollout import KinematicGeometry, history_length, kinematic_near, state_from_episode
+from tie_ros.metrics import m3se
+from tie_ros.rollout import (KinematicGeometry, Simulator, history_length, kinematic_near, rollout,
+                             state_from_episode)
 
 
 @dataclass
@@ -49,6 +51,8 @@ class TrainConfig:
     threads: int = 0                  # torch CPU threads (0: torch's default)
     resume: str = ""                  # path to a last.pt to continue from
     log_every: int = 20
+    valid_rollouts: int = 2           # validation episodes rolled out each epoch (0: off)
+    valid_rollout_steps: int = 60     # steps per validation rollout; best_rollout.pt keeps the best
 
 
 class FrameSampler:
@@ -95,6 +99,20 @@ def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_m
     target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
     prediction = model(batch)
     return torch.mean((prediction - target) ** 2)
+
+
+def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, radius, steps, count) -> float:
+    """Mean position M3SE of rollouts from frame 0 of the first `count` episodes: one-step
+    loss alone picks models that drift, so checkpoints are also ranked by this."""
+    errors = []
+    for episode, geometry in list(zip(sampler.episodes, sampler.geometry))[:count]:
+        sim = Simulator(model=model, model_config=model_config, stats=stats,
+                        material_names=[m.name for m in materials], material_kinds=[m.kind for m in materials],
+                        geometry=geometry, dt=episode.dt, radius=radius, device=str(next(model.parameters()).device))
+        positions, _ = rollout(sim, episode, steps=steps)
+        true = episode.positions[: len(positions)]
+        errors.append(m3se(np.nan_to_num(positions[1:], nan=1e3), true[1:], episode.particle_material))
+    return float(np.mean(errors)) if errors else math.nan
 
 
 def apply_overrides(raw: dict) -> dict:
@@ -192,7 +210,7 @@ def train(cfg: TrainConfig) -> dict:
     ddp_model = dist.wrap(model)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
-    epoch, step, best, elapsed_before = 0, 0, math.inf, 0.0
+    epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
     rng = np.random.default_rng(cfg.seed * 1000 + dist.rank)
     if cfg.resume:
         state = checkpoint.load(cfg.resume)
@@ -200,13 +218,14 @@ def train(cfg: TrainConfig) -> dict:
         optimiser.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         epoch, step, best = state["epoch"], state["step"], state["best_valid"]
+        best_rollout = state.get("best_rollout", math.inf)
         elapsed_before = state.get("train_seconds", 0.0)
         rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.csv"
     if dist.main and not log_path.exists():
-        log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr\n")
+        log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
     summary = {
         "dataset": str(cfg.data),
         "train_episodes": len(train_set.episodes), "valid_episodes": len(valid_set.episodes),
@@ -216,13 +235,14 @@ def train(cfg: TrainConfig) -> dict:
     started = time.perf_counter() - elapsed_before
     budget_hit = False
 
-    def save(name: str, valid_loss: float, train_loss: float):
+    def save(name: str, valid_loss: float, train_loss: float, valid_rollout: float):
         checkpoint.save(out / name, model=model, model_config=model_config, materials=materials,
                         domain=info.get("domain", ""), dt=info["dt"], radius=radius, spacing=info["spacing"],
                         stats=stats, train_config=cfg, data_summary=summary,
-                        metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step},
+                        metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
+                                 "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
                         extra={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
-                               "epoch": epoch, "step": step, "best_valid": best,
+                               "epoch": epoch, "step": step, "best_valid": best, "best_rollout": best_rollout,
                                "train_seconds": time.perf_counter() - started})
 
     while epoch < cfg.epochs and not budget_hit:
@@ -254,6 +274,9 @@ def train(cfg: TrainConfig) -> dict:
             valid_losses = [float(batch_loss(model, valid_set, valid_indices[j:j + cfg.batch_size], stats,
                                              model_config, len(materials), device, None).item())
                             for j in range(0, len(valid_indices), cfg.batch_size)]
+            valid_rollout = (rollout_error(model, valid_set, stats, model_config, materials, radius,
+                                           cfg.valid_rollout_steps, cfg.valid_rollouts)
+                             if cfg.valid_rollouts and dist.main else math.nan)
         valid_loss = dist.mean(float(np.mean(valid_losses)))
         train_loss = dist.mean(float(np.mean(losses)) if losses else math.nan)
         scheduler.step(valid_loss)
@@ -262,13 +285,18 @@ def train(cfg: TrainConfig) -> dict:
             seconds = time.perf_counter() - started
             lr = optimiser.param_groups[0]["lr"]
             with log_path.open("a") as log:
-                log.write(f"{epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g}\n")
-            print(f"epoch {epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  lr {lr:.2e}  "
-                  f"{step} steps  {seconds / 60:.1f} min", file=sys.stderr)
+                log.write(f"{epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
+                          f"{valid_rollout:.6g}\n")
+            print(f"epoch {epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  "
+                  f"valid rollout M3SE {valid_rollout:.3g}  lr {lr:.2e}  {step} steps  {seconds / 60:.1f} min",
+                  file=sys.stderr)
             if valid_loss < best:
                 best = valid_loss
-                save("best.pt", valid_loss, train_loss)
-            save("last.pt", valid_loss, train_loss)
+                save("best.pt", valid_loss, train_loss, valid_rollout)
+            if valid_rollout < best_rollout:
+                best_rollout = valid_rollout
+                save("best_rollout.pt", valid_loss, train_loss, valid_rollout)
+            save("last.pt", valid_loss, train_loss, valid_rollout)
     dist.close()
     return {"best_valid": best, "steps": step, "epochs": epoch, "seconds": time.perf_counter() - started}
 
