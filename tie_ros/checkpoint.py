@@ -131,7 +131,8 @@ def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     optimiser and scheduler state that only resuming needs."""
     payload = load(source)
     payload.pop("path")
-    payload["metrics"] = {**payload.get("metrics", {}), "train_seconds": payload.get("train_seconds")}
+    if "train_seconds" in payload:
+        payload["metrics"] = {**payload.get("metrics", {}), "train_seconds": payload["train_seconds"]}
     for key in TRAINING_STATE:
         payload.pop(key, None)
     target = Path(target)
