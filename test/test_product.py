@@ -33,7 +33,8 @@ def test_predictor_runs_with_no_parameters(tmp_path):
         episode, _ = read_episode(SHIPPED_BAG)
         pos, vel, material = unpack_cloud(probe.particles[-1], require_velocity=True, require_material=True)
         assert pos.shape == (episode.num_particles, 3) and np.isfinite(pos).all()
-        assert probe.spin_until(lambda: probe.latest_diagnostics().get("model") == "rice_grip_tie_plus", 10)
+        assert probe.spin_until(lambda: probe.latest_diagnostics().get("model") == "rice_grip_tie_plus", 10), \
+            probe.latest_diagnostics()
     finally:
         assert node.stop() == 0, node.output()
         probe.close()

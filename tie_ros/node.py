@@ -151,12 +151,19 @@ class PredictorNode(Node):
             raise StartupError(str(err)) from None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
+        # Stepping has its own callback group: a model slower than the rate keeps the tick
+        # timer always due, and in one group it would starve inputs, services and
+        # diagnostics. Callbacks that change the twin's state take _twin_lock.
+        self._step_group = MutuallyExclusiveCallbackGroup()
+        self._io_group = MutuallyExclusiveCallbackGroup()
         self._preview_group = MutuallyExclusiveCallbackGroup()
+        self._twin_lock = threading.Lock()
+        io = {"callback_group": self._io_group}
         sensor = qos_profile_sensor_data
         reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor)
-        self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor)
-        self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable)
+        self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor, **io)
+        self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor, **io)
+        self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable, **io)
         self.create_subscription(MultiDOFJointTrajectory, "~/preview/plan", self._on_plan,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE),
                                  callback_group=self._preview_group)
@@ -166,11 +173,11 @@ class PredictorNode(Node):
             QoSProfile(depth=PREVIEW_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
         self.preview_done_pub = self.create_publisher(String, "~/preview/done", QoSProfile(depth=10))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self._timer = self.create_timer(1.0 / self.p["rate_hz"], self._on_tick)
+        self.create_service(Trigger, "~/reset", self._on_reset, **io)
+        self._timer = self.create_timer(1.0 / self.p["rate_hz"], self._on_tick, callback_group=self._step_group)
         # diagnostics on the steady clock: reported even while a replayed /clock is paused
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+                          clock=Clock(clock_type=ClockType.STEADY_TIME), **io)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=True),
             post_callback=self._on_time_jump)
@@ -287,7 +294,8 @@ class PredictorNode(Node):
         twin = self.twin
         try:
             stamp, pos, vel, mat = rc.cloud_to_numpy(msg, self.p["frame_id"], twin.max_particles)
-            twin.set_state(pos, vel, mat, stamp=stamp)
+            with self._twin_lock:
+                twin.set_state(pos, vel, mat, stamp=stamp)
         except InputRejected as err:
             self._rejected(err, twin)
             return
@@ -297,7 +305,8 @@ class PredictorNode(Node):
 
     @guarded
     def _on_reset(self, request, response):
-        self.twin.reset()
+        with self._twin_lock:
+            self.twin.reset()
         self._halt_logged = False
         response.success = True
         response.message = f"reset to the initial state of {self.twin.scene_name} ({self.twin.num_particles} particles)"
@@ -307,7 +316,8 @@ class PredictorNode(Node):
     def _on_time_jump(self, jump):
         try:
             if jump.clock_change != 0 or jump.delta.nanoseconds < 0:  # noqa: PLR2004
-                self.twin.reset()
+                with self._twin_lock:
+                    self.twin.reset()
                 self._halt_logged = False
                 self._warn("time_jump", f"clock jumped back {-jump.delta.nanoseconds * 1e-9:.3f} s"
                            if jump.delta.nanoseconds < 0 else "clock type changed", "info")
@@ -319,8 +329,10 @@ class PredictorNode(Node):
     @guarded
     def _on_tick(self):
         twin = self.twin
+        now = self._now()  # read the clock outside the lock: jump callbacks take the lock too
         try:
-            states = twin.tick(self._now())
+            with self._twin_lock:
+                states = twin.tick(now)
         except Exception as err:  # noqa: BLE001 - a model error must not kill the node
             twin.events["step_error"] += 1
             twin.last_rejection = f"step failed: {type(err).__name__}: {err}"
@@ -406,7 +418,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-    executor = MultiThreadedExecutor(num_threads=2)
+    executor = MultiThreadedExecutor(num_threads=3)  # stepping, inputs/diagnostics, previews
     executor.add_node(node)
     try:
         executor.spin()
