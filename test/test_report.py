@@ -111,3 +111,15 @@ def test_bench_scaling_tiny(tmp_path):
     assert benchmark.main(["scaling", "--sizes", "32", "--models", "TIE+", "--repeats", "1",
                            "--out", str(tmp_path / "cli")]) == 0
     assert (tmp_path / "cli" / "cost_vs_interactions.json").is_file()
+
+
+def test_safe_rollout_equals_the_node_rollout(runs):
+    """The suite's stepping loop is rollout.rollout's (same Simulator.step) while finite."""
+    from tie_ros import checkpoint, stability
+    from tie_ros.bags import read_episode
+    from tie_ros.rollout import rollout
+    ep, _ = read_episode(report.REPO / "bags" / "rice_grip")
+    payload = checkpoint.load(runs / "runs" / "rice_grip_tie_plus_tiny" / "best.pt")
+    a, va = rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, steps=5)
+    b, vb, why = stability.safe_rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, 5)
+    assert why == "" and np.array_equal(a, b) and np.array_equal(va, vb)
