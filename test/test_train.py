@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -91,3 +92,20 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     payload = checkpoint.load(tmp_path / "ddp" / "last.pt")
     assert payload["metrics"]["step"] == 3
+
+
+def test_targets_are_normalised_to_unit_scale(dataset):
+    """The acceleration target (velocity change per frame) must be normalised with
+    statistics in the same units: on the training frames its std is about 1."""
+    from tie_ros.dataset import load_dataset
+    data = load_dataset(dataset)
+    cfg = train.load_config(None, str(dataset), TINY)
+    stats = train.model_stats(data.stats, data.info["dt"])
+    sampler = train.FrameSampler(data, data.split("train"), cfg.model, 0.05, 0.0)
+    targets = []
+    for k in range(len(sampler)):
+        scene, next_velocity = sampler.sample(k, None)
+        targets.append(train.normalise_target(torch.as_tensor(next_velocity), torch.as_tensor(scene.velocity_history[-1]),
+                                              stats, cfg.model).numpy())
+    std = np.concatenate(targets).std(axis=0)
+    assert np.all((std > 0.5) & (std < 2.0)), std

@@ -91,6 +91,16 @@ class FrameSampler:
         return scene, next_velocity
 
 
+def model_stats(dataset_stats: dict, dt: float) -> dict:
+    """The statistics the models normalise with. Datasets give accelerations in m/s^2;
+    the models' acceleration target is the velocity change over one frame (m/s), so
+    those statistics are scaled by dt (stored in this form in every checkpoint)."""
+    stats = {k: list(v) for k, v in dataset_stats.items()}
+    for key in ("acceleration_mean", "acceleration_std"):
+        stats[key] = [float(x) * dt for x in dataset_stats[key]]
+    return stats
+
+
 def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng):
     """MSE of the normalised target over the dynamic particles of the concatenated scenes."""
     scenes, next_velocities = zip(*(sampler.sample(int(k), rng) for k in indices))
@@ -198,7 +208,7 @@ def train(cfg: TrainConfig) -> dict:
     info = dataset.info
     radius = float(cfg.model.radius or info.get("radius") or 1.8 * info["spacing"])
     model_config = dataclasses.replace(cfg.model, radius=radius)
-    stats = dataset.stats
+    stats = model_stats(dataset.stats, info["dt"])
     materials = dataset.materials
     train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise)
     valid_names = dataset.split("valid") or dataset.split("train")[:1]
