@@ -41,7 +41,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     out = tmp_path / "docs"
     code = report.main(["--out", str(out), "--runs", str(runs / "runs"), "--domains", "rice_grip,fluid_shake",
                         "--data", str(runs / "nodata"), "--steps", "4", "--quick", "--one-step-frames", "2",
-                        "--cases", "variant,pose_noise,dropped_inputs"])
+                        "--cases", "variant,pose_noise,dropped_inputs", "--no-shipped"])
     assert code == 0
     text = (out / "RESULTS.md").read_text()
     assert text.startswith("# Results") and "python -m tie_ros.report --out" in text
@@ -49,7 +49,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
         assert f"## {heading}" in text, heading
     assert "TIE+ (tiny)" in text and "GNS (tiny)" in text
     assert "3 steps x batch 2 (epoch 1)" in text                 # budget read from the checkpoint
-    assert "not trained" in text and "fluid_shake_tie_plus_unfinished: no best.pt" in text
+    assert "not trained" in text and "fluid_shake_tie_plus_unfinished: no best_rollout.pt or best.pt" in text
     assert "rice_grip_large" in text                              # generalisation variant row
     assert "30% poses dropped (hold)" in text and "pose noise 1 mm" in text
     assert ("TIE+ loses on rollout M3SE" in text) or ("TIE+ has the lowest rollout M3SE" in text)
@@ -65,6 +65,20 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     # every M3SE in Table 1 is one of the numbers in results.json (no hand-typed values)
     tie = [r for r in data["rows"] if r["kind"] == "test" and r["checkpoint"] == "rice_grip_tie_plus_tiny"]
     assert report.sci(np.mean([r["position_m3se"] for r in tie])) in text
+
+
+def test_discovery_prefers_rollout_selected_checkpoints(runs):
+    entries, notes = report.discover([runs / "runs"], shipped=False)
+    assert {e.name for e in entries} == {"rice_grip_tie_plus_tiny", "rice_grip_gns_tiny"}
+    for e in entries:
+        run = runs / "runs" / e.name
+        expected = "best_rollout.pt" if (run / "best_rollout.pt").is_file() else "best.pt"
+        assert e.path.endswith(expected) and e.parameters > 0 and "steps x batch 2" in e.budget
+    assert any("unfinished" in n for n in notes)
+    only_best, _ = report.discover([runs / "runs"], files=("best.pt",), shipped=False)
+    assert all(e.path.endswith("best.pt") for e in only_best)
+    shipped = [e for e in report.discover([runs / "nothing"], shipped=True)[0]]
+    assert all(e.size == "shipped" and e.label.endswith("(shipped)") for e in shipped)
 
 
 def test_run_names_and_generated_sentences():

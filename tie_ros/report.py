@@ -4,9 +4,10 @@ pictures, all from one run.
     python -m tie_ros.report --out docs                 # the published results
     python -m tie_ros.report --out /tmp/r --quick       # a few minutes: shipped bags only, short rollouts
 
-Checkpoints are found by name: <runs>/<domain>_<model>[_<size>]/best.pt, e.g.
-runs/fluid_shake_tie_plus_small/best.pt (model: tie_plus, tie, implicit, transformer,
-gns; --runs may repeat). Test episodes per domain: the shipped bag bags/<domain> (held-
+Checkpoints are found by name: <runs>/<domain>_<model>[_<size>]/best_rollout.pt (the
+epoch with the best validation rollouts) or else best.pt, e.g. runs/fluid_shake_tie_plus_small/
+(model: tie_plus, tie, implicit, transformer, gns; --runs may repeat), plus the shipped
+tie_ros/checkpoints/<domain>_<model>.pt. Test episodes per domain: the shipped bag bags/<domain> (held-
 out seed 9000) and the first --test-episodes of the test split of data/<domain>.
 
 Every checkpoint is rolled out (tie_ros.stability.safe_rollout: rollout.Simulator.step,
@@ -92,7 +93,9 @@ def describe_budget(payload: dict) -> tuple[str, dict]:
     data = payload.get("data_summary") or {}
     facts = {"epoch": met.get("epoch", payload.get("epoch")), "step": met.get("step", payload.get("step")),
              "batch_size": tc.get("batch_size"), "max_minutes": tc.get("max_minutes"),
-             "train_seconds": payload.get("train_seconds"), "valid_loss": met.get("valid_loss"),
+             "train_seconds": payload.get("train_seconds") or met.get("train_seconds"),
+             "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
+             "valid_rollout_steps": met.get("valid_rollout_steps"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
              "threads": tc.get("threads"), "device": tc.get("device")}
     parts = []
@@ -104,6 +107,8 @@ def describe_budget(payload: dict) -> tuple[str, dict]:
         parts.append(f"budget {facts['max_minutes']:g} min")
     if facts["device"]:
         parts.append(f"{facts['device']}" + (f", {facts['threads']} thread(s)" if facts["threads"] else ""))
+    if facts["valid_rollout_m3se"] is not None:
+        parts.append(f"validation rollout M3SE {facts['valid_rollout_m3se']:.3g} over {facts['valid_rollout_steps']} steps")
     if facts["train_episodes"] is not None:
         parts.append(f"{facts['train_episodes']} train episodes / {facts['train_frames']} frames")
     return "; ".join(parts) or "not recorded", facts
@@ -116,8 +121,22 @@ def describe_arch(mc: dict) -> str:
             f"{mc.get('blocks')} blocks" + (", abstract particles" if mc.get("abstract_particles") else ""))
 
 
-def discover(runs_dirs: list[Path], domains=DOMAINS) -> tuple[list[Entry], list[str]]:
-    """Checkpoints <runs>/<domain>_<model>/best.pt, and notes on run folders without one."""
+CHECKPOINT_FILES = ("best_rollout.pt", "best.pt")   # preference order inside a run folder
+
+
+def _entry(domain, family, size, name, path: Path, payload) -> Entry:
+    budget, facts = describe_budget(payload)
+    params = sum(v.numel() for v in payload["state_dict"].values())
+    return Entry(domain, family, size, name, str(path), params, budget, facts,
+                 describe_arch(payload.get("model_config") or {}))
+
+
+def discover(runs_dirs: list[Path], domains=DOMAINS, files=CHECKPOINT_FILES,
+             shipped: bool = True) -> tuple[list[Entry], list[str]]:
+    """Checkpoints <runs>/<domain>_<model>[_<size>]/<file> (the first of `files` that exists:
+    best_rollout.pt is the epoch with the best validation rollouts, best.pt the best
+    one-step validation loss), the shipped ones (tie_ros/checkpoints/<domain>_<model>.pt)
+    when `shipped`, and notes on run folders without a checkpoint."""
     from tie_ros import checkpoint
     entries, notes = [], []
     for runs in runs_dirs:
@@ -128,21 +147,32 @@ def discover(runs_dirs: list[Path], domains=DOMAINS) -> tuple[list[Entry], list[
             parsed = parse_run_name(folder.name) if folder.is_dir() else None
             if parsed is None or parsed[0] not in domains:
                 continue
-            best = folder / "best.pt"
-            if not best.is_file():
-                notes.append(f"{folder}: no best.pt (training not finished or failed)")
+            found = next((folder / f for f in files if (folder / f).is_file()), None)
+            if found is None:
+                notes.append(f"{folder}: no {' or '.join(files)} (training not finished or failed)")
                 continue
             try:
-                payload = checkpoint.load(best)
+                payload = checkpoint.load(found)
             except checkpoint.CheckpointError as err:
-                notes.append(f"{best}: {err}")
+                notes.append(f"{found}: {err}")
                 continue
-            budget, facts = describe_budget(payload)
-            params = sum(v.numel() for k, v in payload["state_dict"].items())
-            entries.append(Entry(parsed[0], parsed[1], parsed[2], folder.name, str(best), params, budget, facts,
-                                 describe_arch(payload.get("model_config") or {})))
+            entries.append(_entry(*parsed, folder.name, found, payload))
+    if shipped:
+        seen = set()
+        for folder in checkpoint.shipped_dirs():
+            for path in sorted(Path(folder).glob("*.pt")) if Path(folder).is_dir() else []:
+                parsed = parse_run_name(path.stem)
+                if parsed is None or parsed[0] not in domains or path.stem in seen:
+                    continue
+                seen.add(path.stem)
+                try:
+                    payload = checkpoint.load(path)
+                except checkpoint.CheckpointError as err:
+                    notes.append(f"{path}: {err}")
+                    continue
+                entries.append(_entry(parsed[0], parsed[1], "shipped", f"{path.stem} (shipped)", path, payload))
     order = {f: i for i, f in enumerate(FAMILIES)}
-    entries.sort(key=lambda e: (DOMAINS.index(e.domain), order[e.family], e.parameters))
+    entries.sort(key=lambda e: (DOMAINS.index(e.domain), order[e.family], e.size == "shipped", e.parameters))
     return entries, notes
 
 
@@ -711,6 +741,9 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="evaluation processes in parallel (1 torch thread each)")
     parser.add_argument("--quick", action="store_true", help="shipped bags only, short rollouts, cached teacher runs only")
     parser.add_argument("--cache", type=Path, default=None, help="teacher-run cache (default data/stability)")
+    parser.add_argument("--checkpoint-files", default=",".join(CHECKPOINT_FILES),
+                        help="file names tried in each run folder, in order (default best_rollout.pt,best.pt)")
+    parser.add_argument("--no-shipped", action="store_true", help="leave out the shipped checkpoints")
     args = parser.parse_args(argv)
     from tie_ros import stability
     started_wall = time.perf_counter()
@@ -727,7 +760,7 @@ def main(argv=None) -> int:
     runs = args.runs or [REPO / "runs"]
     log = lambda m: print(f"report: {m}", file=sys.stderr, flush=True)  # noqa: E731
 
-    entries, notes = discover(runs, domains)
+    entries, notes = discover(runs, domains, tuple(args.checkpoint_files.split(",")), not args.no_shipped)
     log(f"{len(entries)} checkpoint(s): " + ", ".join(e.name for e in entries))
     jobs, sources_info = [], {}
     for d in domains:
