@@ -788,6 +788,12 @@ def main(argv=None) -> int:
             jobs.append({"name": e.name, "path": e.path, "domain": d, "sources": sources, "cases": built,
                          "steps": steps, "long_steps": None if steps is None else 3 * steps,
                          "one_step_frames": args.one_step_frames})
+    def cost(job):   # rough particle-steps, GNS steps cost more: start the longest jobs first
+        n = sum(s.episode.num_frames * s.episode.num_particles for s in job["sources"])
+        n += sum(c.episode.num_frames * c.episode.num_particles for c in job["cases"])
+        return n * (3 if "_gns" in job["name"] else 1)
+
+    jobs.sort(key=cost, reverse=True)
     log(f"{len(jobs)} evaluation job(s), {args.jobs} process(es)")
     results = []
     if args.jobs > 1 and len(jobs) > 1:
