@@ -194,8 +194,10 @@ def run(sizes: list[int], out: Path | None, repeats: int = 3, time_limit: float 
                     stop = f"stopped: over time limit ({ms / 1e3:.0f} s per call at {n} particles > {time_limit:g} s)"
                 del batch, batch1
                 gc.collect()
+        if out is not None:   # after every model: an interrupted run still leaves its numbers
+            write(out, rows, {**(meta or {}), "complete": False})
     if out is not None:
-        write(out, rows, meta or {})
+        write(out, rows, {**(meta or {}), "complete": True})
     return rows
 
 
