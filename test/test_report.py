@@ -100,7 +100,7 @@ def test_run_names_and_generated_sentences():
     faster = summary("gns", [9e-3, 9.5e-3], 5.0)
     text = " ".join(report.loss_sentences("FluidShake", [ours, faster]))
     assert "TIE+ has the lowest rollout M3SE" in text and "**TIE+ is slower** (10.0 ms/step)" in text
-    assert "only TIE+ (small) was trained" in report.loss_sentences("RiceGrip", [ours])[0]
+    assert "only TIE+ (TIE+ (small)) was evaluated" in report.loss_sentences("RiceGrip", [ours])[0]
     diverged = summary("tie_plus", [float("nan"), 1e-3], 10.0)   # a non-finite rollout ranks worst
     assert "**TIE+ loses on rollout M3SE** (NaN)" in " ".join(report.loss_sentences("X", [diverged, gns]))
 

@@ -416,11 +416,12 @@ def tie_plus_of(summaries: list[Summary]) -> Summary | None:
 def loss_sentences(where: str, summaries: list[Summary]) -> list[str]:
     """Generated comparisons of TIE+ with the other models of one domain (or variant)."""
     ours = tie_plus_of(summaries)
-    others = [s for s in summaries if s is not ours]
+    others = [s for s in summaries if s.entry.family != "tie_plus"]   # other TIE+ sizes are not rivals
     if ours is None:
         return [f"{where}: no TIE+ checkpoint, so no comparison with TIE+."] if summaries else []
     if not others:
-        return [f"{where}: only {ours.entry.label} was trained, so there is nothing to compare it with."]
+        return [f"{where}: only TIE+ ({', '.join(s.entry.label for s in summaries)}) was evaluated, so there is "
+                "no other method to compare it with."]
     out = []
     for key, what in (("position_m3se", "rollout M3SE"), ("one_step_m3se", "one-step M3SE")):
         a = mean(ours.values(key))
@@ -641,14 +642,14 @@ def build_markdown(ctx: dict) -> str:
     L += [""]
     s4 = []
     for (d, label), group in stab_groups.items():
-        ours = [(e, r) for e, r in group if e.family == "tie_plus"]
+        ours = [(e, r) for e, r in group if e.family == "tie_plus"][:1]
         for e, r in ours:
             if r["failure_step"] is not None:
                 s4.append(f"{TITLES[d]}, {label}: **TIE+ fails** at step {r['failure_step']} ({r['failure_reason']}).")
             if not r["finite"]:
                 s4.append(f"{TITLES[d]}, {label}: **TIE+ went non-finite** (at frame {r['finite_frames']}).")
             for e2, r2 in group:
-                if e2 is e:
+                if e2.family == "tie_plus":
                     continue
                 if r2["failure_step"] is None and r["failure_step"] is not None:
                     s4.append(f"{TITLES[d]}, {label}: {e2.label} does not fail where TIE+ does.")
