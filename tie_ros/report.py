@@ -745,6 +745,8 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint-files", default=",".join(CHECKPOINT_FILES),
                         help="file names tried in each run folder, in order (default best_rollout.pt,best.pt)")
     parser.add_argument("--no-shipped", action="store_true", help="leave out the shipped checkpoints")
+    parser.add_argument("--exclude", action="append", default=[],
+                        help="run folder name to leave out (e.g. one still training); repeatable")
     args = parser.parse_args(argv)
     from tie_ros import stability
     started_wall = time.perf_counter()
@@ -762,6 +764,10 @@ def main(argv=None) -> int:
     log = lambda m: print(f"report: {m}", file=sys.stderr, flush=True)  # noqa: E731
 
     entries, notes = discover(runs, domains, tuple(args.checkpoint_files.split(",")), not args.no_shipped)
+    for name in args.exclude:
+        if any(e.name == name for e in entries):
+            notes.append(f"{name}: left out of this report (--exclude)")
+    entries = [e for e in entries if e.name not in args.exclude]
     log(f"{len(entries)} checkpoint(s): " + ", ".join(e.name for e in entries))
     jobs, sources_info = [], {}
     for d in domains:
