@@ -131,6 +131,14 @@ def _entry(domain, family, size, name, path: Path, payload) -> Entry:
                  describe_arch(payload.get("model_config") or {}))
 
 
+def _same_weights(path: str, payload: dict) -> bool:
+    import torch
+    from tie_ros import checkpoint
+    other = checkpoint.load(path)["state_dict"]
+    mine = payload["state_dict"]
+    return other.keys() == mine.keys() and all(torch.equal(other[k], mine[k]) for k in mine)
+
+
 def discover(runs_dirs: list[Path], domains=DOMAINS, files=CHECKPOINT_FILES,
              shipped: bool = True) -> tuple[list[Entry], list[str]]:
     """Checkpoints <runs>/<domain>_<model>[_<size>]/<file> (the first of `files` that exists:
@@ -169,6 +177,11 @@ def discover(runs_dirs: list[Path], domains=DOMAINS, files=CHECKPOINT_FILES,
                     payload = checkpoint.load(path)
                 except checkpoint.CheckpointError as err:
                     notes.append(f"{path}: {err}")
+                    continue
+                same = next((e for e in entries if e.domain == parsed[0] and _same_weights(e.path, payload)), None)
+                if same is not None:   # an export of a run already found: evaluate it once
+                    notes.append(f"shipped {path.name} has the weights of {same.name} ({Path(same.path).name}): "
+                                 "evaluated once, under the run's name")
                     continue
                 entries.append(_entry(parsed[0], parsed[1], "shipped", f"{path.stem} (shipped)", path, payload))
     order = {f: i for i, f in enumerate(FAMILIES)}
