@@ -12,6 +12,7 @@ SOURCES := setup.py setup.cfg package.xml $(shell find tie_ros config bags resou
 export WARP_CACHE_PATH := $(CURDIR)/.cache/warp
 export ROS_LOG_DIR := $(CURDIR)/.cache/ros_log
 export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
+export PIP_CACHE_DIR := $(CURDIR)/.cache/pip
 export PYTHONDONTWRITEBYTECODE := 1
 
 .PHONY: setup demo test bench clean
