@@ -84,5 +84,8 @@ def simulate(cfg: SceneConfig, seed: int, num_frames: int | None = None, progres
     """Simulate one episode of `cfg` with randomisation from `seed`; returns an Episode."""
     if cfg.domain not in _MODULES:
         raise ConfigError(f"unknown domain {cfg.domain!r}; expected one of {', '.join(DOMAINS)}")
+    import numpy as np
+
+    from .common import run_setup
     module = importlib.import_module(f".{_MODULES[cfg.domain]}", __name__)
-    return module.simulate(cfg, int(seed), num_frames=num_frames, progress=progress)
+    return run_setup(cfg, module.build(cfg, np.random.default_rng(int(seed))), int(seed), num_frames, progress)

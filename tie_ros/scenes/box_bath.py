@@ -22,7 +22,7 @@ import dataclasses
 import numpy as np
 
 from ..episode import Material
-from .common import Setup, box_walls, lattice, quat_rotate, run_setup, uniform, yaw_quat
+from .common import Setup, box_walls, lattice, quat_rotate, uniform, yaw_quat
 
 MATERIALS = [Material("water", "fluid"), Material("rigid", "rigid")]
 SHAPES = ("cube", "ball", "lshape", "ring")
@@ -95,8 +95,3 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         params=params,
         wall_friction=float(cfg.wall_friction),
     )
-
-
-def simulate(cfg, seed: int, num_frames: int | None = None, progress=None):
-    rng = np.random.default_rng(seed)
-    return run_setup(cfg, build(cfg, rng), seed, num_frames, progress)

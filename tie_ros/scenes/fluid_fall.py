@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..episode import Material
-from .common import Setup, box_walls, run_setup, uniform
+from .common import Setup, box_walls, uniform
 
 MATERIALS = [Material("water", "fluid")]
 
@@ -63,8 +63,3 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         params=params,
         wall_friction=float(cfg.wall_friction),
     )
-
-
-def simulate(cfg, seed: int, num_frames: int | None = None, progress=None):
-    rng = np.random.default_rng(seed)
-    return run_setup(cfg, build(cfg, rng), seed, num_frames, progress)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..episode import Material
-from .common import Setup, box_walls, lattice, run_setup, sample_dims, uniform
+from .common import Setup, box_walls, lattice, sample_dims, uniform
 
 MATERIALS = [Material("water", "fluid")]
 
@@ -57,8 +57,3 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         params=params,
         wall_friction=float(cfg.wall_friction),
     )
-
-
-def simulate(cfg, seed: int, num_frames: int | None = None, progress=None):
-    rng = np.random.default_rng(seed)
-    return run_setup(cfg, build(cfg, rng), seed, num_frames, progress)

@@ -17,7 +17,7 @@ import dataclasses
 import numpy as np
 
 from ..episode import BoxShape, Material
-from .common import Setup, lattice, run_setup, sample_dims, uniform, yaw_quat
+from .common import Setup, lattice, sample_dims, uniform, yaw_quat
 
 MATERIALS = [Material("dough", "plastic")]
 
@@ -100,8 +100,3 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         wall_friction=float(cfg.wall_friction),
         gripper_friction=float(cfg.gripper_friction),
     )
-
-
-def simulate(cfg, seed: int, num_frames: int | None = None, progress=None):
-    rng = np.random.default_rng(seed)
-    return run_setup(cfg, build(cfg, rng), seed, num_frames, progress)
