@@ -122,3 +122,23 @@ def cloud_msg(ns, positions, velocities=None, material=None, frame_id="world"):
         stamp=T["builtin_interfaces/msg/Time"](sec=int(ns) // 10**9, nanosec=int(ns) % 10**9), frame_id=frame_id)
     return make_cloud(T["sensor_msgs/msg/PointCloud2"], T["sensor_msgs/msg/PointField"], header,
                       positions, velocities, material)
+
+
+def make_dataset(root) -> Path:
+    """Four small synthetic episodes written as real bags and converted by bag2data."""
+    from tie_ros import bag2data
+    from tie_ros.bags import write_episode_bag
+    root = Path(root)
+    (root / "bags").mkdir()
+    for i in range(4):
+        write_episode_bag(make_episode(frames=8, particles=30, seed=i), root / "bags" / f"ep{i}")
+    assert bag2data.main([str(root / "bags"), "-o", str(root / "data"), "--no-progress"]) == 0
+    return root / "data"
+
+
+def assert_picture(path, min_bytes: int = 10_000) -> None:
+    """A real, non-blank image file."""
+    from PIL import Image
+    path = Path(path)
+    assert path.is_file() and path.stat().st_size > min_bytes, path
+    assert np.asarray(Image.open(path).convert("L")).std() > 5, path

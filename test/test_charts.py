@@ -2,6 +2,7 @@
 import numpy as np
 from PIL import Image
 
+from conftest import assert_picture
 from tie_ros import charts
 
 
@@ -11,15 +12,9 @@ def _rollout(frames=12, n=60):
     return true, true + rng.normal(0, 0.005, size=true.shape), (np.arange(n) % 2)
 
 
-def _looks_like_a_picture(path, min_bytes=10_000):
-    assert path.is_file() and path.stat().st_size > min_bytes
-    image = np.asarray(Image.open(path).convert("L"))
-    assert image.std() > 5  # not a blank canvas
-
-
 def test_snapshots_and_animation(tmp_path):
     true, pred, material = _rollout()
-    _looks_like_a_picture(charts.snapshots(tmp_path / "snap.png", true, pred, material, title="t"))
+    assert_picture(charts.snapshots(tmp_path / "snap.png", true, pred, material, title="t"))
     gif = charts.animation(tmp_path / "a.gif", true, pred, material, every=4)
     assert Image.open(gif).n_frames == 3
 
@@ -27,7 +22,7 @@ def test_snapshots_and_animation(tmp_path):
 def test_speed_accuracy_and_cost_charts(tmp_path):
     rows = [{"family": f, "params": p, "ms_per_step": ms, "m3se": e}
             for f, p, ms, e in [("TIE+", 7.7e5, 20, 1e-3), ("TIE+", 2e5, 9, 2e-3), ("GNS", 7.7e5, 90, 2e-3)]]
-    _looks_like_a_picture(charts.speed_vs_accuracy(tmp_path / "sa.png", rows, "FluidShake"))
+    assert_picture(charts.speed_vs_accuracy(tmp_path / "sa.png", rows, "FluidShake"))
     cost = [{"model": m, "measure": "inference", "interactions": x, "ms": None if (m == "dense" and x > 1e5) else x / 1e3}
             for m in ("TIE+", "dense") for x in (1e4, 1e5, 1e6)]
-    _looks_like_a_picture(charts.cost_vs_interactions(tmp_path / "cost.png", cost))
+    assert_picture(charts.cost_vs_interactions(tmp_path / "cost.png", cost))

@@ -8,27 +8,17 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import make_episode
-from tie_ros import bag2data, bench_scaling, benchmark, report, train
-from tie_ros.bags import write_episode_bag
+from conftest import assert_picture, make_dataset
+from tie_ros import bench_scaling, benchmark, report, train
 
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
         "steps_per_epoch=3", "valid_samples=8", "threads=1", "epochs=1"]
 
 
-def _picture(path, min_bytes=10_000):
-    assert path.is_file() and path.stat().st_size > min_bytes, path
-    image = np.asarray(Image.open(path).convert("L"))
-    assert image.std() > 5, path
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    (root / "bags").mkdir()
-    for i in range(4):
-        write_episode_bag(make_episode(frames=8, particles=30, seed=i), root / "bags" / f"ep{i}")
-    assert bag2data.main([str(root / "bags"), "-o", str(root / "data"), "--no-progress"]) == 0
+    make_dataset(root)
     for name, extra in (("rice_grip_tie_plus_tiny", []),
                         ("rice_grip_gns_tiny", ["model.kind=gns", "model.gns_latent=16", "model.gns_steps=1"])):
         cfg = train.load_config(None, str(root / "data"), [f"out={root / 'runs' / name}", *TINY, *extra])
@@ -54,7 +44,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     assert "30% poses dropped (hold)" in text and "pose noise 1 mm" in text
     assert ("TIE+ loses on rollout M3SE" in text) or ("TIE+ has the lowest rollout M3SE" in text)
     for name in ("speed_vs_accuracy_rice_grip.png", "error_vs_step_rice_grip.png", "snapshots_rice_grip.png"):
-        _picture(out / name)
+        assert_picture(out / name)
     gif = Image.open(out / "rollout_rice_grip.gif")
     assert gif.n_frames >= 2 and (out / "rollout_rice_grip.gif").stat().st_size < report.GIF_LIMIT_BYTES
     data = json.loads((out / "results.json").read_text())
@@ -118,7 +108,7 @@ def test_bench_scaling_tiny(tmp_path):
     stopped = [r for r in rows if r["ms"] is None]
     assert stopped and all(r["status"].startswith("stopped: over memory limit") for r in stopped)
     assert any(r["model"] == bench_scaling.DENSE for r in stopped)
-    _picture(tmp_path / "cost_vs_interactions.png")
+    assert_picture(tmp_path / "cost_vs_interactions.png")
     with (tmp_path / "cost_vs_interactions.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 8
     # the benchmark executable's subcommand reaches it

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_episode
-from tie_ros import bag2data, checkpoint, train
-from tie_ros.bags import write_episode_bag
+from conftest import make_dataset
+from tie_ros import checkpoint, train
 from tie_ros.configs import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -20,12 +19,7 @@ TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "b
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train")
-    (root / "bags").mkdir()
-    for i in range(4):
-        write_episode_bag(make_episode(frames=8, particles=30, seed=i), root / "bags" / f"ep{i}")
-    assert bag2data.main([str(root / "bags"), "-o", str(root / "data"), "--no-progress"]) == 0
-    return root / "data"
+    return make_dataset(tmp_path_factory.mktemp("train"))
 
 
 def run_train(data, out, *extra):
