@@ -13,6 +13,7 @@ export WARP_CACHE_PATH := $(CURDIR)/.cache/warp
 export ROS_LOG_DIR := $(CURDIR)/.cache/ros_log
 export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
 export PIP_CACHE_DIR := $(CURDIR)/.cache/pip
+export NUMBA_CACHE_DIR := $(CURDIR)/.cache/numba
 export PYTHONDONTWRITEBYTECODE := 1
 
 .PHONY: setup demo test bench clean

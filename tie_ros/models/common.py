@@ -274,6 +274,9 @@ def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
     """Dispatch over the ELL rows and the remaining (abstract) receivers; rows that
     receive nothing get 0. kind: 'tie' | 'implicit' | 'transformer'; (a, b, c) are
     (q, r, s) or (q, k, v), each (M, H, d)."""
+    from . import kernels
+    if isinstance(g, kernels.CsrGraph):
+        return kernels.attention(kind, a, b, c, g, eps)
     M, H, d = a.shape
     parts, idx = [], []
     if g.K:

@@ -14,12 +14,15 @@ from __future__ import annotations
 import contextlib
 import re
 
+import numpy as np
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import kernels
 from .batch import ABSTRACT, StepBatch
-from .common import (EllGraph, dense_dot_attention, dense_implicit_attention,
+from .common import (EllGraph, _version, dense_dot_attention, dense_implicit_attention,
                      graph_attention, linear, mlp)
 from .config import ModelConfig
 
@@ -98,6 +101,56 @@ class TIEBlock(nn.Module):
         v = self.ln2(v + linear(self.ffn[2], h, lp).float())
         return v, r, s
 
+    # ---- fused CPU inference (implicit-edge modes): GEMMs in torch, the rest in numba
+
+    def fast_params(self, bf16: bool) -> dict:
+        """Weights for forward_fast, cached until a parameter changes: GEMM weights in
+        the GEMM dtype, the per-channel affine folded into the output projection."""
+        key = (bf16,) + tuple(_version(p) for p in self.parameters())
+        cache = getattr(self, "_fast_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        dt = torch.bfloat16 if bf16 else torch.float32
+        f32 = lambda t: t.detach().float().contiguous().numpy()  # noqa: E731
+        with torch.no_grad():
+            pw = self.proj.weight
+            P = dict(w_qrs=self.w_qrs.weight.to(dt), w_m=self.w_m.weight.to(dt),
+                     w_proj=(pw * self.affine_w).to(dt), b_proj=f32(pw @ self.affine_b + self.proj.bias),
+                     w1=self.ffn[0].weight.to(dt), b1=f32(self.ffn[0].bias),
+                     w2=self.ffn[2].weight.to(dt), b2=f32(self.ffn[2].bias),
+                     b_rs=f32(self.b_rs), ln1=(f32(self.ln1.weight), f32(self.ln1.bias)),
+                     ln2=(f32(self.ln2.weight), f32(self.ln2.bias)),
+                     ln_rs=(np.stack([f32(self.ln_r.weight), f32(self.ln_r.bias),
+                                      f32(self.ln_s.weight), f32(self.ln_s.bias)])
+                            if self.cfg.rs_layernorm else np.empty((0, self.cfg.hidden), np.float32)))
+        object.__setattr__(self, "_fast_cache", (key, P))
+        return P
+
+    def forward_fast(self, v, vg, r, s, rsg, graph):
+        """Same block as forward() without autograd: v, r, s float32 (updated in place),
+        vg = v and rsg = [r; s] in the GEMM dtype (updated in place)."""
+        P = self.fast_params(vg.dtype == torch.bfloat16)
+        M, D = v.shape
+        H = self.heads
+        a = kernels.as_array
+        qrs = F.linear(vg, P["w_qrs"])
+        m = F.linear(rsg, P["w_m"])
+        q = np.empty((M, D), np.float32)
+        rn, sn = r.numpy(), s.numpy()
+        rows = graph.row_slices
+        kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
+                         np.float32(1e-5))
+        att = torch.empty(M, D, dtype=vg.dtype)
+        kernels.attention_into(self.mode, q.reshape(M, H, -1), rn.reshape(M, H, -1), sn.reshape(M, H, -1),
+                               graph, self.cfg.eps, a(att))
+        vn = v.numpy()
+        kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
+                         *P["ln1"], np.float32(self.ln1.eps), a(vg))
+        h = F.linear(vg, P["w1"])
+        kernels.run_rows(kernels.bias_relu, rows, a(h), P["b1"])
+        kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(h, P["w2"])), P["b2"],
+                         *P["ln2"], np.float32(self.ln2.eps), a(vg))
+
 
 class TIE(nn.Module):
     def __init__(self, cfg: ModelConfig, materials: list[str]):
@@ -124,6 +177,19 @@ class TIE(nn.Module):
                 raise ValueError(f"material names collide after sanitising: {self.materials}")
             self.abstract = nn.ParameterDict({k: nn.Parameter(torch.zeros(self.in_dim)) for k in keys})
 
+    @staticmethod
+    def use_kernels(recv: torch.Tensor) -> bool:
+        """Fused numba attention for CPU inference; autograd and CUDA use torch ops."""
+        return kernels.available() and not torch.is_grad_enabled() and recv.device.type == "cpu"
+
+    def _blocks_fast(self, v, r, s, graph) -> torch.Tensor:
+        dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
+        v, r, s = (t.float().contiguous().clone() for t in (v, r, s))
+        vg, rsg = v.to(dt), torch.cat([r, s]).to(dt)
+        for blk in self.blocks:
+            blk.forward_fast(v, vg, r, s, rsg, graph)
+        return v
+
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
         vh = batch.velocity_history                       # (H, M, 3)
         M = vh.shape[1]
@@ -147,7 +213,9 @@ class TIE(nn.Module):
         M = batch.num_tokens
         mask = graph = None
         has_edges = torch.zeros(M, device=recv.device).index_fill_(0, recv, 1.0)
-        if not dense:
+        if not dense and self.use_kernels(recv):
+            graph = kernels.CsrGraph(recv, send, M)
+        elif not dense:
             graph = EllGraph(recv, send, batch.token_kind != ABSTRACT, M)
         else:
             mask = torch.zeros(M, M, dtype=torch.bool, device=recv.device)
@@ -165,7 +233,10 @@ class TIE(nn.Module):
                 if self.cfg.translation_invariant:
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
-            for blk in self.blocks:
-                v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
+            if isinstance(graph, kernels.CsrGraph) and self.implicit:
+                v = self._blocks_fast(v, r, s, graph)
+            else:
+                for blk in self.blocks:
+                    v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
             out = self.head(v[batch.dynamic])
         return out.float()

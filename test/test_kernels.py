@@ -1,0 +1,96 @@
+"""The fused numba inference path equals the torch path (which the model tests check
+against the brute-force and dense references)."""
+import numpy as np
+import pytest
+import torch
+
+from tie_ros.models import ModelConfig, SceneInput, build_model, kernels, make_batch
+from tie_ros.models.common import dot_attention, implicit_attention
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+
+STATS = {"velocity_mean": [0.0] * 3, "velocity_std": [0.3] * 3,
+         "acceleration_mean": [0.0] * 3, "acceleration_std": [0.01] * 3,
+         "position_mean": [0.3] * 3, "position_std": [0.2] * 3}
+
+
+def random_graph(M=300, receivers_upto=250, E=4000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    recv = torch.sort(torch.randint(0, receivers_upto, (E,), generator=g)).values
+    send = torch.randint(0, M, (E,), generator=g)
+    return recv, send
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("kind", ["tie", "implicit", "transformer"])
+def test_attention_kernel_equals_torch(kind, threads, monkeypatch):
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    M, H, d = 300, 4, 16
+    recv, send = random_graph(M)
+    gen = torch.Generator().manual_seed(1)
+    q, r, s = (torch.randn(M, H, d, generator=gen) * 2 for _ in range(3))
+    graph = kernels.CsrGraph(recv, send, M)
+    assert len(graph.edge_slices) == threads
+    if kind == "transformer":
+        ref = dot_attention(q, r, s, recv, send)
+    else:
+        ref = implicit_attention(q, r, s, recv, send, normalise=kind == "tie")
+    out = kernels.attention(kind, q, r, s, graph)
+    assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
+    # receivers without edges (250..299) get exactly zero
+    assert torch.all(out[250:] == 0)
+
+
+def test_bfloat16_store_rounds_to_nearest_even():
+    M, H, d = 64, 2, 16
+    recv, send = random_graph(M, 64, 500)
+    q, r, s = (torch.randn(M, H, d) for _ in range(3))
+    graph = kernels.CsrGraph(recv, send, M)
+    ref = kernels.attention("tie", q, r, s, graph).reshape(M, H * d)
+    out = torch.empty(M, H * d, dtype=torch.bfloat16)
+    kernels.attention_into("tie", q.numpy(), r.numpy(), s.numpy(), graph, 1e-5, kernels.as_array(out))
+    assert torch.equal(out, ref.to(torch.bfloat16))
+
+
+def scene(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, 0.2, (n, 3))
+    wall = np.stack(np.meshgrid(np.linspace(0, 0.2, 8), np.linspace(0, 0.2, 8), [-0.01]), -1).reshape(-1, 3)
+    return SceneInput(p, rng.normal(0, 0.3, (3, n, 3)), rng.integers(0, 2, n), wall, np.zeros_like(wall))
+
+
+CONFIGS = {
+    "D": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96),
+    "C": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, abstract_particles=False),
+    "B": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="implicit"),
+    "A": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer"),
+    "paper": ModelConfig.paper(radius=0.05, hidden=64, heads=4, ffn=96),
+    "D-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, bf16=True),
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_fused_model_equals_torch_path(name, monkeypatch):
+    cfg = CONFIGS[name]
+    torch.manual_seed(0)
+    model = build_model(cfg, ["a", "b"]).eval()
+    with torch.no_grad():   # move off the zero init so every term matters
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.1)
+    batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
+    with torch.inference_mode():
+        fused = model(batch)
+        monkeypatch.setenv("TIE_ROS_NO_KERNELS", "1")
+        ref = model(batch)
+    # bf16: both paths round the GEMM operands, at slightly different points
+    tol = 3e-2 if cfg.bf16 else 2e-5
+    assert torch.allclose(fused, ref, atol=tol * ref.abs().max(), rtol=0), (fused - ref).abs().max()
+
+
+def test_training_keeps_the_autograd_path():
+    cfg = CONFIGS["D"]
+    model = build_model(cfg, ["a", "b"])
+    batch = make_batch([scene()], cfg, STATS, 2)
+    assert not model.use_kernels(batch.receivers)     # grad mode: torch ops
+    model(batch).sum().backward()
+    assert all(p.grad is not None for p in model.parameters())

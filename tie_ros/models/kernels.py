@@ -1,0 +1,376 @@
+"""Fused CPU inference kernels (numba) for attention over a CSR edge list.
+
+Same algebra as common.implicit_attention / dot_attention, but one pass per
+receiver and head with an online softmax: no (E, H, d) gather, no per-edge
+temporaries, no tiny batched matmuls (which dominated the torch path's time on
+this CPU). Forward only: training keeps the torch path (autograd). Single-threaded on
+purpose: numba's thread pool spins between kernels and steals the cores torch's
+GEMMs run on, and its default layer is not safe to call from several threads
+(the node steps and previews from different executor threads).
+Inputs float32, contiguous; `indptr` (M+1) indexes `senders` by receiver.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+
+try:
+    import numba
+    from numba import njit
+except ImportError:  # the torch path still works, only slower
+    numba = None
+
+_CACHE = True   # numba caches next to this file, else in a user cache dir (NUMBA_CACHE_DIR wins)
+
+
+def available() -> bool:
+    return numba is not None and os.environ.get("TIE_ROS_NO_KERNELS", "") != "1"
+
+
+if numba is not None:
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic, overload
+
+    @intrinsic
+    def _f32_of_bits(typingctx, x):
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], ir.FloatType())
+        return types.float32(types.uint32), codegen
+
+    @intrinsic
+    def _bits_of_f32(typingctx, x):
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], ir.IntType(32))
+        return types.uint32(types.float32), codegen
+
+    def load(a, i, c):
+        pass
+
+    def store(a, i, c, x):
+        pass
+
+    @overload(load, inline="always")
+    def _load(a, i, c):
+        """a[i, c] as float32; uint16 arrays hold bfloat16 bit patterns."""
+        if a.dtype == types.uint16:
+            return lambda a, i, c: _f32_of_bits(types.uint32(a[i, c]) << types.uint32(16))
+        return lambda a, i, c: np.float32(a[i, c])
+
+    @overload(store, inline="always")
+    def _store(a, i, c, x):
+        """a[i, c] = x, rounded to nearest-even bfloat16 for uint16 arrays."""
+        if a.dtype == types.uint16:
+            def st(a, i, c, x):
+                b = _bits_of_f32(np.float32(x))
+                a[i, c] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+            return st
+
+        def st32(a, i, c, x):
+            a[i, c] = x
+        return st32
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def _sender_stats(s, mean, sq, rows):
+        n, H, d = s.shape
+        for j in range(rows[0], rows[1]):
+            for h in range(H):
+                a = np.float32(0.0)
+                b = np.float32(0.0)
+                for c in range(d):
+                    x = s[j, h, c]
+                    a += x
+                    b += x * x
+                mean[j, h] = a / d
+                sq[j, h] = b
+
+    @njit(fastmath=True, inline="always")
+    def _exp(x):
+        """exp(x) for x <= 0 without a libm call, so loops over it vectorise:
+        2^t = 2^k 2^f, |f| <= 1/2, degree-6 polynomial (relative error ~1e-7)."""
+        t = max(x, np.float32(-87.0)) * np.float32(1.4426950408889634)
+        k = np.floor(t + np.float32(0.5))
+        f = t - k
+        p = np.float32(1.5353362e-4)
+        p = p * f + np.float32(1.3398874e-3)
+        p = p * f + np.float32(9.6180854e-3)
+        p = p * f + np.float32(5.5503408e-2)
+        p = p * f + np.float32(2.4022652e-1)
+        p = p * f + np.float32(6.9314718e-1)
+        p = p * f + np.float32(1.0)
+        return p * _f32_of_bits(np.uint32((np.int32(k) + np.int32(127)) << np.int32(23)))
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def _max_degree(indptr):
+        n = 0
+        for i in range(len(indptr) - 1):
+            n = max(n, indptr[i + 1] - indptr[i])
+        return n
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, rows):
+        """Per receiver: (1) per edge and head q.s_j, r.s_j -> logit numerator and
+        sigma^2; (2) 1/sigma, logits, max; (3) exp; (4) weighted sums. Passes 2-3 are
+        flat loops over (edge, head) scalars, which vectorise."""
+        M, H, d = q.shape
+        scale = np.float32(1.0 / math.sqrt(d))
+        inv_d = np.float32(1.0 / d)
+        two = np.float32(2.0)
+        one = np.float32(1.0)
+        nmax = _max_degree(indptr)
+        num = np.empty((nmax, H), np.float32)
+        inv = np.empty((nmax, H), np.float32)
+        mr = np.zeros(H, np.float32)
+        rr = np.empty(H, np.float32)
+        qsum = np.empty(H, np.float32)
+        qr = np.empty(H, np.float32)
+        top = np.empty(H, np.float32)
+        den = np.empty(H, np.float32)
+        wsum = np.empty(H, np.float32)
+        wmu = np.empty(H, np.float32)
+        acc = np.empty((H, d), np.float32)
+        for i in range(rows[0], rows[1]):
+            lo, hi = indptr[i], indptr[i + 1]
+            n = hi - lo
+            if n == 0:
+                for c in range(H * d):
+                    store(out, i, c, 0.0)
+                continue
+            for h in range(H):
+                a = np.float32(0.0)
+                b = np.float32(0.0)
+                c1 = np.float32(0.0)
+                c2 = np.float32(0.0)
+                for c in range(d):
+                    x = r[i, h, c]
+                    a += x
+                    b += x * x
+                    c1 += q[i, h, c]
+                    c2 += q[i, h, c] * x
+                if normalise:
+                    mr[h] = a * inv_d
+                rr[h], qsum[h], qr[h] = b, c1, c2
+            for e in range(n):
+                j = senders[lo + e]
+                for h in range(H):
+                    qs = np.float32(0.0)
+                    rs = np.float32(0.0)
+                    for c in range(d):
+                        x = s[j, h, c]
+                        qs += q[i, h, c] * x
+                        rs += r[i, h, c] * x
+                    if normalise:
+                        mu = mr[h] + ms[j, h]
+                        num[e, h] = qs + qr[h] - qsum[h] * mu
+                        inv[e, h] = (rr[h] + ss[j, h] + two * rs) * inv_d + eps - mu * mu
+                    else:
+                        num[e, h] = qs + qr[h]
+                        inv[e, h] = one
+            for h in range(H):
+                top[h] = -np.inf
+            for e in range(n):
+                for h in range(H):
+                    k = one / np.sqrt(max(inv[e, h], eps)) if normalise else one
+                    inv[e, h] = k
+                    num[e, h] *= k * scale
+                    top[h] = max(top[h], num[e, h])
+            for e in range(n):
+                for h in range(H):
+                    num[e, h] = _exp(num[e, h] - top[h])
+            for h in range(H):
+                den[h] = 0.0
+                wsum[h] = 0.0
+                wmu[h] = 0.0
+                for c in range(d):
+                    acc[h, c] = 0.0
+            for e in range(n):
+                j = senders[lo + e]
+                for h in range(H):
+                    p = num[e, h]
+                    w = p * inv[e, h]
+                    den[h] += p
+                    wsum[h] += w
+                    wmu[h] += w * ms[j, h]
+                    for c in range(d):
+                        acc[h, c] += w * s[j, h, c]
+            for h in range(H):
+                k = one / den[h]
+                m = wmu[h] if normalise else np.float32(0.0)
+                for c in range(d):
+                    store(out, i, h * d + c, ((r[i, h, c] - mr[h]) * wsum[h] + acc[h, c] - m) * k)
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def _dot_csr(q, k, v, indptr, senders, out, rows):
+        M, H, d = q.shape
+        scale = np.float32(1.0 / math.sqrt(d))
+        nmax = _max_degree(indptr)
+        lg = np.empty((nmax, H), np.float32)
+        top = np.empty(H, np.float32)
+        den = np.empty(H, np.float32)
+        acc = np.empty((H, d), np.float32)
+        for i in range(rows[0], rows[1]):
+            lo, hi = indptr[i], indptr[i + 1]
+            n = hi - lo
+            if n == 0:
+                for c in range(H * d):
+                    store(out, i, c, 0.0)
+                continue
+            for e in range(n):
+                j = senders[lo + e]
+                for h in range(H):
+                    t = np.float32(0.0)
+                    for c in range(d):
+                        t += q[i, h, c] * k[j, h, c]
+                    lg[e, h] = t * scale
+            for h in range(H):
+                top[h] = -np.inf
+                den[h] = 0.0
+                for c in range(d):
+                    acc[h, c] = 0.0
+            for e in range(n):
+                for h in range(H):
+                    top[h] = max(top[h], lg[e, h])
+            for e in range(n):
+                for h in range(H):
+                    lg[e, h] = _exp(lg[e, h] - top[h])
+            for e in range(n):
+                j = senders[lo + e]
+                for h in range(H):
+                    p = lg[e, h]
+                    den[h] += p
+                    for c in range(d):
+                        acc[h, c] += p * v[j, h, c]
+            for h in range(H):
+                for c in range(d):
+                    store(out, i, h * d + c, acc[h, c] / den[h])
+
+    # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
+    # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
+
+    @njit(inline="always")
+    def _layernorm_row(x, i, gamma, beta, eps):
+        D = x.shape[1]
+        mean = np.float32(0.0)
+        for c in range(D):
+            mean += x[i, c]
+        mean /= D
+        var = np.float32(0.0)
+        for c in range(D):
+            t = x[i, c] - mean
+            var += t * t
+        k = np.float32(1.0) / np.sqrt(var / D + eps)
+        for c in range(D):
+            x[i, c] = (x[i, c] - mean) * k * gamma[c] + beta[c]
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def rs_update(qrs, b_rs, m, r, s, q, rs_next, ln, eps, rows):
+        """q = qrs[:, :D]; r += qrs[:, D:2D] + b_r + m[:M]; s += qrs[:, 2D:] + b_s + m[M:];
+        optional LayerNorm of r and s (ln rows: gamma_r, beta_r, gamma_s, beta_s);
+        rs_next = [r; s] in the GEMM dtype for the next block's W_m."""
+        M, D = r.shape
+        for i in range(rows[0], rows[1]):
+            for c in range(D):
+                q[i, c] = load(qrs, i, c)
+                r[i, c] += load(qrs, i, D + c) + b_rs[c] + load(m, i, c)
+                s[i, c] += load(qrs, i, 2 * D + c) + b_rs[D + c] + load(m, M + i, c)
+            if ln.shape[0]:
+                _layernorm_row(r, i, ln[0], ln[1], eps)
+                _layernorm_row(s, i, ln[2], ln[3], eps)
+            for c in range(D):
+                store(rs_next, i, c, r[i, c])
+                store(rs_next, M + i, c, s[i, c])
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def residual_layernorm(v, y, bias, gamma, beta, eps, v_next, rows):
+        """v = LayerNorm(v + y + bias) in place; v_next = v in the GEMM dtype."""
+        M, D = v.shape
+        for i in range(rows[0], rows[1]):
+            for c in range(D):
+                v[i, c] += load(y, i, c) + bias[c]
+            _layernorm_row(v, i, gamma, beta, eps)
+            for c in range(D):
+                store(v_next, i, c, v[i, c])
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    def bias_relu(h, bias, rows):
+        """h = max(h + bias, 0) in place."""
+        M, F = h.shape
+        for i in range(rows[0], rows[1]):
+            for c in range(F):
+                store(h, i, c, max(load(h, i, c) + bias[c], np.float32(0.0)))
+
+
+class CsrGraph:
+    """Receivers-sorted edge list as CSR (numpy views of the torch index tensors), with
+    the receiver range cut into one slice per thread of about equal edge counts."""
+
+    def __init__(self, receivers: torch.Tensor, senders: torch.Tensor, num_nodes: int):
+        counts = torch.bincount(receivers, minlength=num_nodes)
+        self.num_nodes = num_nodes
+        self.indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int64)
+        self.senders = senders.numpy().astype(np.int64, copy=False)
+        self.threads = max(1, torch.get_num_threads())
+        self.edge_slices = _slices(self.indptr, self.threads)
+        self.row_slices = _slices(np.arange(num_nodes + 1), self.threads)
+
+
+def _slices(cumulative: np.ndarray, parts: int) -> list[np.ndarray]:
+    """Row ranges [lo, hi) with about equal shares of cumulative[-1]."""
+    cuts = np.searchsorted(cumulative, np.linspace(0, cumulative[-1], parts + 1)[1:-1])
+    bounds = np.concatenate([[0], cuts, [len(cumulative) - 1]]).astype(np.int64)
+    return [bounds[k:k + 2].copy() for k in range(parts) if bounds[k + 1] > bounds[k]]
+
+
+_POOL: list = []
+
+
+def run_rows(kernel, slices: list[np.ndarray], *args) -> None:
+    """kernel(*args, rows) for every slice, the slices on threads of their own (the
+    kernels release the GIL). Plain Python threads that wait on futures, not a
+    spinning pool, so torch's GEMMs keep the cores between kernels."""
+    if len(slices) == 1:
+        kernel(*args, slices[0])
+        return
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL.append(ThreadPoolExecutor(max_workers=7, thread_name_prefix="tie_kernels"))
+    futures = [_POOL[0].submit(kernel, *args, rows) for rows in slices[1:]]
+    kernel(*args, slices[0])
+    for f in futures:
+        f.result()
+
+
+def as_array(t: torch.Tensor) -> np.ndarray:
+    """numpy view of a CPU tensor; bfloat16 as its uint16 bit patterns."""
+    if t.dtype == torch.bfloat16:
+        return t.view(torch.int16).numpy().view(np.uint16)
+    return t.numpy()
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().float().contiguous().numpy()
+
+
+def attention(kind: str, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, g: CsrGraph,
+              eps: float = 1e-5) -> torch.Tensor:
+    """kind 'tie' | 'implicit' | 'transformer'; (a, b, c) = (q, r, s) or (q, k, v), (M, H, d)."""
+    q, x, y = _np(a), _np(b), _np(c)
+    M, H, d = q.shape
+    out = np.empty((M, H * d), np.float32)
+    attention_into(kind, q, x, y, g, eps, out)
+    return torch.from_numpy(out).view(M, H, d)
+
+
+def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray) -> None:
+    """numpy (M, H, d) float32 inputs; writes (M, H*d) `out` (float32, or uint16 = bfloat16)."""
+    if kind == "transformer":
+        run_rows(_dot_csr, g.edge_slices, q, x, y, g.indptr, g.senders, out)
+        return
+    M, H, _ = y.shape
+    ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
+    run_rows(_sender_stats, g.row_slices, y, ms, ss)
+    run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
+             np.float32(eps), out)
