@@ -8,6 +8,7 @@ predictor:
     rate_hz: 60.0                    # timer rate; the twin steps in the model's dt up to the clock
     frame_id: world                  # frame of published clouds (inputs in another frame are rejected)
     device: cpu                      # cpu | cuda
+    precision: auto                  # auto (bf16 on AMX / AVX512-BF16 CPUs, else fp32) | fp32 | bf16
     torch_threads: 1                 # 0 = torch's default; 1 is fastest for small scenes / busy CPUs
     max_particles: 20000             # largest scene or observed cloud accepted
     publish_velocities: true         # vx vy vz fields in published clouds

@@ -96,13 +96,42 @@ def load(name_or_path: str | os.PathLike) -> dict:
     return payload
 
 
-def build(payload: dict, device: str = "cpu"):
-    """Model (eval mode) and its ModelConfig from a loaded checkpoint."""
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def native_bf16(device: str = "cpu") -> bool:
+    """True where bfloat16 GEMMs run natively: a CPU with AMX or AVX512-BF16."""
+    import torch
+    if device != "cpu":
+        return False
+    cpu = torch.cpu
+    return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()
+                or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """'auto' -> 'bf16' on a CPU with native bfloat16, else 'fp32'."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
+def build(payload: dict, device: str = "cpu", precision: str = "fp32"):
+    """Model (eval mode) and its ModelConfig from a loaded checkpoint. precision 'bf16'
+    runs the GEMMs in bfloat16 (on AMX CPUs ~3x faster GEMMs; the same rollout error
+    as fp32 on the shipped bags, see docs/RESULTS.md), 'auto' picks it where native."""
+    import dataclasses
+
     from tie_ros.models import ModelConfig, build_model
+    precision = resolve_precision(precision, device)
     try:
         model_config = from_dict(ModelConfig, payload["model_config"])
     except ConfigError as err:
         raise CheckpointError(f"checkpoint {payload.get('path')}: {err}") from None
+    # the flag changes no parameter, only how the GEMMs run
+    model_config = dataclasses.replace(model_config, bf16=precision == "bf16")
     model = build_model(model_config, [m["name"] for m in payload["materials"]])
     try:
         model.load_state_dict(payload["state_dict"])
@@ -112,10 +141,10 @@ def build(payload: dict, device: str = "cpu"):
     return model.to(device).eval(), model_config
 
 
-def simulator(payload: dict, walls, grippers, device: str = "cpu"):
+def simulator(payload: dict, walls, grippers, device: str = "cpu", precision: str = "fp32"):
     """A rollout.Simulator for a scene with these kinematic shapes (episode.BoxShape lists)."""
     from tie_ros.rollout import KinematicGeometry, Simulator
-    model, model_config = build(payload, device)
+    model, model_config = build(payload, device, precision)
     geometry = KinematicGeometry.from_shapes(walls, grippers, payload["spacing"])
     return Simulator(model=model, model_config=model_config, stats=payload["stats"],
                      material_names=[m["name"] for m in payload["materials"]],

@@ -115,10 +115,11 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
     return out
 
 
-def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu") -> dict:
+def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
+                     precision: str = "fp32") -> dict:
     episode = source.episode
     check_compatible(payload, episode, source.name)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device)
+    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision)
     stamps: list[float] = []
     last = [time.perf_counter()]
 
@@ -132,13 +133,14 @@ def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, de
     return score(pred_p, pred_v, episode, stamps, payload["spacing"]), pred_p
 
 
-def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu") -> dict:
+def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
+                  precision: str = "fp32") -> dict:
     """Replay the bag into a running predictor node over ROS 2 topics and score what it published."""
     from tie_ros.live import replay
     if source.bag is None:
         raise EvaluationError(f"{source.name}: live mode replays bags, not dataset episodes")
     check_compatible(payload, source.episode, source.name)
-    result = replay(source.bag, payload["path"], steps=steps, extra_params={"device": device})
+    result = replay(source.bag, payload["path"], steps=steps, extra_params={"device": device, "precision": precision})
     out = score(result.positions, result.velocities, source.episode, [], payload["spacing"])
     out.update({
         "latency_ms_median": 1000 * float(np.median(result.latency_s)),
@@ -215,6 +217,9 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="test", help="dataset split to evaluate (default test)")
     parser.add_argument("--steps", type=int, default=None, help="rollout steps (default: the whole episode)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--precision", default="fp32", choices=checkpoint.PRECISIONS,
+                        help="GEMM precision (default fp32, as trained; the node's default is auto: bf16 "
+                             "on CPUs with AMX/AVX512-BF16)")
     parser.add_argument("--pictures", type=int, default=1,
                         help="snapshot figures (truth vs prediction) for this many model/episode pairs (default 1)")
     parser.add_argument("--live", action="store_true",
@@ -239,7 +244,7 @@ def main(argv=None) -> int:
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
                 run = evaluate_live if args.live else evaluate_offline
-                result, pred_p = run(payload, source, args.steps, args.device)
+                result, pred_p = run(payload, source, args.steps, args.device, args.precision)
             except (EvaluationError, LiveError) as err:
                 print(f"evaluate: {err}", file=sys.stderr)
                 return 2

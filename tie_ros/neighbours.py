@@ -87,7 +87,7 @@ def radius_graph_bipartite(receiver_positions, sender_positions, radius: float,
         m = cKDTree(rp).sparse_distance_matrix(st, radius, output_type="ndarray")
         recv, send = m["i"].astype(np.int64), m["j"].astype(np.int64)
         # sparse_distance_matrix drops exact-zero distances; add coincident points back
-        d0, i0 = st.query(rp, k=1)
+        d0, i0 = st.query(rp, k=1, distance_upper_bound=1e-12)   # bounded: cheap
         z = np.nonzero(d0 == 0)[0]
         if len(z):
             recv = np.concatenate([recv, z])

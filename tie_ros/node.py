@@ -44,6 +44,8 @@ PARAMETERS = {
                 (0.1, 1000.0)),
     "frame_id": ("world", "frame of published clouds; inputs with another non-empty frame_id are rejected", None),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
+    "precision": ("auto", "GEMM precision: auto = bf16 on a CPU with AMX/AVX512-BF16, else fp32",
+                  ("auto", "fp32", "bf16")),
     "torch_threads": (1, "torch intra-op threads (0 = torch's default); 1 is fastest for small scenes and on a "
                       "busy CPU", (0, 256)),
     "max_particles": (20000, "largest scene / observed cloud accepted", (1, 10_000_000)),
@@ -51,7 +53,7 @@ PARAMETERS = {
     "input_timeout_s": (0.5, "inputs older than this are held still (reported as stale)", (0.001, 3600.0)),
     "preview_max_steps": (600, "longest preview plan accepted, in model steps", (1, 100_000)),
 }
-RELOAD = ("checkpoint", "scene", "device")
+RELOAD = ("checkpoint", "scene", "device", "precision")
 
 USAGE = f"""usage: ros2 run tie_ros predictor [--ros-args --params-file config/predictor.yaml -p NAME:=VALUE ...]
 
@@ -95,6 +97,10 @@ def validate_value(name: str, value) -> str | None:
             return f"{name} must be one of {', '.join(rng)}, got {value!r}"
         if name in ("checkpoint", "scene", "frame_id") and not value.strip():
             return f"{name} must not be empty"
+        if name == "precision" and value == "bf16":
+            from tie_ros.checkpoint import native_bf16
+            if not native_bf16("cpu"):
+                return "precision bf16 needs a CPU with AMX or AVX512-BF16 (this one has neither); use auto or fp32"
         if name == "device" and value == "cuda":
             import torch
             if not torch.cuda.is_available():
@@ -206,8 +212,8 @@ class PredictorNode(Node):
                 raise StartupError(f"parameter {name}: {err}") from None
 
     def _build(self, p: dict):
-        return build_twin(p["checkpoint"], p["scene"], device=p["device"], input_timeout_s=p["input_timeout_s"],
-                          max_particles=p["max_particles"])
+        return build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
+                          input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"])
 
     @staticmethod
     def _apply_torch_threads(n: int):

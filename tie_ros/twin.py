@@ -489,6 +489,7 @@ class Twin:
         stale = [tr.name for tr in (self.grippers, self.container) if tr.stale(now, self.input_timeout_s)]
         return {
             "model": self.model_name,
+            "precision": "bf16" if getattr(self.sim.model_config, "bf16", False) else "fp32",
             "scene": self.scene_name,
             "particles": self.num_particles,
             "materials": ",".join(f"{i}={m}" for i, m in enumerate(self.material_names)),
@@ -557,18 +558,18 @@ def shipped_bag_dirs() -> list[Path]:
     return dirs + [Path(__file__).resolve().parent.parent / "bags"]
 
 
-def build_twin(checkpoint: str, scene: str, device: str = "cpu", **twin_options) -> Twin:
+def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto", **twin_options) -> Twin:
     """Load a checkpoint (CheckpointError) and a scene (SceneError), check they match,
     and return the Twin at the scene's first frame."""
     from tie_ros import checkpoint as ckpt
     payload = ckpt.load(checkpoint)
     episode, label = episode_for_scene(scene)
-    return twin_from_episode(payload, episode, device=device, scene_name=label,
+    return twin_from_episode(payload, episode, device=device, precision=precision, scene_name=label,
                              model_name=Path(payload["path"]).stem, **twin_options)
 
 
 def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
-                      **twin_options) -> Twin:
+                      precision: str = "auto", **twin_options) -> Twin:
     from tie_ros import checkpoint as ckpt
     from tie_ros.rollout import history_length, state_from_episode
     known = [m["name"] for m in payload["materials"]]
@@ -581,9 +582,13 @@ def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: s
         raise SceneError(f"scene {scene_name} has {episode.num_particles} particles > max_particles {max_particles}")
     if episode.num_particles == 0:
         raise SceneError(f"scene {scene_name} has no particles")
-    sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, device=device)
+    sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, device=device,
+                         precision=precision)
     state = state_from_episode(episode, 0, history_length(sim.model_config))
     remap = np.array([known.index(m.name) for m in episode.materials], dtype=np.int64)
     state.material = remap[state.material]
     names = [g.name for g in episode.gripper_shapes]
+    # one throw-away step: compiles (or loads) the inference kernels and sizes the
+    # GEMMs now, not on the first live step
+    sim.predict_velocities(state, state.container_pose, state.gripper_poses)
     return Twin(sim, state, gripper_names=names, scene_name=scene_name, model_name=model_name, **twin_options)

@@ -73,7 +73,7 @@ if numba is not None:
             a[i, c] = x
         return st32
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _sender_stats(s, mean, sq, rows):
         n, H, d = s.shape
         for j in range(rows[0], rows[1]):
@@ -87,7 +87,7 @@ if numba is not None:
                 mean[j, h] = a / d
                 sq[j, h] = b
 
-    @njit(fastmath=True, inline="always")
+    @njit(fastmath=True, inline="always", error_model="numpy")
     def _exp(x):
         """exp(x) for x <= 0 without a libm call, so loops over it vectorise:
         2^t = 2^k 2^f, |f| <= 1/2, degree-6 polynomial (relative error ~1e-7)."""
@@ -103,14 +103,14 @@ if numba is not None:
         p = p * f + np.float32(1.0)
         return p * _f32_of_bits(np.uint32((np.int32(k) + np.int32(127)) << np.int32(23)))
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _max_degree(indptr):
         n = 0
         for i in range(len(indptr) - 1):
             n = max(n, indptr[i + 1] - indptr[i])
         return n
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, rows):
         """Per receiver: (1) per edge and head q.s_j, r.s_j -> logit numerator and
         sigma^2; (2) 1/sigma, logits, max; (3) exp; (4) weighted sums. Passes 2-3 are
@@ -202,7 +202,7 @@ if numba is not None:
                 for c in range(d):
                     store(out, i, h * d + c, ((r[i, h, c] - mr[h]) * wsum[h] + acc[h, c] - m) * k)
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _dot_csr(q, k, v, indptr, senders, out, rows):
         M, H, d = q.shape
         scale = np.float32(1.0 / math.sqrt(d))
@@ -250,7 +250,7 @@ if numba is not None:
     # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
     # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
 
-    @njit(inline="always")
+    @njit(inline="always", error_model="numpy")
     def _layernorm_row(x, i, gamma, beta, eps):
         D = x.shape[1]
         mean = np.float32(0.0)
@@ -265,7 +265,7 @@ if numba is not None:
         for c in range(D):
             x[i, c] = (x[i, c] - mean) * k * gamma[c] + beta[c]
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def rs_update(qrs, b_rs, m, r, s, q, rs_next, ln, eps, rows):
         """q = qrs[:, :D]; r += qrs[:, D:2D] + b_r + m[:M]; s += qrs[:, 2D:] + b_s + m[M:];
         optional LayerNorm of r and s (ln rows: gamma_r, beta_r, gamma_s, beta_s);
@@ -283,7 +283,7 @@ if numba is not None:
                 store(rs_next, i, c, r[i, c])
                 store(rs_next, M + i, c, s[i, c])
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def residual_layernorm(v, y, bias, gamma, beta, eps, v_next, rows):
         """v = LayerNorm(v + y + bias) in place; v_next = v in the GEMM dtype."""
         M, D = v.shape
@@ -294,7 +294,7 @@ if numba is not None:
             for c in range(D):
                 store(v_next, i, c, v[i, c])
 
-    @njit(fastmath=True, cache=_CACHE, nogil=True)
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def bias_relu(h, bias, rows):
         """h = max(h + bias, 0) in place."""
         M, F = h.shape
@@ -374,3 +374,18 @@ def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray)
     run_rows(_sender_stats, g.row_slices, y, ms, ss)
     run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
              np.float32(eps), out)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel signature the models use:
+    each attention kind, float32 and bfloat16 GEMM operands."""
+    from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
+    rng = np.random.default_rng(0)
+    scene = SceneInput(rng.uniform(0, 0.1, (20, 3)), rng.normal(0, 0.1, (3, 20, 3)), np.zeros(20, np.int64))
+    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
+    stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    for attention in ("tie", "implicit", "transformer"):
+        for bf16 in (False, True):
+            cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention, bf16=bf16)
+            with torch.inference_mode():
+                build_model(cfg, ["m"]).eval()(make_batch([scene], cfg, stats, 1))

@@ -27,6 +27,13 @@ from .common import (EllGraph, _version, dense_dot_attention, dense_implicit_att
 from .config import ModelConfig
 
 
+def padded_rows(n: int) -> int:
+    """n rounded up to a multiple of 2^(floor(log2 n) - 3) (at least 64): <= 1/8 waste,
+    eight shapes per octave."""
+    step = max(64, 1 << max(0, n.bit_length() - 4))
+    return -(-n // step) * step
+
+
 def material_key(name: str) -> str:
     """ParameterDict key for a material name (no dots allowed in module keys)."""
     return "m_" + re.sub(r"[^0-9A-Za-z_]", "_", name)
@@ -140,7 +147,7 @@ class TIEBlock(nn.Module):
         rows = graph.row_slices
         kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
                          np.float32(1e-5))
-        att = torch.empty(M, D, dtype=vg.dtype)
+        att = torch.zeros(M, D, dtype=vg.dtype)   # padding rows stay 0
         kernels.attention_into(self.mode, q.reshape(M, H, -1), rn.reshape(M, H, -1), sn.reshape(M, H, -1),
                                graph, self.cfg.eps, a(att))
         vn = v.numpy()
@@ -184,11 +191,15 @@ class TIE(nn.Module):
 
     def _blocks_fast(self, v, r, s, graph) -> torch.Tensor:
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
-        v, r, s = (t.float().contiguous().clone() for t in (v, r, s))
+        M, D = v.shape
+        # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
+        # shape (~1 ms each), and the token count changes every step
+        Mp = padded_rows(M)
+        v, r, s = (torch.zeros(Mp, D).index_copy_(0, torch.arange(M), t.float()) for t in (v, r, s))
         vg, rsg = v.to(dt), torch.cat([r, s]).to(dt)
         for blk in self.blocks:
             blk.forward_fast(v, vg, r, s, rsg, graph)
-        return v
+        return v[:M]
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
         vh = batch.velocity_history                       # (H, M, 3)
