@@ -64,6 +64,9 @@ CONFIGS = {
     "C": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, abstract_particles=False),
     "B": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="implicit"),
     "A": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer"),
+    "A-absolute": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer",
+                              translation_invariant=False),
+    "A-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer", bf16=True),
     "paper": ModelConfig.paper(radius=0.05, hidden=64, heads=4, ffn=96),
     "D-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, bf16=True),
 }

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from tie_ros.kinematics import sample_box_surface
-from tie_ros.models import ModelConfig, SceneInput, build_model, count_parameters, make_batch
+from tie_ros.models import ModelConfig, SceneInput, build_model, count_parameters, kernels, make_batch
 from tie_ros.neighbours import radius_graph
 
 S = 0.05
@@ -74,7 +74,10 @@ def timeit(fn, repeats: int, warmup: int = 3) -> float:
 def _peak_child(name: str, n: int, radius: float, threads: int) -> None:
     """Child process: peak RSS growth (MiB) of one forward, printed as 'PEAK <mib> <ms>'."""
     torch.set_num_threads(threads)
-    cfg = configs(radius)[name]
+    cfg = configs(radius)[name.removesuffix(" bf16")]
+    if name.endswith(" bf16"):
+        import dataclasses
+        cfg = dataclasses.replace(cfg, bf16=True)
     torch.manual_seed(0)
     model = build_model(cfg, MATERIALS).eval()
     bb = make_batch([boxbath_scene(n)], cfg, STATS, len(MATERIALS))
@@ -106,15 +109,15 @@ def _peak_child(name: str, n: int, radius: float, threads: int) -> None:
 
 
 def configs(radius: float) -> dict[str, ModelConfig]:
+    """Every model at paper size (hidden 128, 4 blocks / 4 GNS steps), float32 GEMMs;
+    main() also times each with bf16=True."""
     return {
-        "TIE+ (D) fp32": ModelConfig(radius=radius),
-        "TIE+ (D) bf16": ModelConfig(radius=radius, bf16=True),
+        "TIE+ (D)": ModelConfig(radius=radius),
         "TIE (C)": ModelConfig(radius=radius, abstract_particles=False),
         "Implicit (B)": ModelConfig(radius=radius, attention="implicit", abstract_particles=False),
         "Transformer (A)": ModelConfig(radius=radius, attention="transformer", abstract_particles=False),
         "TIE+ paper mode": ModelConfig.paper(radius=radius),
-        "GNS-4-128 fp32": ModelConfig(kind="gns", radius=radius),
-        "GNS-4-128 bf16": ModelConfig(kind="gns", radius=radius, bf16=True),
+        "GNS-4-128": ModelConfig(kind="gns", radius=radius),
     }
 
 
@@ -131,7 +134,7 @@ def main(argv=None):
     radius = args.radius_factor * S
     sc = boxbath_scene(args.particles)
     cfgs = configs(radius)
-    b = make_batch([sc], cfgs["TIE+ (D) fp32"], STATS, len(MATERIALS))
+    b = make_batch([sc], cfgs["TIE+ (D)"], STATS, len(MATERIALS))
     N = len(sc.positions)
     K = int((b.token_kind == 1).sum())
     deg = torch.bincount(b.receivers[b.receivers < N], minlength=N).float()
@@ -139,40 +142,45 @@ def main(argv=None):
           f"{len(b.receivers)} edges; in-degree of particles mean {deg.mean():.1f} "
           f"(min {deg.min():.0f}, max {deg.max():.0f}, incl. self, kinematic and abstract); "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    rows = []
+    import dataclasses
+    print(f"inference kernels: {'numba (fused)' if kernels.available() else 'torch ops only'}")
     t_nb = timeit(lambda: radius_graph(sc.positions, radius), args.repeats)
-    rows.append(("neighbour search (cKDTree)", "-", t_nb, timeit.cpu, timeit.min))
-    t_mb = timeit(lambda: make_batch([sc], cfgs["TIE+ (D) fp32"], STATS, len(MATERIALS)), args.repeats)
-    rows.append(("make_batch (graph+tokens)", "-", t_mb, timeit.cpu, timeit.min))
+    t_mb = timeit(lambda: make_batch([sc], cfgs["TIE+ (D)"], STATS, len(MATERIALS)), args.repeats)
+    print(f"per step outside the model: neighbour search (cKDTree) {t_nb:.2f} ms, make_batch {t_mb:.2f} ms (incl. it)")
+    print(f"\n{'model':34s} {'params':>9s} {'fp32 ms':>9s} {'(min)':>8s} {'bf16 ms':>9s} {'(min)':>8s}   "
+          "(median and min wall time of one forward, torch.inference_mode)")
     times = {}
     with torch.inference_mode():
         for name, cfg in cfgs.items():
             torch.manual_seed(0)
             model = build_model(cfg, MATERIALS).eval()
             bb = make_batch([sc], cfg, STATS, len(MATERIALS))
-            times[name] = timeit(lambda: model(bb), args.repeats)
-            rows.append((name, count_parameters(model), times[name], timeit.cpu, timeit.min))
+            cells = []
+            for bf16 in (False, True):
+                m = build_model(dataclasses.replace(cfg, bf16=bf16), MATERIALS).eval()
+                m.load_state_dict(model.state_dict())
+                times[name, bf16] = timeit(lambda: m(bb), args.repeats)
+                cells.append(f"{times[name, bf16]:9.2f} {timeit.min:8.2f}")
+            print(f"{name:34s} {count_parameters(model):9d} " + " ".join(cells), flush=True)
         if not args.no_dense:
             torch.manual_seed(0)
-            model = build_model(cfgs["TIE+ (D) fp32"], MATERIALS).eval()
+            model = build_model(cfgs["TIE+ (D)"], MATERIALS).eval()
             times["dense"] = timeit(lambda: model(b, dense=True), max(3, args.repeats // 5), warmup=1)
-            rows.append(("TIE+ dense N x N mask (reference)", count_parameters(model), times["dense"],
-                         timeit.cpu, timeit.min))
-    print(f"\n{'model':36s} {'params':>9s} {'ms/step':>9s} {'min ms':>9s} {'cpu ms':>9s}   "
-          "(median wall, min wall, median process CPU time over all threads)")
-    for name, n, t, c, mn in rows:
-        print(f"{name:36s} {str(n):>9s} {t:9.2f} {mn:9.2f} {c:9.2f}")
-    print(f"\nGNS fp32 / TIE+ fp32 = {times['GNS-4-128 fp32'] / times['TIE+ (D) fp32']:.2f}x   "
-          f"GNS fp32 / TIE+ bf16 = {times['GNS-4-128 fp32'] / times['TIE+ (D) bf16']:.2f}x   "
-          f"GNS bf16 / TIE+ bf16 = {times['GNS-4-128 bf16'] / times['TIE+ (D) bf16']:.2f}x")
+            print(f"{'TIE+ dense N x N mask (reference)':34s} {count_parameters(model):9d} {times['dense']:9.2f} "
+                  f"{timeit.min:8.2f}")
+    g, t = "GNS-4-128", "TIE+ (D)"
+    print(f"\nGNS / TIE+: fp32 {times[g, False] / times[t, False]:.2f}x, bf16 {times[g, True] / times[t, True]:.2f}x, "
+          f"GNS at its fastest / TIE+ at its fastest "
+          f"{min(times[g, False], times[g, True]) / min(times[t, False], times[t, True]):.2f}x")
+    print(f"TIE+ at 1024 particles: {min(times[t, False], times[t, True]):.1f} ms/step (target <= 17 ms)")
     if "dense" in times:
-        print(f"dense reference / TIE+ fp32 = {times['dense'] / times['TIE+ (D) fp32']:.1f}x")
+        print(f"dense reference / TIE+ fp32 = {times['dense'] / times[t, False]:.1f}x")
     # memory scaling: one fresh process per cell; RSS sampled every 0.5 ms during one forward
     import subprocess
     import sys
     sizes = [int(x) for x in args.memory_sizes.split(",") if x]
     print(f"\n{'peak RSS above pre-forward level (MiB)':44s}" + "".join(f"{n:>10d}" for n in sizes))
-    for name in ("TIE+ (D) fp32", "TIE+ (D) bf16", "GNS-4-128 fp32"):
+    for name in ("TIE+ (D)", "TIE+ (D) bf16", "GNS-4-128"):
         cells, tcells = [], []
         for n in sizes:
             code = (f"from tie_ros.bench_models import _peak_child; "

@@ -203,7 +203,8 @@ if numba is not None:
                     store(out, i, h * d + c, ((r[i, h, c] - mr[h]) * wsum[h] + acc[h, c] - m) * k)
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _dot_csr(q, k, v, indptr, senders, out, rows):
+    def _dot_csr(q, k, v, indptr, senders, out, extra, rows):
+        """Vanilla attention; rows with edges get + extra[i] (when extra has rows)."""
         M, H, d = q.shape
         scale = np.float32(1.0 / math.sqrt(d))
         nmax = _max_degree(indptr)
@@ -245,7 +246,10 @@ if numba is not None:
                         acc[h, c] += p * v[j, h, c]
             for h in range(H):
                 for c in range(d):
-                    store(out, i, h * d + c, acc[h, c] / den[h])
+                    x = acc[h, c] / den[h]
+                    if extra.shape[0]:
+                        x += extra[i, h, c]
+                    store(out, i, h * d + c, x)
 
     # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
     # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
@@ -282,6 +286,23 @@ if numba is not None:
             for c in range(D):
                 store(rs_next, i, c, r[i, c])
                 store(rs_next, M + i, c, s[i, c])
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
+    def qkv_split(qkv, pkv, q, k, v, rows):
+        """q, k, v (M, H, d) from the (M, 3D) GEMM result; with pkv = [W_pk p, W_pv p]
+        (translation-invariant mode) k -= W_pk p and v -= W_pv p."""
+        M, H, d = q.shape
+        D = H * d
+        for i in range(rows[0], rows[1]):
+            for h in range(H):
+                for c in range(d):
+                    j = h * d + c
+                    q[i, h, c] = load(qkv, i, j)
+                    k[i, h, c] = load(qkv, i, D + j)
+                    v[i, h, c] = load(qkv, i, 2 * D + j)
+                    if pkv.shape[1]:
+                        k[i, h, c] -= pkv[i, j]
+                        v[i, h, c] -= pkv[i, D + j]
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def residual_layernorm(v, y, bias, gamma, beta, eps, v_next, rows):
@@ -364,10 +385,12 @@ def attention(kind: str, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, g: C
     return torch.from_numpy(out).view(M, H, d)
 
 
-def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray) -> None:
-    """numpy (M, H, d) float32 inputs; writes (M, H*d) `out` (float32, or uint16 = bfloat16)."""
+def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray, extra=None) -> None:
+    """numpy (M, H, d) float32 inputs; writes (M, H*d) `out` (float32, or uint16 = bfloat16).
+    transformer: `extra` (M, H, d) is added to the rows that receive edges."""
     if kind == "transformer":
-        run_rows(_dot_csr, g.edge_slices, q, x, y, g.indptr, g.senders, out)
+        extra = np.zeros((0, 1, 1), np.float32) if extra is None else np.ascontiguousarray(extra)
+        run_rows(_dot_csr, g.edge_slices, q, x, y, g.indptr, g.senders, out, extra)
         return
     M, H, _ = y.shape
     ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)

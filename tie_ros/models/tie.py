@@ -108,7 +108,7 @@ class TIEBlock(nn.Module):
         v = self.ln2(v + linear(self.ffn[2], h, lp).float())
         return v, r, s
 
-    # ---- fused CPU inference (implicit-edge modes): GEMMs in torch, the rest in numba
+    # ---- fused CPU inference: GEMMs in torch, everything between them in numba
 
     def fast_params(self, bf16: bool) -> dict:
         """Weights for forward_fast, cached until a parameter changes: GEMM weights in
@@ -121,35 +121,46 @@ class TIEBlock(nn.Module):
         f32 = lambda t: t.detach().float().contiguous().numpy()  # noqa: E731
         with torch.no_grad():
             pw = self.proj.weight
-            P = dict(w_qrs=self.w_qrs.weight.to(dt), w_m=self.w_m.weight.to(dt),
-                     w_proj=(pw * self.affine_w).to(dt), b_proj=f32(pw @ self.affine_b + self.proj.bias),
+            P = dict(w_proj=(pw * self.affine_w).to(dt), b_proj=f32(pw @ self.affine_b + self.proj.bias),
                      w1=self.ffn[0].weight.to(dt), b1=f32(self.ffn[0].bias),
                      w2=self.ffn[2].weight.to(dt), b2=f32(self.ffn[2].bias),
-                     b_rs=f32(self.b_rs), ln1=(f32(self.ln1.weight), f32(self.ln1.bias)),
-                     ln2=(f32(self.ln2.weight), f32(self.ln2.bias)),
-                     ln_rs=(np.stack([f32(self.ln_r.weight), f32(self.ln_r.bias),
-                                      f32(self.ln_s.weight), f32(self.ln_s.bias)])
-                            if self.cfg.rs_layernorm else np.empty((0, self.cfg.hidden), np.float32)))
+                     ln1=(f32(self.ln1.weight), f32(self.ln1.bias)), ln2=(f32(self.ln2.weight), f32(self.ln2.bias)))
+            if self.mode == "transformer":
+                P["w_qkv"] = self.w_qkv.weight.to(dt)
+                if self.cfg.translation_invariant:
+                    P["w_pkv"] = torch.cat([self.w_pk.weight, self.w_pv.weight]).float()
+            else:
+                P.update(w_qrs=self.w_qrs.weight.to(dt), w_m=self.w_m.weight.to(dt), b_rs=f32(self.b_rs),
+                         ln_rs=(np.stack([f32(self.ln_r.weight), f32(self.ln_r.bias),
+                                          f32(self.ln_s.weight), f32(self.ln_s.bias)])
+                                if self.cfg.rs_layernorm else np.empty((0, self.cfg.hidden), np.float32)))
         object.__setattr__(self, "_fast_cache", (key, P))
         return P
 
-    def forward_fast(self, v, vg, r, s, rsg, graph):
+    def forward_fast(self, v, vg, r, s, rsg, pos, graph):
         """Same block as forward() without autograd: v, r, s float32 (updated in place),
-        vg = v and rsg = [r; s] in the GEMM dtype (updated in place)."""
+        vg = v and rsg = [r; s] in the GEMM dtype (updated in place); pos (M, 3) float32."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
         a = kernels.as_array
-        qrs = F.linear(vg, P["w_qrs"])
-        m = F.linear(rsg, P["w_m"])
-        q = np.empty((M, D), np.float32)
-        rn, sn = r.numpy(), s.numpy()
         rows = graph.row_slices
-        kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
-                         np.float32(1e-5))
         att = torch.zeros(M, D, dtype=vg.dtype)   # padding rows stay 0
-        kernels.attention_into(self.mode, q.reshape(M, H, -1), rn.reshape(M, H, -1), sn.reshape(M, H, -1),
-                               graph, self.cfg.eps, a(att))
+        if self.mode == "transformer":
+            q, k, val = (np.empty((M, H, D // H), np.float32) for _ in range(3))
+            pkv = F.linear(pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
+            kernels.run_rows(kernels.qkv_split, rows, a(F.linear(vg, P["w_qkv"])), pkv.numpy(), q, k, val)
+            kernels.attention_into("transformer", q, k, val, graph, 0.0, a(att),
+                                   pkv[:, D:].numpy().reshape(M, H, -1) if pkv.shape[1] else None)
+        else:
+            qrs = F.linear(vg, P["w_qrs"])
+            m = F.linear(rsg, P["w_m"])
+            q = np.empty((M, D), np.float32)
+            rn, sn = r.numpy(), s.numpy()
+            kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
+                             np.float32(1e-5))
+            kernels.attention_into(self.mode, q.reshape(M, H, -1), rn.reshape(M, H, -1), sn.reshape(M, H, -1),
+                                   graph, self.cfg.eps, a(att))
         vn = v.numpy()
         kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
                          *P["ln1"], np.float32(self.ln1.eps), a(vg))
@@ -189,16 +200,19 @@ class TIE(nn.Module):
         """Fused numba attention for CPU inference; autograd and CUDA use torch ops."""
         return kernels.available() and not torch.is_grad_enabled() and recv.device.type == "cpu"
 
-    def _blocks_fast(self, v, r, s, graph) -> torch.Tensor:
+    def _blocks_fast(self, v, r, s, pos, graph) -> torch.Tensor:
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
         M, D = v.shape
         # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
         # shape (~1 ms each), and the token count changes every step
         Mp = padded_rows(M)
-        v, r, s = (torch.zeros(Mp, D).index_copy_(0, torch.arange(M), t.float()) for t in (v, r, s))
+        rows = torch.arange(M)
+        pad = lambda t, w: torch.zeros(Mp, w).index_copy_(0, rows, t.float())  # noqa: E731
+        v, pos = pad(v, D), pad(pos, 3)
+        r, s = (pad(t, D) for t in (r, s)) if r is not None else (torch.zeros(Mp, D),) * 2
         vg, rsg = v.to(dt), torch.cat([r, s]).to(dt)
         for blk in self.blocks:
-            blk.forward_fast(v, vg, r, s, rsg, graph)
+            blk.forward_fast(v, vg, r, s, rsg, pos, graph)
         return v[:M]
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
@@ -244,8 +258,8 @@ class TIE(nn.Module):
                 if self.cfg.translation_invariant:
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
-            if isinstance(graph, kernels.CsrGraph) and self.implicit:
-                v = self._blocks_fast(v, r, s, graph)
+            if isinstance(graph, kernels.CsrGraph):
+                v = self._blocks_fast(v, r, s, pos, graph)
             else:
                 for blk in self.blocks:
                     v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
