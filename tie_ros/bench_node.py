@@ -40,7 +40,8 @@ def block_episode(template, n: int):
                    meta={"benchmark": f"block of {len(block)} particles"})
 
 
-def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path) -> dict:
+def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path,
+            params: dict | None = None) -> dict:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import Pose, PoseArray, Transform
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -53,7 +54,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
-    session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag)}, log, "tie_ros_bench")
+    session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **(params or {})}, log, "tie_ros_bench")
     node = session.node
     clouds, done, diag = [], [], {}
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -113,6 +114,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "latency_ms_p95": 1000 * float(np.percentile(latency, 95)) if latency else None,
         "achieved_rate_hz": len(window) / seconds,
         "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
+        "precision": diag.get("precision"),
         "preview_steps": preview.get("steps"),
         "preview_ms": preview.get("elapsed_ms"),
         "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,
@@ -120,7 +122,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
 
 
 def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", template_bag: str = "rice_grip",
-        seconds: float = 4.0, preview_steps: int = 100) -> list[dict]:
+        seconds: float = 4.0, preview_steps: int = 100, params: dict | None = None) -> list[dict]:
     from tie_ros.bags import write_episode_bag
     from tie_ros.twin import episode_for_scene
     template, _ = episode_for_scene(template_bag)
@@ -128,7 +130,7 @@ def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", templat
     rows = []
     for n in sizes:
         bag = write_episode_bag(block_episode(template, n), folder / f"block_{n}")
-        rows.append(measure(Path(bag), checkpoint, seconds, preview_steps, folder / f"predictor_{n}.log"))
+        rows.append(measure(Path(bag), checkpoint, seconds, preview_steps, folder / f"predictor_{n}.log", params))
         print(format_row(rows[-1]), flush=True)
     return rows
 
@@ -138,5 +140,6 @@ def format_row(r: dict) -> str:
         return "n/a" if v is None else format(v, spec)
     return (f"{r['particles']:>6} particles | latency {f(r['latency_ms_median'])} ms median, "
             f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_mean'])} ms"
+            f" ({r.get('precision')})"
             f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
             f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms)")

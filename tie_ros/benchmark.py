@@ -5,6 +5,8 @@
     benchmark scaling   cost vs interactions (paper Fig. 3): training ms/iter at batch 1 and 4 and
                         inference ms/step at 1k..16k particles, TIE+ vs GNS vs the dense reference;
                         writes docs/cost_vs_interactions.{png,csv} (options: benchmark scaling --help)
+    benchmark precision fp32 vs bf16 GEMMs for the shipped checkpoints: rollout error and ms/step
+                        (options: benchmark precision --help; --out docs/precision.md)
     benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
                         step time at 250/1000/4000 particles, and a 100-step preview
 
@@ -24,11 +26,15 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("scaling", help="cost vs interactions, up to 16k particles (options: benchmark scaling --help)",
                    add_help=False)
+    sub.add_parser("precision", help="fp32 vs bf16 for the shipped checkpoints (options: benchmark precision --help)",
+                   add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
     node.add_argument("--checkpoint", default="rice_grip_tie_plus")
     node.add_argument("--sizes", default="250,1000,4000", help="particle counts, comma-separated")
     node.add_argument("--seconds", type=float, default=4.0, help="real-time streaming per size")
     node.add_argument("--preview-steps", type=int, default=100)
+    node.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
+    node.add_argument("--threads", type=int, default=1, help="the node's torch_threads")
     args, rest = parser.parse_known_args(argv)
     if args.what == "models":
         from tie_ros import bench_models
@@ -36,12 +42,17 @@ def main(argv=None) -> int:
     if args.what == "scaling":
         from tie_ros import bench_scaling
         return bench_scaling.main([a for a in rest if a != "--"]) or 0
+    if args.what == "precision":
+        from tie_ros import bench_precision
+        return bench_precision.main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     from tie_ros import bench_node
-    print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size:")
+    print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size, "
+          f"precision {args.precision}, {args.threads} torch thread(s):")
     bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
-                   preview_steps=args.preview_steps)
+                   preview_steps=args.preview_steps,
+                   params={"precision": args.precision, "torch_threads": args.threads})
     return 0
 
 
