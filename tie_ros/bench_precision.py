@@ -10,7 +10,6 @@ here: does that change the rollout error on our data, and what does it buy.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,22 +18,13 @@ import numpy as np
 def measure(checkpoint_name: str, bag: str, precision: str) -> dict:
     from tie_ros import checkpoint as ckpt
     from tie_ros.metrics import m3se
-    from tie_ros.rollout import rollout
+    from tie_ros.rollout import rollout, timed_rollout
     from tie_ros.twin import episode_for_scene
     payload = ckpt.load(checkpoint_name)
     episode, _ = episode_for_scene(bag)
     sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision)
     rollout(sim, episode, steps=3)                      # warm-up: kernels, GEMM shapes
-    seconds = []
-    last = [time.perf_counter()]
-
-    def tick(_k):
-        now = time.perf_counter()
-        seconds.append(now - last[0])
-        last[0] = now
-
-    last[0] = time.perf_counter()
-    pred, _ = rollout(sim, episode, on_step=tick)
+    pred, _, seconds = timed_rollout(sim, episode)
     true = episode.positions[:len(pred)]
     return {"particles": episode.num_particles, "steps": len(pred) - 1, "positions": pred,
             "m3se": float(m3se(pred[1:], true[1:], episode.particle_material)),

@@ -13,7 +13,6 @@ import argparse
 import csv
 import json
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import numpy as np
 from tie_ros import charts, checkpoint, metrics
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
-from tie_ros.rollout import rollout
+from tie_ros.rollout import timed_rollout
 
 
 class EvaluationError(ValueError):
@@ -120,16 +119,7 @@ def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, de
     episode = source.episode
     check_compatible(payload, episode, source.name)
     sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision)
-    stamps: list[float] = []
-    last = [time.perf_counter()]
-
-    def tick(_k):
-        now = time.perf_counter()
-        stamps.append(now - last[0])
-        last[0] = now
-
-    last[0] = time.perf_counter()
-    pred_p, pred_v = rollout(sim, episode, steps=steps, on_step=tick)
+    pred_p, pred_v, stamps = timed_rollout(sim, episode, steps)
     return score(pred_p, pred_v, episode, stamps, payload["spacing"]), pred_p
 
 

@@ -161,3 +161,19 @@ def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None 
         if on_step is not None:
             on_step(t + 1 - start)
     return np.stack(positions), np.stack(velocities)
+
+
+def timed_rollout(sim: Simulator, episode: Episode, steps: int | None = None):
+    """rollout() from frame 0 plus the wall seconds of every step -> (positions, velocities, seconds)."""
+    import time
+    seconds: list[float] = []
+    last = [time.perf_counter()]
+
+    def tick(_k):
+        now = time.perf_counter()
+        seconds.append(now - last[0])
+        last[0] = now
+
+    last[0] = time.perf_counter()
+    positions, velocities = rollout(sim, episode, steps=steps, on_step=tick)
+    return positions, velocities, seconds
