@@ -41,11 +41,21 @@ class KinematicGeometry:
         return len(self.gripper_points)
 
     def points(self, container_pose: np.ndarray, gripper_poses: np.ndarray) -> np.ndarray:
-        """World positions of every surface sample for the given poses, (K, 3)."""
+        """World positions of every surface sample for the given poses, (K, 3), read-only.
+        The last two results are kept: each step asks for this step's and the next
+        step's poses, and the next step asks for the same ones again."""
+        key = np.asarray(container_pose, np.float64).tobytes() + np.asarray(gripper_poses, np.float64).tobytes()
+        recent = self.__dict__.get("_recent_points", ())   # ((key, points), ...), replaced atomically
+        for k, pts in recent:
+            if k == key:
+                return pts
         parts = [transform_points(pts, compose(container_pose, off)) for pts, off in zip(self.wall_points, self.wall_offsets)]
         parts += [transform_points(pts, compose(pose, off))
                   for pts, pose, off in zip(self.gripper_points, gripper_poses, self.gripper_offsets)]
-        return np.concatenate(parts, axis=0) if parts else np.zeros((0, 3))
+        out = np.concatenate(parts, axis=0) if parts else np.zeros((0, 3))
+        out.flags.writeable = False
+        self.__dict__["_recent_points"] = recent[-1:] + ((key, out),)   # threads (preview, live) may share it
+        return out
 
 
 @dataclass

@@ -134,7 +134,7 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         offset += M
     recv = np.concatenate(recv_l).astype(np.int64)
     send = np.concatenate(send_l).astype(np.int64)
-    order = np.argsort(recv * (offset + 1) + send)
+    order = np.argsort(recv * (offset + 1) + send, kind="stable")   # unique keys; timsort merges the sorted runs
     kind = np.concatenate(kind_l)
     pos = np.concatenate(pos_l)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
