@@ -207,7 +207,7 @@ def test_preview_round_trip(predictor, probe):
 
 def test_parameter_validation(predictor, probe, scene_files):
     cases = {"rate_hz": -5.0, "device": "tpu", "preview_max_steps": 0, "checkpoint": "/no/such/file.pt",
-             "scene": "/no/such/bag", "input_timeout_s": "fast"}
+             "scene": "/no/such/bag", "input_timeout_s": "fast", "precision": "half"}
     for name, value in cases.items():
         (result,) = probe.set_parameters(**{name: value})
         assert not result.successful, name
@@ -218,6 +218,11 @@ def test_parameter_validation(predictor, probe, scene_files):
     assert result.successful, result.reason
     (result,) = probe.set_parameters(rate_hz=60.0)
     assert result.successful
+    (result,) = probe.set_parameters(precision="fp32")          # reloads the model, float32 GEMMs
+    assert result.successful, result.reason
+    assert wait_diag(probe, lambda v: v.get("precision") == "fp32")["model"] == "tiny"
+    (result,) = probe.set_parameters(precision="auto")
+    assert result.successful, result.reason
     recent_clouds(probe, 5)
     assert predictor.alive()
 
