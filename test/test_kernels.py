@@ -90,10 +90,40 @@ def test_fused_model_equals_torch_path(name, monkeypatch):
     assert torch.allclose(fused, ref, atol=tol * ref.abs().max(), rtol=0), (fused - ref).abs().max()
 
 
-def test_training_keeps_the_autograd_path():
-    cfg = CONFIGS["D"]
+@pytest.mark.parametrize("kind", ["tie", "implicit", "transformer"])
+def test_attention_backward_equals_autograd_of_torch_ops(kind):
+    M, H, d = 80, 2, 16
+    recv, send = random_graph(M, 70, 900, seed=3)
+    graph = kernels.CsrGraph(recv, send, M)
+    gen = torch.Generator().manual_seed(4)
+    ins = [(torch.randn(M, H, d, generator=gen) * 1.5).requires_grad_() for _ in range(3)]
+    upstream = torch.randn(M, H, d, generator=gen)
+    grads = torch.autograd.grad((kernels.attention_autograd(kind, *ins, graph) * upstream).sum(), ins)
+    ref_in = [t.detach().clone().requires_grad_() for t in ins]
+    ref = (dot_attention(*ref_in, recv, send) if kind == "transformer"
+           else implicit_attention(*ref_in, recv, send, normalise=kind == "tie"))
+    ref_grads = torch.autograd.grad((ref * upstream).sum(), ref_in)
+    for got, want in zip(grads, ref_grads):
+        assert torch.allclose(got, want, atol=1e-5 * want.abs().max(), rtol=0)
+
+
+@pytest.mark.parametrize("name", ["D", "A", "paper"])
+def test_training_gradients_equal_torch_path(name, monkeypatch):
+    cfg = CONFIGS[name]
+    torch.manual_seed(0)
     model = build_model(cfg, ["a", "b"])
-    batch = make_batch([scene()], cfg, STATS, 2)
-    assert not model.use_kernels(batch.receivers)     # grad mode: torch ops
-    model(batch).sum().backward()
-    assert all(p.grad is not None for p in model.parameters())
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.1)
+    batch = make_batch([scene(), scene(120, 2)], cfg, STATS, 2)
+    assert model.use_kernels(batch.receivers)
+
+    def grads():
+        model.zero_grad()
+        model(batch).pow(2).mean().backward()
+        return {k: p.grad.clone() for k, p in model.named_parameters()}
+    fused = grads()
+    monkeypatch.setenv("TIE_ROS_NO_KERNELS", "1")
+    ref = grads()
+    for k in ref:
+        assert torch.allclose(fused[k], ref[k], atol=1e-4 * (ref[k].abs().max() + 1e-6), rtol=0), k

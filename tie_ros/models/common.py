@@ -276,6 +276,8 @@ def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
     (q, r, s) or (q, k, v), each (M, H, d)."""
     from . import kernels
     if isinstance(g, kernels.CsrGraph):
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (a, b, c)):
+            return kernels.attention_autograd(kind, a, b, c, g, eps)
         return kernels.attention(kind, a, b, c, g, eps)
     M, H, d = a.shape
     parts, idx = [], []

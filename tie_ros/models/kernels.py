@@ -251,6 +251,160 @@ if numba is not None:
                         x += extra[i, h, c]
                     store(out, i, h * d + c, x)
 
+    # ---- backward passes (training): recompute each row's logits, then the chain rule
+    # per edge; sender gradients are scattered, so these run on one thread.
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
+    def _implicit_csr_backward(q, r, s, ms, ss, indptr, senders, normalise, eps, g, dq, dr, ds):
+        """Gradients of _implicit_csr's output (upstream g, (M, H, d)) into dq, dr, ds.
+        With e_j = r_i + s_j - mu_j, w_j = a_j k_j (k = 1/sigma), out = sum_j w_j e_j."""
+        M, H, d = q.shape
+        c0 = np.float32(1.0 / math.sqrt(d))
+        inv_d = np.float32(1.0 / d)
+        two = np.float32(2.0)
+        one = np.float32(1.0)
+        nmax = _max_degree(indptr)
+        lg = np.empty(nmax, np.float32)
+        kk = np.empty(nmax, np.float32)
+        nu = np.empty(nmax, np.float32)
+        mu = np.empty(nmax, np.float32)
+        vv = np.empty(nmax, np.float32)
+        da = np.empty(nmax, np.float32)
+        for i in range(M):
+            lo, hi = indptr[i], indptr[i + 1]
+            n = hi - lo
+            if n == 0:
+                continue
+            for h in range(H):
+                mr = np.float32(0.0)
+                rr = np.float32(0.0)
+                qsum = np.float32(0.0)
+                qr = np.float32(0.0)
+                gsum = np.float32(0.0)
+                gr = np.float32(0.0)
+                for c in range(d):
+                    mr += r[i, h, c]
+                    rr += r[i, h, c] * r[i, h, c]
+                    qsum += q[i, h, c]
+                    qr += q[i, h, c] * r[i, h, c]
+                    gsum += g[i, h, c]
+                    gr += g[i, h, c] * r[i, h, c]
+                mr = mr * inv_d if normalise else np.float32(0.0)
+                top = -np.inf
+                for e in range(n):
+                    j = senders[lo + e]
+                    qs = np.float32(0.0)
+                    rs = np.float32(0.0)
+                    for c in range(d):
+                        qs += q[i, h, c] * s[j, h, c]
+                        rs += r[i, h, c] * s[j, h, c]
+                    if normalise:
+                        m = mr + ms[j, h]
+                        v = (rr + ss[j, h] + two * rs) * inv_d + eps - m * m
+                        k = one / np.sqrt(max(v, eps))
+                        num = qs + qr - qsum * m
+                    else:
+                        m = np.float32(0.0)
+                        v = np.float32(0.0)
+                        k = one
+                        num = qs + qr
+                    mu[e], vv[e], kk[e], nu[e] = m, v, k, num
+                    lg[e] = num * k * c0
+                    top = max(top, lg[e])
+                den = np.float32(0.0)
+                for e in range(n):
+                    lg[e] = _exp(lg[e] - top)
+                    den += lg[e]
+                for e in range(n):
+                    lg[e] /= den                      # a_j
+                # dL/dw_j = g.e_j = g.r + g.s_j - mu_j sum(g); dL/da_j = dw_j k_j
+                S = np.float32(0.0)
+                W = np.float32(0.0)
+                for e in range(n):
+                    j = senders[lo + e]
+                    gs = np.float32(0.0)
+                    for c in range(d):
+                        gs += g[i, h, c] * s[j, h, c]
+                    dw = gr + gs - mu[e] * gsum
+                    da[e] = dw
+                    S += lg[e] * dw * kk[e]
+                    W += lg[e] * kk[e]
+                sdn = np.float32(0.0)                # sum_j dnum_j
+                sdv = np.float32(0.0)                # sum_j dV_j
+                sdm = np.float32(0.0)                # sum_j dmu_j
+                for c in range(d):
+                    dr[i, h, c] += W * g[i, h, c]
+                for e in range(n):
+                    j = senders[lo + e]
+                    a = lg[e]
+                    k = kk[e]
+                    dw = da[e]
+                    dlg = a * (dw * k - S)
+                    dnum = dlg * k * c0
+                    if normalise:
+                        dk = dw * a + dlg * nu[e] * c0
+                        dv = -np.float32(0.5) * dk * k * k * k if vv[e] > eps else np.float32(0.0)
+                        dm = -a * k * gsum - dnum * qsum - two * mu[e] * dv
+                    else:
+                        dv = np.float32(0.0)
+                        dm = np.float32(0.0)
+                    w = a * k
+                    sdn += dnum
+                    sdv += dv
+                    sdm += dm
+                    t = two * dv * inv_d
+                    for c in range(d):
+                        x = s[j, h, c]
+                        y = r[i, h, c]
+                        dq[i, h, c] += dnum * (y + x - mu[e])
+                        dr[i, h, c] += t * x
+                        ds[j, h, c] += w * g[i, h, c] + dnum * q[i, h, c] + t * (x + y) + dm * inv_d
+                for c in range(d):
+                    dr[i, h, c] += sdn * q[i, h, c] + two * sdv * inv_d * r[i, h, c] + sdm * inv_d
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
+    def _dot_csr_backward(q, k, v, indptr, senders, g, dq, dk, dv):
+        """Gradients of _dot_csr (no extra term) into dq, dk, dv."""
+        M, H, d = q.shape
+        c0 = np.float32(1.0 / math.sqrt(d))
+        nmax = _max_degree(indptr)
+        a = np.empty(nmax, np.float32)
+        da = np.empty(nmax, np.float32)
+        for i in range(M):
+            lo, hi = indptr[i], indptr[i + 1]
+            n = hi - lo
+            if n == 0:
+                continue
+            for h in range(H):
+                top = -np.inf
+                for e in range(n):
+                    j = senders[lo + e]
+                    t = np.float32(0.0)
+                    for c in range(d):
+                        t += q[i, h, c] * k[j, h, c]
+                    a[e] = t * c0
+                    top = max(top, a[e])
+                den = np.float32(0.0)
+                for e in range(n):
+                    a[e] = _exp(a[e] - top)
+                    den += a[e]
+                S = np.float32(0.0)
+                for e in range(n):
+                    j = senders[lo + e]
+                    a[e] /= den
+                    t = np.float32(0.0)
+                    for c in range(d):
+                        t += g[i, h, c] * v[j, h, c]
+                    da[e] = t
+                    S += a[e] * t
+                for e in range(n):
+                    j = senders[lo + e]
+                    dlg = a[e] * (da[e] - S) * c0
+                    for c in range(d):
+                        dq[i, h, c] += dlg * k[j, h, c]
+                        dk[j, h, c] += dlg * q[i, h, c]
+                        dv[j, h, c] += a[e] * g[i, h, c]
+
     # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
     # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
 
@@ -412,3 +566,39 @@ def warm_up() -> None:
             cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention, bf16=bf16)
             with torch.inference_mode():
                 build_model(cfg, ["m"]).eval()(make_batch([scene], cfg, stats, 1))
+
+
+class _Attention(torch.autograd.Function):
+    """Fused attention with a hand-written backward (the training path on the CPU)."""
+
+    @staticmethod
+    def forward(ctx, a, b, c, graph, kind, eps):
+        q, x, y = (_np(t) for t in (a, b, c))
+        M, H, d = q.shape
+        out = np.empty((M, H * d), np.float32)
+        attention_into(kind, q, x, y, graph, eps, out)
+        ctx.save_for_backward(a, b, c)
+        ctx.graph, ctx.kind, ctx.eps = graph, kind, eps
+        return torch.from_numpy(out).view(M, H, d)
+
+    @staticmethod
+    def backward(ctx, grad):
+        a, b, c = ctx.saved_tensors
+        g = ctx.graph
+        q, x, y = (_np(t) for t in (a, b, c))
+        up = np.ascontiguousarray(grad.detach().float().numpy())
+        dq, dx, dy = np.zeros_like(q), np.zeros_like(x), np.zeros_like(y)
+        if ctx.kind == "transformer":
+            _dot_csr_backward(q, x, y, g.indptr, g.senders, up, dq, dx, dy)
+        else:
+            M, H, _ = y.shape
+            ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
+            _sender_stats(y, ms, ss, np.array([0, M], np.int64))
+            _implicit_csr_backward(q, x, y, ms, ss, g.indptr, g.senders, ctx.kind == "tie", np.float32(ctx.eps),
+                                   up, dq, dx, dy)
+        return torch.from_numpy(dq), torch.from_numpy(dx), torch.from_numpy(dy), None, None, None
+
+
+def attention_autograd(kind: str, a, b, c, g: CsrGraph, eps: float = 1e-5) -> torch.Tensor:
+    """attention() that autograd can differentiate (q, r, s) / (q, k, v)."""
+    return _Attention.apply(a, b, c, g, kind, eps)

@@ -197,8 +197,9 @@ class TIE(nn.Module):
 
     @staticmethod
     def use_kernels(recv: torch.Tensor) -> bool:
-        """Fused numba attention for CPU inference; autograd and CUDA use torch ops."""
-        return kernels.available() and not torch.is_grad_enabled() and recv.device.type == "cpu"
+        """numba attention on the CPU (fused inference; training: hand-written backward);
+        CUDA uses torch ops."""
+        return kernels.available() and recv.device.type == "cpu"
 
     def _blocks_fast(self, v, r, s, pos, graph) -> torch.Tensor:
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
@@ -258,7 +259,7 @@ class TIE(nn.Module):
                 if self.cfg.translation_invariant:
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
-            if isinstance(graph, kernels.CsrGraph):
+            if isinstance(graph, kernels.CsrGraph) and not torch.is_grad_enabled():
                 v = self._blocks_fast(v, r, s, pos, graph)
             else:
                 for blk in self.blocks:
