@@ -110,6 +110,24 @@ if numba is not None:
             n = max(n, indptr[i + 1] - indptr[i])
         return n
 
+    @njit(fastmath=True, inline="always", error_model="numpy")
+    def _zero_row(out, i, width):
+        for c in range(width):
+            store(out, i, c, 0.0)
+
+    @njit(fastmath=True, inline="always", error_model="numpy")
+    def _softmax_numerators(x, n, top):
+        """x[:n, h] <- exp(x[:n, h] - max_e x[e, h]) (flat, vectorisable loops)."""
+        H = x.shape[1]
+        for h in range(H):
+            top[h] = -np.inf
+        for e in range(n):
+            for h in range(H):
+                top[h] = max(top[h], x[e, h])
+        for e in range(n):
+            for h in range(H):
+                x[e, h] = _exp(x[e, h] - top[h])
+
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, rows):
         """Per receiver: (1) per edge and head q.s_j, r.s_j -> logit numerator and
@@ -136,8 +154,7 @@ if numba is not None:
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
             if n == 0:
-                for c in range(H * d):
-                    store(out, i, c, 0.0)
+                _zero_row(out, i, H * d)
                 continue
             for h in range(H):
                 a = np.float32(0.0)
@@ -169,17 +186,12 @@ if numba is not None:
                     else:
                         num[e, h] = qs + qr[h]
                         inv[e, h] = one
-            for h in range(H):
-                top[h] = -np.inf
             for e in range(n):
                 for h in range(H):
                     k = one / np.sqrt(max(inv[e, h], eps)) if normalise else one
                     inv[e, h] = k
                     num[e, h] *= k * scale
-                    top[h] = max(top[h], num[e, h])
-            for e in range(n):
-                for h in range(H):
-                    num[e, h] = _exp(num[e, h] - top[h])
+            _softmax_numerators(num, n, top)
             for h in range(H):
                 den[h] = 0.0
                 wsum[h] = 0.0
@@ -216,8 +228,7 @@ if numba is not None:
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
             if n == 0:
-                for c in range(H * d):
-                    store(out, i, c, 0.0)
+                _zero_row(out, i, H * d)
                 continue
             for e in range(n):
                 j = senders[lo + e]
@@ -227,16 +238,10 @@ if numba is not None:
                         t += q[i, h, c] * k[j, h, c]
                     lg[e, h] = t * scale
             for h in range(H):
-                top[h] = -np.inf
                 den[h] = 0.0
                 for c in range(d):
                     acc[h, c] = 0.0
-            for e in range(n):
-                for h in range(H):
-                    top[h] = max(top[h], lg[e, h])
-            for e in range(n):
-                for h in range(H):
-                    lg[e, h] = _exp(lg[e, h] - top[h])
+            _softmax_numerators(lg, n, top)
             for e in range(n):
                 j = senders[lo + e]
                 for h in range(H):
