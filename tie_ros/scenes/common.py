@@ -189,6 +189,15 @@ class Setup:
     gripper_friction: float = 0.0
 
 
+def water_in_box(pos: np.ndarray, cfg, hx: float, hy: float, params: dict, **extra) -> Setup:
+    """The Setup of a water-only scene in an open box of inner half extents hx, hy
+    (FluidFall, FluidShake); `extra` e.g. container_pose."""
+    return Setup(positions=pos, labels=np.zeros(len(pos), np.int32), materials=[Material("water", "fluid")],
+                 mpm_materials=[cfg.water],
+                 container_walls=box_walls(hx, hy, float(cfg.box_height), float(cfg.wall_thickness)),
+                 inner_half_xy=(hx, hy), params=params, wall_friction=float(cfg.wall_friction), **extra)
+
+
 def _gripper_poses(setup: Setup, t: float) -> np.ndarray:
     if setup.gripper_pose is None or not setup.gripper_shapes:
         return np.zeros((0, 7))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..episode import Material
-from .common import Setup, box_walls, uniform
+from .common import Setup, uniform, water_in_box
 
 MATERIALS = [Material("water", "fluid")]
 
@@ -53,13 +53,4 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         "drop_centres": centres.tolist(),
         "box_half_extents": [hx, hy],
     }
-    return Setup(
-        positions=pos,
-        labels=np.zeros(len(pos), np.int32),
-        materials=list(MATERIALS),
-        mpm_materials=[cfg.water],
-        container_walls=box_walls(hx, hy, float(cfg.box_height), float(cfg.wall_thickness)),
-        inner_half_xy=(hx, hy),
-        params=params,
-        wall_friction=float(cfg.wall_friction),
-    )
+    return water_in_box(pos, cfg, hx, hy, params)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..episode import Material
-from .common import Setup, box_walls, lattice, sample_dims, uniform
+from .common import Setup, lattice, sample_dims, uniform, water_in_box
 
 MATERIALS = [Material("water", "fluid")]
 
@@ -46,14 +46,4 @@ def build(cfg, rng: np.random.Generator) -> Setup:
         "amplitudes": amp.tolist(),
         "angular_frequencies": omega.tolist(),
     }
-    return Setup(
-        positions=pos,
-        labels=np.zeros(len(pos), np.int32),
-        materials=list(MATERIALS),
-        mpm_materials=[cfg.water],
-        container_walls=box_walls(hx, hy, float(cfg.box_height), float(cfg.wall_thickness)),
-        container_pose=container_pose,
-        inner_half_xy=(hx, hy),
-        params=params,
-        wall_friction=float(cfg.wall_friction),
-    )
+    return water_in_box(pos, cfg, hx, hy, params, container_pose=container_pose)
