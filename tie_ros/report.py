@@ -86,8 +86,10 @@ def parse_run_name(name: str):
     return None
 
 
-def describe_budget(payload: dict) -> tuple[str, dict]:
-    """The training budget as stored in the checkpoint (train_config, metrics, data_summary)."""
+def describe_budget(payload: dict, last: dict | None = None) -> tuple[str, dict]:
+    """The training budget as stored in the checkpoint (train_config, metrics, data_summary);
+    `last`: the run's last.pt, whose step count is the whole run's (the best checkpoint
+    may be from an earlier epoch)."""
     tc = payload.get("train_config") or {}
     met = payload.get("metrics") or {}
     data = payload.get("data_summary") or {}
@@ -98,11 +100,20 @@ def describe_budget(payload: dict) -> tuple[str, dict]:
              "valid_rollout_steps": met.get("valid_rollout_steps"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
              "threads": tc.get("threads"), "device": tc.get("device")}
+    if last is not None:
+        lm = last.get("metrics") or {}
+        facts["trained_steps"] = lm.get("step", last.get("step"))
+        facts["trained_seconds"] = last.get("train_seconds") or lm.get("train_seconds") or 0.0
     parts = []
-    if facts["step"] is not None:
-        parts.append(f"{facts['step']} steps x batch {facts['batch_size']} (epoch {facts['epoch']})")
-    if facts["train_seconds"]:
-        parts.append(f"{facts['train_seconds'] / 60:.1f} min")
+    if facts.get("trained_steps") is not None:
+        parts.append(f"trained {facts['trained_steps']} steps x batch {facts['batch_size']} in "
+                     f"{facts['trained_seconds'] / 60:.1f} min; this checkpoint from step {facts['step']} "
+                     f"(epoch {facts['epoch']})")
+    else:
+        if facts["step"] is not None:
+            parts.append(f"{facts['step']} steps x batch {facts['batch_size']} (epoch {facts['epoch']})")
+        if facts["train_seconds"]:
+            parts.append(f"{facts['train_seconds'] / 60:.1f} min")
     if facts["max_minutes"]:
         parts.append(f"budget {facts['max_minutes']:g} min")
     if facts["device"]:
@@ -125,7 +136,14 @@ CHECKPOINT_FILES = ("best_rollout.pt", "best.pt")   # preference order inside a 
 
 
 def _entry(domain, family, size, name, path: Path, payload) -> Entry:
-    budget, facts = describe_budget(payload)
+    last = None
+    if Path(path).name != "last.pt" and (Path(path).parent / "last.pt").is_file():
+        from tie_ros import checkpoint
+        try:
+            last = checkpoint.load(Path(path).parent / "last.pt")
+        except checkpoint.CheckpointError:
+            last = None
+    budget, facts = describe_budget(payload, last)
     params = sum(v.numel() for v in payload["state_dict"].values())
     return Entry(domain, family, size, name, str(path), params, budget, facts,
                  describe_arch(payload.get("model_config") or {}))
@@ -462,12 +480,13 @@ def loss_sentences(where: str, summaries: list[Summary]) -> list[str]:
 
 def budget_sentences(where: str, entries: list[Entry]) -> list[str]:
     """Whether the models of one domain had comparable training, from their checkpoints."""
-    steps = {e.label: e.budget_facts.get("step") for e in entries if e.budget_facts.get("step") is not None}
+    steps = {e.label: e.budget_facts.get("trained_steps") or e.budget_facts.get("step") for e in entries
+             if (e.budget_facts.get("trained_steps") or e.budget_facts.get("step")) is not None}
     minutes = {e.budget_facts.get("max_minutes") for e in entries}
     if len(set(steps.values())) > 1:
         budget = (f"the same wall-time budget ({next(iter(minutes)):g} min)" if len(minutes) == 1 and None not in minutes
                   and next(iter(minutes)) else "different or unrecorded wall-time budgets")
-        return [f"{where}: the checkpoints had {budget} but reached different numbers of optimiser steps ("
+        return [f"{where}: the runs had {budget} but trained different numbers of optimiser steps ("
                 + ", ".join(f"{k}: {v}" for k, v in steps.items()) + ")."]
     return []
 
