@@ -38,7 +38,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     for heading in ("Table 1", "Table 2", "Table 3", "Table 4", "Checkpoints and training budgets"):
         assert f"## {heading}" in text, heading
     assert "TIE+ (tiny)" in text and "GNS (tiny)" in text
-    assert "3 steps x batch 2 (epoch 1)" in text                 # budget read from the checkpoint
+    assert "trained 3 steps x batch 2 in" in text                 # budget read from the run (last.pt)
     assert "not trained" in text and "fluid_shake_tie_plus_unfinished: no best_rollout.pt or best.pt" in text
     assert "rice_grip_large" in text                              # generalisation variant row
     assert "30% poses dropped (hold)" in text and "pose noise 1 mm" in text
