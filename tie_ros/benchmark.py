@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     node.add_argument("--preview-steps", type=int, default=100)
     node.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     node.add_argument("--threads", type=int, default=1, help="the node's torch_threads")
+    node.add_argument("--keep-awake", action="store_true",
+                      help="run a lowest-priority busy loop meanwhile: on a VM whose idle vCPUs halt (this one), "
+                           "timer wake-ups otherwise take milliseconds and dominate latency and rate")
     args, rest = parser.parse_known_args(argv)
     if args.what == "models":
         from tie_ros import bench_models
@@ -50,9 +53,18 @@ def main(argv=None) -> int:
     from tie_ros import bench_node
     print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size, "
           f"precision {args.precision}, {args.threads} torch thread(s):")
-    bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
-                   preview_steps=args.preview_steps,
-                   params={"precision": args.precision, "torch_threads": args.threads})
+    spinner = None
+    if args.keep_awake:
+        import subprocess
+        spinner = subprocess.Popen([sys.executable, "-c", "import os; os.nice(19)\nwhile True: pass"])
+        print("keep-awake: a nice-19 busy loop runs during the measurement")
+    try:
+        bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
+                       preview_steps=args.preview_steps,
+                       params={"precision": args.precision, "torch_threads": args.threads})
+    finally:
+        if spinner is not None:
+            spinner.kill()
     return 0
 
 
