@@ -115,7 +115,6 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "achieved_rate_hz": len(window) / seconds,
         "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
         "precision": diag.get("precision"),
-        "diagnostics": dict(diag),
         "preview_steps": preview.get("steps"),
         "preview_ms": preview.get("elapsed_ms"),
         "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,

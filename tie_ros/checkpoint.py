@@ -121,7 +121,7 @@ def resolve_precision(precision: str, device: str = "cpu") -> str:
 def build(payload: dict, device: str = "cpu", precision: str = "fp32"):
     """Model (eval mode) and its ModelConfig from a loaded checkpoint. precision 'bf16'
     runs the GEMMs in bfloat16 (on AMX CPUs ~3x faster GEMMs; the same rollout error
-    as fp32 on the shipped bags, see docs/RESULTS.md), 'auto' picks it where native."""
+    as fp32 on the shipped bags, see docs/precision.md), 'auto' picks it where native."""
     import dataclasses
 
     from tie_ros.models import ModelConfig, build_model

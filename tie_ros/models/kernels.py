@@ -1,12 +1,16 @@
-"""Fused CPU inference kernels (numba) for attention over a CSR edge list.
+"""numba kernels for attention over a CSR edge list, and the glue between a TIE
+block's GEMMs (CPU).
 
-Same algebra as common.implicit_attention / dot_attention, but one pass per
-receiver and head with an online softmax: no (E, H, d) gather, no per-edge
-temporaries, no tiny batched matmuls (which dominated the torch path's time on
-this CPU). Forward only: training keeps the torch path (autograd). Single-threaded on
-purpose: numba's thread pool spins between kernels and steals the cores torch's
-GEMMs run on, and its default layer is not safe to call from several threads
-(the node steps and previews from different executor threads).
+Same algebra as common.implicit_attention / dot_attention: per receiver, pass 1
+computes each edge's logit from the neighbour's row, then a max-shifted softmax
+with a polynomial exp (vectorisable), then the weighted sums: no (E, H, d) gather,
+no tiny batched matmuls (which dominated the torch path's time on this CPU).
+Inference runs these and the fused glue; training runs the attention kernels with
+their hand-written backward (the rest through torch autograd). Kernels release the
+GIL and run_rows splits the rows over plain Python threads (one slice per torch
+thread), not numba's parallel pool, which spins between kernels and steals the
+cores torch's GEMMs run on, and whose default layer is not safe to call from
+several threads (the node steps and previews from different executor threads).
 Inputs float32, contiguous; `indptr` (M+1) indexes `senders` by receiver.
 """
 from __future__ import annotations
@@ -578,13 +582,9 @@ class _Attention(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, a, b, c, graph, kind, eps):
-        q, x, y = (_np(t) for t in (a, b, c))
-        M, H, d = q.shape
-        out = np.empty((M, H * d), np.float32)
-        attention_into(kind, q, x, y, graph, eps, out)
         ctx.save_for_backward(a, b, c)
         ctx.graph, ctx.kind, ctx.eps = graph, kind, eps
-        return torch.from_numpy(out).view(M, H, d)
+        return attention(kind, a, b, c, graph, eps)
 
     @staticmethod
     def backward(ctx, grad):

@@ -139,7 +139,8 @@ class TIEBlock(nn.Module):
 
     def forward_fast(self, v, vg, r, s, rsg, pos, graph):
         """Same block as forward() without autograd: v, r, s float32 (updated in place),
-        vg = v and rsg = [r; s] in the GEMM dtype (updated in place); pos (M, 3) float32."""
+        vg = v and rsg = [r; s] in the GEMM dtype (updated in place; r, s, rsg None for
+        the transformer); pos (M, 3) float32."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
@@ -210,8 +211,10 @@ class TIE(nn.Module):
         rows = torch.arange(M)
         pad = lambda t, w: torch.zeros(Mp, w).index_copy_(0, rows, t.float())  # noqa: E731
         v, pos = pad(v, D), pad(pos, 3)
-        r, s = (pad(t, D) for t in (r, s)) if r is not None else (torch.zeros(Mp, D),) * 2
-        vg, rsg = v.to(dt), torch.cat([r, s]).to(dt)
+        vg, rsg = v.to(dt), None
+        if r is not None:   # implicit edges; the transformer has no r, s
+            r, s = pad(r, D), pad(s, D)
+            rsg = torch.cat([r, s]).to(dt)
         for blk in self.blocks:
             blk.forward_fast(v, vg, r, s, rsg, pos, graph)
         return v[:M]
