@@ -46,9 +46,9 @@ def test_bfloat16_store_rounds_to_nearest_even():
     recv, send = random_graph(M, 64, 500)
     q, r, s = (torch.randn(M, H, d) for _ in range(3))
     graph = kernels.CsrGraph(recv, send, M)
-    ref = kernels.attention("tie", q, r, s, graph).reshape(M, H * d)
+    ref = kernels.attention("tie", q, r, s, graph).transpose(1, 2).reshape(M, H * d)   # channel-major
     out = torch.empty(M, H * d, dtype=torch.bfloat16)
-    kernels.attention_into("tie", q.numpy(), r.numpy(), s.numpy(), graph, 1e-5, kernels.as_array(out))
+    kernels.attention_into("tie", *map(kernels.heads_last, (q, r, s)), graph, 1e-5, kernels.as_array(out))
     assert torch.equal(out, ref.to(torch.bfloat16))
 
 

@@ -39,6 +39,8 @@ if numba is not None:
     from numba import types
     from numba.extending import intrinsic, overload
 
+    from . import simd
+
     @intrinsic
     def _f32_of_bits(typingctx, x):
         def codegen(context, builder, signature, args):
@@ -79,17 +81,19 @@ if numba is not None:
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _sender_stats(s, mean, sq, rows):
-        n, H, d = s.shape
+        """Per token and head of s (M, d, H): mean and sum of squares over the channels."""
+        n, d, H = s.shape
         for j in range(rows[0], rows[1]):
             for h in range(H):
-                a = np.float32(0.0)
-                b = np.float32(0.0)
-                for c in range(d):
-                    x = s[j, h, c]
-                    a += x
-                    b += x * x
-                mean[j, h] = a / d
-                sq[j, h] = b
+                mean[j, h] = 0.0
+                sq[j, h] = 0.0
+            for c in range(d):
+                for h in range(H):
+                    x = s[j, c, h]
+                    mean[j, h] += x
+                    sq[j, h] += x * x
+            for h in range(H):
+                mean[j, h] /= d
 
     @njit(fastmath=True, inline="always", error_model="numpy")
     def _exp(x):
@@ -120,40 +124,53 @@ if numba is not None:
             store(out, i, c, 0.0)
 
     @njit(fastmath=True, inline="always", error_model="numpy")
-    def _softmax_numerators(x, n, top):
-        """x[:n, h] <- exp(x[:n, h] - max_e x[e, h]) (flat, vectorisable loops)."""
-        H = x.shape[1]
-        for h in range(H):
-            top[h] = -np.inf
+    def _softmax_weights(lg, kk, h, n, msj, we):
+        """Edges of head h: lg[h, :n] logits, kk[h, :n] per-edge scale (1/sigma or 1) ->
+        we[e, h] = a_e kk_e (a = softmax of the logits); returns (sum_e we, sum_e we msj)."""
+        top = simd.row_max(lg, h * lg.shape[1], n)
+        den = np.float32(0.0)
         for e in range(n):
-            for h in range(H):
-                top[h] = max(top[h], x[e, h])
+            p = _exp(lg[h, e] - top)
+            lg[h, e] = p
+            den += p
+        inv = np.float32(1.0) / den
+        wsum = np.float32(0.0)
+        wmu = np.float32(0.0)
         for e in range(n):
-            for h in range(H):
-                x[e, h] = _exp(x[e, h] - top[h])
+            w = lg[h, e] * kk[h, e] * inv
+            wsum += w
+            wmu += w * msj[h, e]
+            lg[h, e] = w
+        for e in range(n):     # the transposed copy on its own keeps the loop above vectorised
+            we[e, h] = lg[h, e]
+        return wsum, wmu
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, rows):
-        """Per receiver: (1) per edge and head q.s_j, r.s_j -> logit numerator and
-        sigma^2; (2) 1/sigma, logits, max; (3) exp; (4) weighted sums. Passes 2-3 are
-        flat loops over (edge, head) scalars, which vectorise."""
-        M, H, d = q.shape
+    def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, lanes, rows):
+        """Per receiver: every edge's q.s_j and r.s_j for all heads (simd.head_dots), then
+        per head over the edges (contiguous, vectorised loops) sigma, logits and softmax,
+        then the weighted sum of the senders' rows (simd.head_weighted_sum).
+        q, r, s (M, d, H) heads channel-major; ms, ss (M, H) sender means / sums of
+        squares; out (M, d*H) in the same channel order."""
+        M, d, H = q.shape
         scale = np.float32(1.0 / math.sqrt(d))
         inv_d = np.float32(1.0 / d)
         two = np.float32(2.0)
         one = np.float32(1.0)
+        zero = np.float32(0.0)
         nmax = _max_degree(indptr)
-        num = np.empty((nmax, H), np.float32)
-        inv = np.empty((nmax, H), np.float32)
-        mr = np.zeros(H, np.float32)
+        qs = np.empty((H, nmax), np.float32)       # per head, edges contiguous
+        rs = np.empty((H, nmax), np.float32)
+        msj = np.empty((H, nmax), np.float32)
+        ssj = np.empty((H, nmax), np.float32)
+        we = np.empty((nmax, H), np.float32)       # edge-major weights for the weighted sum
+        acc = np.empty(d * H, np.float32)
+        mr = np.empty(H, np.float32)
         rr = np.empty(H, np.float32)
         qsum = np.empty(H, np.float32)
         qr = np.empty(H, np.float32)
-        top = np.empty(H, np.float32)
-        den = np.empty(H, np.float32)
         wsum = np.empty(H, np.float32)
         wmu = np.empty(H, np.float32)
-        acc = np.empty((H, d), np.float32)
         for i in range(rows[0], rows[1]):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
@@ -161,73 +178,59 @@ if numba is not None:
                 _zero_row(out, i, H * d)
                 continue
             for h in range(H):
-                a = np.float32(0.0)
-                b = np.float32(0.0)
-                c1 = np.float32(0.0)
-                c2 = np.float32(0.0)
-                for c in range(d):
-                    x = r[i, h, c]
-                    a += x
-                    b += x * x
-                    c1 += q[i, h, c]
-                    c2 += q[i, h, c] * x
+                mr[h] = zero
+                rr[h] = zero
+                qsum[h] = zero
+                qr[h] = zero
+            for c in range(d):
+                for h in range(H):
+                    x = r[i, c, h]
+                    y = q[i, c, h]
+                    mr[h] += x
+                    rr[h] += x * x
+                    qsum[h] += y
+                    qr[h] += y * x
+            for e in range(n):
+                j = senders[lo + e]
+                simd.head_dots(lanes, q, i * d * H, r, i * d * H, s, j * d * H, d, qs, rs, e, nmax)
+                for h in range(H):
+                    msj[h, e] = ms[j, h]
+                    ssj[h, e] = ss[j, h]
+            for h in range(H):
                 if normalise:
-                    mr[h] = a * inv_d
-                rr[h], qsum[h], qr[h] = b, c1, c2
-            for e in range(n):
-                j = senders[lo + e]
+                    m = mr[h] * inv_d
+                    for e in range(n):
+                        mu = m + msj[h, e]
+                        var = (rr[h] + ssj[h, e] + two * rs[h, e]) * inv_d + eps - mu * mu
+                        k = one / np.sqrt(max(var, eps))
+                        qs[h, e] = (qs[h, e] + qr[h] - qsum[h] * mu) * k * scale
+                        rs[h, e] = k
+                else:
+                    m = zero
+                    for e in range(n):
+                        qs[h, e] = (qs[h, e] + qr[h]) * scale
+                        rs[h, e] = one
+                wsum[h], wmu[h] = _softmax_weights(qs, rs, h, n, msj, we)
+                mr[h] = m
+                if not normalise:
+                    wmu[h] = zero
+            simd.head_weighted_sum(lanes, we, s, senders, lo, n, d, acc)
+            # sum_j w_j (r_i + s_j - mu_ij) = (r_i - mr_i) sum w + sum w s_j - sum w ms_j
+            for c in range(d):
                 for h in range(H):
-                    qs = np.float32(0.0)
-                    rs = np.float32(0.0)
-                    for c in range(d):
-                        x = s[j, h, c]
-                        qs += q[i, h, c] * x
-                        rs += r[i, h, c] * x
-                    if normalise:
-                        mu = mr[h] + ms[j, h]
-                        num[e, h] = qs + qr[h] - qsum[h] * mu
-                        inv[e, h] = (rr[h] + ss[j, h] + two * rs) * inv_d + eps - mu * mu
-                    else:
-                        num[e, h] = qs + qr[h]
-                        inv[e, h] = one
-            for e in range(n):
-                for h in range(H):
-                    k = one / np.sqrt(max(inv[e, h], eps)) if normalise else one
-                    inv[e, h] = k
-                    num[e, h] *= k * scale
-            _softmax_numerators(num, n, top)
-            for h in range(H):
-                den[h] = 0.0
-                wsum[h] = 0.0
-                wmu[h] = 0.0
-                for c in range(d):
-                    acc[h, c] = 0.0
-            for e in range(n):
-                j = senders[lo + e]
-                for h in range(H):
-                    p = num[e, h]
-                    w = p * inv[e, h]
-                    den[h] += p
-                    wsum[h] += w
-                    wmu[h] += w * ms[j, h]
-                    for c in range(d):
-                        acc[h, c] += w * s[j, h, c]
-            for h in range(H):
-                k = one / den[h]
-                m = wmu[h] if normalise else np.float32(0.0)
-                for c in range(d):
-                    store(out, i, h * d + c, ((r[i, h, c] - mr[h]) * wsum[h] + acc[h, c] - m) * k)
+                    store(out, i, c * H + h, (r[i, c, h] - mr[h]) * wsum[h] + acc[c * H + h] - wmu[h])
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _dot_csr(q, k, v, indptr, senders, out, extra, rows):
-        """Vanilla attention; rows with edges get + extra[i] (when extra has rows)."""
-        M, H, d = q.shape
+    def _dot_csr(q, k, v, indptr, senders, out, extra, lanes, rows):
+        """Vanilla attention, same layout and passes as _implicit_csr; rows with edges
+        get + extra[i] (when extra has rows)."""
+        M, d, H = q.shape
         scale = np.float32(1.0 / math.sqrt(d))
         nmax = _max_degree(indptr)
-        lg = np.empty((nmax, H), np.float32)
-        top = np.empty(H, np.float32)
-        den = np.empty(H, np.float32)
-        acc = np.empty((H, d), np.float32)
+        lg = np.empty((H, nmax), np.float32)
+        ones = np.ones((H, nmax), np.float32)
+        we = np.empty((nmax, H), np.float32)
+        acc = np.empty(d * H, np.float32)
         for i in range(rows[0], rows[1]):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
@@ -235,30 +238,18 @@ if numba is not None:
                 _zero_row(out, i, H * d)
                 continue
             for e in range(n):
-                j = senders[lo + e]
-                for h in range(H):
-                    t = np.float32(0.0)
-                    for c in range(d):
-                        t += q[i, h, c] * k[j, h, c]
-                    lg[e, h] = t * scale
+                simd.head_dot(lanes, q, i * d * H, k, senders[lo + e] * d * H, d, lg, e, nmax)
             for h in range(H):
-                den[h] = 0.0
-                for c in range(d):
-                    acc[h, c] = 0.0
-            _softmax_numerators(lg, n, top)
-            for e in range(n):
-                j = senders[lo + e]
+                for e in range(n):
+                    lg[h, e] *= scale
+                _softmax_weights(lg, ones, h, n, ones, we)
+            simd.head_weighted_sum(lanes, we, v, senders, lo, n, d, acc)
+            for c in range(d):
                 for h in range(H):
-                    p = lg[e, h]
-                    den[h] += p
-                    for c in range(d):
-                        acc[h, c] += p * v[j, h, c]
-            for h in range(H):
-                for c in range(d):
-                    x = acc[h, c] / den[h]
+                    x = acc[c * H + h]
                     if extra.shape[0]:
-                        x += extra[i, h, c]
-                    store(out, i, h * d + c, x)
+                        x += extra[i, c, h]
+                    store(out, i, c * H + h, x)
 
     # ---- backward passes (training): recompute each row's logits, then the chain rule
     # per edge; sender gradients are scattered, so these run on one thread.
@@ -452,20 +443,17 @@ if numba is not None:
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def qkv_split(qkv, pkv, q, k, v, rows):
-        """q, k, v (M, H, d) from the (M, 3D) GEMM result; with pkv = [W_pk p, W_pv p]
+        """q, k, v (M, D) float32 from the (M, 3D) GEMM result; with pkv = [W_pk p, W_pv p]
         (translation-invariant mode) k -= W_pk p and v -= W_pv p."""
-        M, H, d = q.shape
-        D = H * d
+        M, D = q.shape
         for i in range(rows[0], rows[1]):
-            for h in range(H):
-                for c in range(d):
-                    j = h * d + c
-                    q[i, h, c] = load(qkv, i, j)
-                    k[i, h, c] = load(qkv, i, D + j)
-                    v[i, h, c] = load(qkv, i, 2 * D + j)
-                    if pkv.shape[1]:
-                        k[i, h, c] -= pkv[i, j]
-                        v[i, h, c] -= pkv[i, D + j]
+            for c in range(D):
+                q[i, c] = load(qkv, i, c)
+                k[i, c] = load(qkv, i, D + c)
+                v[i, c] = load(qkv, i, 2 * D + c)
+                if pkv.shape[1]:
+                    k[i, c] -= pkv[i, c]
+                    v[i, c] -= pkv[i, D + c]
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def residual_layernorm(v, y, bias, gamma, beta, eps, v_next, rows):
@@ -538,28 +526,41 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().float().contiguous().numpy()
 
 
+def heads_last(t: torch.Tensor) -> np.ndarray:
+    """(M, H, d) tensor -> (M, d, H) float32 array, the kernels' channel-major head layout."""
+    return np.ascontiguousarray(t.detach().float().numpy().transpose(0, 2, 1))
+
+
+def head_interleave(heads: int, width: int) -> torch.Tensor:
+    """Channel permutation from the models' head-major order (h*d + c) to the kernels'
+    channel-major order (c*H + h): new channel n holds old channel perm[n]."""
+    return torch.arange(width).view(heads, width // heads).t().reshape(-1)
+
+
 def attention(kind: str, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, g: CsrGraph,
               eps: float = 1e-5) -> torch.Tensor:
     """kind 'tie' | 'implicit' | 'transformer'; (a, b, c) = (q, r, s) or (q, k, v), (M, H, d)."""
-    q, x, y = _np(a), _np(b), _np(c)
-    M, H, d = q.shape
-    out = np.empty((M, H * d), np.float32)
+    q, x, y = heads_last(a), heads_last(b), heads_last(c)
+    M, d, H = q.shape
+    out = np.empty((M, d * H), np.float32)
     attention_into(kind, q, x, y, g, eps, out)
-    return torch.from_numpy(out).view(M, H, d)
+    return torch.from_numpy(out).view(M, d, H).transpose(1, 2).contiguous()
 
 
 def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray, extra=None) -> None:
-    """numpy (M, H, d) float32 inputs; writes (M, H*d) `out` (float32, or uint16 = bfloat16).
-    transformer: `extra` (M, H, d) is added to the rows that receive edges."""
+    """numpy (M, d, H) float32 inputs (heads channel-major); writes (M, d*H) `out` in that
+    channel order (float32, or uint16 = bfloat16). transformer: `extra` (M, d, H) is
+    added to the rows that receive edges."""
+    lanes = (0,) * q.shape[2]
     if kind == "transformer":
         extra = np.zeros((0, 1, 1), np.float32) if extra is None else np.ascontiguousarray(extra)
-        run_rows(_dot_csr, g.edge_slices, q, x, y, g.indptr, g.senders, out, extra)
+        run_rows(_dot_csr, g.edge_slices, q, x, y, g.indptr, g.senders, out, extra, lanes)
         return
-    M, H, _ = y.shape
+    M, _, H = y.shape
     ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
     run_rows(_sender_stats, g.row_slices, y, ms, ss)
     run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
-             np.float32(eps), out)
+             np.float32(eps), out, lanes)
 
 
 def warm_up() -> None:
@@ -598,7 +599,7 @@ class _Attention(torch.autograd.Function):
         else:
             M, H, _ = y.shape
             ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
-            _sender_stats(y, ms, ss, np.array([0, M], np.int64))
+            _sender_stats(np.ascontiguousarray(y.transpose(0, 2, 1)), ms, ss, np.array([0, M], np.int64))
             _implicit_csr_backward(q, x, y, ms, ss, g.indptr, g.senders, ctx.kind == "tie", np.float32(ctx.eps),
                                    up, dq, dx, dy)
         return torch.from_numpy(dq), torch.from_numpy(dx), torch.from_numpy(dy), None, None, None

@@ -112,47 +112,55 @@ class TIEBlock(nn.Module):
 
     def fast_params(self, bf16: bool) -> dict:
         """Weights for forward_fast, cached until a parameter changes: GEMM weights in
-        the GEMM dtype, the per-channel affine folded into the output projection."""
+        the GEMM dtype, the per-channel affine folded into the output projection, and
+        the q, r, s (q, k, v) channels permuted into the kernels' channel-major head
+        order (kernels.head_interleave), so the GEMMs write that order directly."""
         key = (bf16,) + tuple(_version(p) for p in self.parameters())
         cache = getattr(self, "_fast_cache", None)
         if cache is not None and cache[0] == key:
             return cache[1]
         dt = torch.bfloat16 if bf16 else torch.float32
         f32 = lambda t: t.detach().float().contiguous().numpy()  # noqa: E731
+        D = self.cfg.hidden
+        perm = kernels.head_interleave(self.heads, D)
+        blocks = lambda w, k: torch.cat([part[perm] for part in w.split(D)]) if k else w  # noqa: E731
         with torch.no_grad():
             pw = self.proj.weight
-            P = dict(w_proj=(pw * self.affine_w).to(dt), b_proj=f32(pw @ self.affine_b + self.proj.bias),
+            P = dict(w_proj=(pw * self.affine_w)[:, perm].to(dt), b_proj=f32(pw @ self.affine_b + self.proj.bias),
                      w1=self.ffn[0].weight.to(dt), b1=f32(self.ffn[0].bias),
                      w2=self.ffn[2].weight.to(dt), b2=f32(self.ffn[2].bias),
                      ln1=(f32(self.ln1.weight), f32(self.ln1.bias)), ln2=(f32(self.ln2.weight), f32(self.ln2.bias)))
             if self.mode == "transformer":
-                P["w_qkv"] = self.w_qkv.weight.to(dt)
+                P["w_qkv"] = blocks(self.w_qkv.weight, 1).to(dt)
                 if self.cfg.translation_invariant:
-                    P["w_pkv"] = torch.cat([self.w_pk.weight, self.w_pv.weight]).float()
+                    P["w_pkv"] = torch.cat([self.w_pk.weight[perm], self.w_pv.weight[perm]]).float()
             else:
-                P.update(w_qrs=self.w_qrs.weight.to(dt), w_m=self.w_m.weight.to(dt), b_rs=f32(self.b_rs),
-                         ln_rs=(np.stack([f32(self.ln_r.weight), f32(self.ln_r.bias),
-                                          f32(self.ln_s.weight), f32(self.ln_s.bias)])
-                                if self.cfg.rs_layernorm else np.empty((0, self.cfg.hidden), np.float32)))
+                P.update(w_qrs=blocks(self.w_qrs.weight, 1).to(dt), w_m=self.w_m.weight[perm][:, perm].to(dt),
+                         b_rs=f32(blocks(self.b_rs, 1)),
+                         ln_rs=(np.stack([f32(ln.weight[perm]) if k == 0 else f32(ln.bias[perm])
+                                          for ln in (self.ln_r, self.ln_s) for k in (0, 1)])
+                                if self.cfg.rs_layernorm else np.empty((0, D), np.float32)))
         object.__setattr__(self, "_fast_cache", (key, P))
         return P
 
     def forward_fast(self, v, vg, r, s, rsg, pos, graph):
-        """Same block as forward() without autograd: v, r, s float32 (updated in place),
-        vg = v and rsg = [r; s] in the GEMM dtype (updated in place; r, s, rsg None for
-        the transformer); pos (M, 3) float32."""
+        """Same block as forward() without autograd: v, r, s float32 (updated in place;
+        r and s in the kernels' channel-major head order), vg = v and rsg = [r; s] in
+        the GEMM dtype (updated in place; r, s, rsg None for the transformer); pos (M, 3)
+        float32."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
         a = kernels.as_array
         rows = graph.row_slices
         att = torch.zeros(M, D, dtype=vg.dtype)   # padding rows stay 0
+        heads = lambda t: t.reshape(M, -1, H)  # noqa: E731 - (M, d, H) views
         if self.mode == "transformer":
-            q, k, val = (np.empty((M, H, D // H), np.float32) for _ in range(3))
+            q, k, val = (np.empty((M, D), np.float32) for _ in range(3))
             pkv = F.linear(pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
             kernels.run_rows(kernels.qkv_split, rows, a(F.linear(vg, P["w_qkv"])), pkv.numpy(), q, k, val)
-            kernels.attention_into("transformer", q, k, val, graph, 0.0, a(att),
-                                   pkv[:, D:].numpy().reshape(M, H, -1) if pkv.shape[1] else None)
+            kernels.attention_into("transformer", heads(q), heads(k), heads(val), graph, 0.0, a(att),
+                                   heads(pkv[:, D:].numpy()) if pkv.shape[1] else None)
         else:
             qrs = F.linear(vg, P["w_qrs"])
             m = F.linear(rsg, P["w_m"])
@@ -160,8 +168,7 @@ class TIEBlock(nn.Module):
             rn, sn = r.numpy(), s.numpy()
             kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
                              np.float32(1e-5))
-            kernels.attention_into(self.mode, q.reshape(M, H, -1), rn.reshape(M, H, -1), sn.reshape(M, H, -1),
-                                   graph, self.cfg.eps, a(att))
+            kernels.attention_into(self.mode, heads(q), heads(rn), heads(sn), graph, self.cfg.eps, a(att))
         vn = v.numpy()
         kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
                          *P["ln1"], np.float32(self.ln1.eps), a(vg))
@@ -213,7 +220,8 @@ class TIE(nn.Module):
         v, pos = pad(v, D), pad(pos, 3)
         vg, rsg = v.to(dt), None
         if r is not None:   # implicit edges; the transformer has no r, s
-            r, s = pad(r, D), pad(s, D)
+            perm = kernels.head_interleave(self.cfg.heads, D)
+            r, s = pad(r[:, perm], D), pad(s[:, perm], D)
             rsg = torch.cat([r, s]).to(dt)
         for blk in self.blocks:
             blk.forward_fast(v, vg, r, s, rsg, pos, graph)

@@ -1,0 +1,169 @@
+"""Per-edge vector operations for the attention kernels, as numba intrinsics that
+emit LLVM vector code directly.
+
+Heads are stored interleaved, channel-major: channel c of head h of token j is at
+[j, c, h], so one vector of W = number-of-heads lanes holds channel c of every
+head. A per-edge dot product for all heads is then d vector multiply-adds with no
+horizontal sums, and the weighted sum over a receiver's edges keeps one vector
+accumulator per channel. (numba's own loop vectoriser turned the short per-head
+loops of the plain kernels into scalar code.) The lane count comes from the
+length of a tuple argument, so each head count compiles its own kernel.
+"""
+from __future__ import annotations
+
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+_FAST = ("fast",)
+_I64 = ir.IntType(64)
+_BLOCK = 4   # channels summed together in head_weighted_sum (independent FMA chains)
+
+
+def _vector(width: int) -> ir.VectorType:
+    return ir.VectorType(ir.FloatType(), width)
+
+
+def _data(context, builder, aryty, ary):
+    return context.make_array(aryty)(context, builder, value=ary).data
+
+
+def _load(builder, base, offset, width: int):
+    ptr = builder.bitcast(builder.gep(base, [offset]), _vector(width).as_pointer())
+    return builder.load(ptr, align=4)
+
+
+def _float32_arrays(*arrays) -> bool:
+    return all(isinstance(a, types.Array) and a.dtype == types.float32 and a.layout == "C" for a in arrays)
+
+
+def _dots_codegen(width: int, queries: int):
+    """Codegen for out_k[oo + h * ostride] = sum_c query_k[qo + c W + h] * x[xo + c W + h]."""
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        qs = [(_data(context, builder, tys[1 + 2 * k], args[1 + 2 * k]), args[2 + 2 * k]) for k in range(queries)]
+        p = 1 + 2 * queries
+        x, xo, d = _data(context, builder, tys[p], args[p]), args[p + 1], args[p + 2]
+        outs = [_data(context, builder, tys[p + 3 + k], args[p + 3 + k]) for k in range(queries)]
+        oo, ostride = args[p + 3 + queries], args[p + 4 + queries]
+        zero = ir.Constant(_vector(width), [0.0] * width)
+        # two partial sums per query (channel c into sum c % 2): half the dependency chain
+        accs = [[cgutils.alloca_once_value(builder, zero) for _ in range(2)] for _ in range(queries)]
+
+        def channel(c, part):
+            step = builder.mul(c, ir.Constant(_I64, width))
+            xv = _load(builder, x, builder.add(xo, step), width)
+            for (base, off), acc in zip(qs, accs):
+                prod = builder.fmul(_load(builder, base, builder.add(off, step), width), xv, flags=_FAST)
+                builder.store(builder.fadd(builder.load(acc[part]), prod, flags=_FAST), acc[part])
+
+        pairs = builder.udiv(d, ir.Constant(_I64, 2))
+        with cgutils.for_range(builder, pairs) as loop:
+            c = builder.mul(loop.index, ir.Constant(_I64, 2))
+            channel(c, 0)
+            channel(builder.add(c, ir.Constant(_I64, 1)), 1)
+        with builder.if_then(builder.icmp_unsigned("!=", builder.mul(pairs, ir.Constant(_I64, 2)), d)):
+            channel(builder.sub(d, ir.Constant(_I64, 1)), 0)
+        for acc, out in zip(accs, outs):
+            v = builder.fadd(builder.load(acc[0]), builder.load(acc[1]), flags=_FAST)
+            for h in range(width):
+                at = builder.add(oo, builder.mul(ir.Constant(_I64, h), ostride))
+                builder.store(builder.extract_element(v, ir.Constant(ir.IntType(32), h)), builder.gep(out, [at]))
+        return context.get_dummy_value()
+    return codegen
+
+
+@intrinsic
+def head_dot(typingctx, lanes, a, ao, x, xo, d, out, oo, ostride):
+    """out[oo + h*ostride] = a[ao:] . x[xo:] per head h (d channels, len(lanes) heads)."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(a, x, out)):
+        return None
+    return types.void(lanes, a, ao, x, xo, d, out, oo, ostride), _dots_codegen(lanes.count, 1)
+
+
+@intrinsic
+def head_dots(typingctx, lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostride):
+    """head_dot for two queries a and b against the same x, in one pass over x."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(a, b, x, out_a, out_b)):
+        return None
+    return types.void(lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostride), _dots_codegen(lanes.count, 2)
+
+
+@intrinsic
+def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
+    """acc[c W + h] = sum_{e < n} w[e W + h] * x[j_e d W + c W + h], j_e = senders[lo + e]:
+    the attention-weighted sum of the senders' rows, every head at once."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(w, x, acc)
+            and isinstance(senders, types.Array) and senders.dtype == types.int64):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        wp, xp = _data(context, builder, tys[1], args[1]), _data(context, builder, tys[2], args[2])
+        sp, lo, n, d = _data(context, builder, tys[3], args[3]), args[4], args[5], args[6]
+        accp = _data(context, builder, tys[7], args[7])
+        row = builder.mul(d, ir.Constant(_I64, width))
+        zero = ir.Constant(_vector(width), [0.0] * width)
+        totals = [cgutils.alloca_once_value(builder, zero) for _ in range(_BLOCK)]
+
+        def channels(first, count):
+            """Channels first .. first+count-1 over all edges: count independent accumulators."""
+            cols = [builder.mul(builder.add(first, ir.Constant(_I64, b)), ir.Constant(_I64, width))
+                    for b in range(count)]
+            for t in totals[:count]:
+                builder.store(zero, t)
+            with cgutils.for_range(builder, n) as edge:
+                j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
+                wv = _load(builder, wp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
+                base = builder.mul(j, row)
+                for col, t in zip(cols, totals):
+                    xv = _load(builder, xp, builder.add(base, col), width)
+                    builder.store(builder.fadd(builder.load(t), builder.fmul(wv, xv, flags=_FAST), flags=_FAST), t)
+            for col, t in zip(cols, totals):
+                ptr = builder.bitcast(builder.gep(accp, [col]), _vector(width).as_pointer())
+                builder.store(builder.load(t), ptr, align=4)
+
+        blocks = builder.udiv(d, ir.Constant(_I64, _BLOCK))
+        with cgutils.for_range(builder, blocks) as blk:
+            channels(builder.mul(blk.index, ir.Constant(_I64, _BLOCK)), _BLOCK)
+        with cgutils.for_range(builder, builder.sub(d, builder.mul(blocks, ir.Constant(_I64, _BLOCK)))) as rest:
+            channels(builder.add(builder.mul(blocks, ir.Constant(_I64, _BLOCK)), rest.index), 1)
+        return context.get_dummy_value()
+    return types.void(lanes, w, x, senders, lo, n, d, acc), codegen
+
+
+@intrinsic
+def row_max(typingctx, a, offset, n):
+    """max(a[offset : offset + n]) of a float32 array (n >= 1), eight lanes at a time.
+    (A max inside a numba loop keeps that loop scalar.)"""
+    if not _float32_arrays(a):
+        return None
+
+    def codegen(context, builder, sig, args):
+        base, off, n = _data(context, builder, sig.args[0], args[0]), args[1], args[2]
+        vmax = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(8), [_vector(8)] * 2),
+                                              "llvm.maxnum.v8f32")
+        smax = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.FloatType(), [ir.FloatType()] * 2),
+                                              "llvm.maxnum.f32")
+        first = builder.load(builder.gep(base, [off]))
+        top = cgutils.alloca_once_value(builder, builder.insert_element(
+            ir.Constant(_vector(8), ir.Undefined), first, ir.Constant(ir.IntType(32), 0)))
+        builder.store(builder.shuffle_vector(builder.load(top), builder.load(top),
+                                             ir.Constant(ir.VectorType(ir.IntType(32), 8), [0] * 8)), top)
+        chunks = builder.udiv(n, ir.Constant(_I64, 8))
+        with cgutils.for_range(builder, chunks) as loop:
+            v = _load(builder, base, builder.add(off, builder.mul(loop.index, ir.Constant(_I64, 8))), 8)
+            builder.store(builder.call(vmax, [builder.load(top), v]), top)
+        v = builder.load(top)
+        best = cgutils.alloca_once_value(builder, builder.extract_element(v, ir.Constant(ir.IntType(32), 0)))
+        for k in range(1, 8):
+            builder.store(builder.call(smax, [builder.load(best), builder.extract_element(
+                v, ir.Constant(ir.IntType(32), k))]), best)
+        done = builder.mul(chunks, ir.Constant(_I64, 8))
+        with cgutils.for_range(builder, builder.sub(n, done)) as loop:
+            x = builder.load(builder.gep(base, [builder.add(off, builder.add(done, loop.index))]))
+            builder.store(builder.call(smax, [builder.load(best), x]), best)
+        return builder.load(best)
+    return types.float32(a, offset, n), codegen
