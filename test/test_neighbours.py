@@ -63,3 +63,28 @@ def test_bipartite():
     m[r.numpy(), s.numpy()] = True
     assert np.array_equal(m, d) and len(r) == d.sum()
     assert torch.all(r[1:] >= r[:-1])
+
+
+def test_grid_search_equals_kd_tree(monkeypatch):
+    """The cell-grid search gives exactly the KD-tree's sorted edge lists: duplicate
+    points, receivers outside the senders' box, exact-radius distances."""
+    import tie_ros.neighbours as nb
+    rng = np.random.default_rng(7)
+    p = rng.random((400, 3)) * [1.0, 0.5, 0.3]
+    p[10] = p[11]                               # a duplicate point
+    p[20] = p[21] + [0.125, 0, 0]               # exactly at the radius (binary-exact offset)
+    recv_far = np.concatenate([p[:50] - 0.6, p[:50], p[:50] + [0, 0, 2.0]])   # receivers outside the senders' box
+    cases = [("self", lambda: nb.radius_graph(p, 0.125)),
+             ("no self", lambda: nb.radius_graph(p, 0.125, self_loops=False)),
+             ("bipartite", lambda: nb.radius_graph_bipartite(recv_far, p[100:], 0.125))]
+    assert nb.grid_neighbours(p, p, 0.125) is not None
+    for name, run in cases:
+        grid = run()
+        monkeypatch.setattr(nb, "grid_neighbours", lambda *a, **k: None)   # the KD-tree path
+        tree = run()
+        monkeypatch.undo()
+        assert all(torch.equal(a, b) for a, b in zip(grid, tree)), name
+    # a grid with far more cells than points, and non-finite input, go to the KD-tree
+    assert nb.grid_neighbours(np.array([[0.0, 0, 0], [100.0, 100, 100]]), np.array([[0.0, 0, 0], [100.0, 100, 100]]),
+                              0.01) is None
+    assert nb.grid_neighbours(np.array([[np.nan, 0, 0]]), p, 0.1) is None

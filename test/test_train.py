@@ -103,3 +103,38 @@ def test_targets_are_normalised_to_unit_scale(dataset):
                                               stats, cfg.model).numpy())
     std = np.concatenate(targets).std(axis=0)
     assert np.all((std > 0.5) & (std < 2.0)), std
+
+
+def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
+    """Pushed samples start from the model's rollout of the earlier frames (not the true
+    state) and their target steers back onto the true next frame."""
+    from tie_ros.dataset import load_dataset
+    from tie_ros.models import build_model
+    data = load_dataset(dataset)
+    cfg = train.load_config(None, str(dataset), TINY)
+    stats = train.model_stats(data.stats, data.info["dt"])
+    model_config = cfg.model.__class__(**{**cfg.model.to_dict(), "radius": 0.05})
+    sampler = train.FrameSampler(data, data.split("train"), model_config, 0.05, 0.0,
+                                 pushforward_steps=2, pushforward_share=1.0)
+    torch.manual_seed(0)
+    model = build_model(model_config, [m.name for m in data.materials])
+    with torch.no_grad():   # off the zero init, so the model's steps differ from the truth
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.3)
+    push = train.Pusher(model, sampler, stats, model_config, data.materials, 0.05, "cpu")
+    k = next(k for k, (i, t) in enumerate(sampler.index) if t >= 2)
+    i, t = sampler.index[k]
+    episode = sampler.episodes[i]
+    true_scene, _ = sampler.sample(k, None)                     # no rng: never pushed
+    scene, next_velocity = sampler.sample(k, np.random.default_rng(0), push)
+    assert np.allclose(true_scene.positions, episode.positions[t])
+    assert not np.allclose(scene.positions, episode.positions[t])
+    assert np.allclose(scene.positions + next_velocity * episode.dt, episode.positions[t + 1])
+    # and the trainer runs with it, deterministically
+    run_train(dataset, tmp_path / "a", "epochs=1", "pushforward_steps=2")
+    run_train(dataset, tmp_path / "b", "epochs=1", "pushforward_steps=2")
+    a = checkpoint.load(tmp_path / "a" / "last.pt")["state_dict"]
+    b = checkpoint.load(tmp_path / "b" / "last.pt")["state_dict"]
+    assert all(torch.equal(a[x], b[x]) for x in a)
+    with pytest.raises(ConfigError, match="pushforward"):
+        train.train(train.load_config(None, str(dataset), [f"out={tmp_path / 'c'}", *TINY, "pushforward_share=2"]))

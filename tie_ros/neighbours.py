@@ -1,16 +1,118 @@
-"""Radius neighbour lists from a KD-tree (scipy cKDTree).
+"""Radius neighbour lists: a uniform grid of cells of side R (numba), else a KD-tree
+(scipy cKDTree).
 
-Convention: an edge (receiver i, sender j) exists when |p_i - p_j| <= radius
-(cKDTree's closed ball). Outputs are int64 torch tensors sorted by receiver, then
-sender. Measured on the 2-core CPU (see bench_models): tree build 0.13 ms + query_pairs
-0.66 ms + sort 0.4 ms at 1k particles (~28 neighbours); a dense torch cdist is
-1.3 ms at 1k and O(N^2), so the KD-tree is kept.
+Convention: an edge (receiver i, sender j) exists when |p_i - p_j| <= radius (a
+closed ball). Outputs are int64 torch tensors sorted by receiver, then sender. The
+grid search visits the 27 cells around each receiver and writes each receiver's
+senders already sorted, so no global sort is needed. RiceGrip block of 1000 particles
+(~30 neighbours, 619 gripper points near it): 0.71 ms vs 1.19 ms for cKDTree build +
+query_pairs + sort, 0.45 vs 1.08 ms for the particle <- gripper edges. The KD-tree
+serves max_neighbours, non-finite inputs and point sets too sparse for a grid (more
+cells than GRID_CELLS_PER_POINT per point).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+
+try:
+    from numba import njit
+except ImportError:   # the KD-tree path still works
+    njit = None
+
+GRID_CELLS_PER_POINT = 8
+
+
+def _grid_shape(send: np.ndarray, radius: float):
+    """(origin, cells per axis) of the grid over `send`, or None when a grid does not fit."""
+    lo, hi = send.min(0), send.max(0)
+    shape = np.floor((hi - lo) * (2.0 / radius)).astype(np.int64) + 1
+    if int(np.prod(shape.astype(np.float64))) > GRID_CELLS_PER_POINT * len(send) + 4096:
+        return None
+    return lo, shape
+
+
+if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _grid_csr(recv, send, radius, lo, shape, skip_self):
+        """CSR (indptr, senders) of senders within `radius` of each receiver; each row sorted.
+        Cells have side radius / 2, so a receiver checks the 5^3 cells around its own
+        (fewer candidate points than 3^3 cells of side radius)."""
+        nx, ny, nz = shape[0], shape[1], shape[2]
+        inv = 2.0 / radius
+        r2 = radius * radius
+        cell_of = np.empty(len(send), np.int64)
+        start = np.zeros(nx * ny * nz + 1, np.int64)
+        for j in range(len(send)):
+            ix = min(int((send[j, 0] - lo[0]) * inv), nx - 1)
+            iy = min(int((send[j, 1] - lo[1]) * inv), ny - 1)
+            iz = min(int((send[j, 2] - lo[2]) * inv), nz - 1)
+            cell_of[j] = (ix * ny + iy) * nz + iz
+            start[cell_of[j] + 1] += 1
+        for c in range(nx * ny * nz):
+            start[c + 1] += start[c]
+        members = np.empty(len(send), np.int64)       # senders by cell, ascending within a cell
+        xyz = np.empty((len(send), 3), np.float64)    # their positions in that order
+        fill = start[:-1].copy()
+        for j in range(len(send)):
+            m = fill[cell_of[j]]
+            members[m] = j
+            xyz[m] = send[j]
+            fill[cell_of[j]] += 1
+        indptr = np.zeros(len(recv) + 1, np.int64)
+        out = np.empty(max(64, 32 * len(recv)), np.int64)
+        k = 0
+        for i in range(len(recv)):
+            px, py, pz = recv[i, 0], recv[i, 1], recv[i, 2]
+            cx = int(np.floor((px - lo[0]) * inv))
+            cy = int(np.floor((py - lo[1]) * inv))
+            cz = int(np.floor((pz - lo[2]) * inv))
+            row = k
+            for ix in range(max(cx - 2, 0), min(cx + 3, nx)):
+                for iy in range(max(cy - 2, 0), min(cy + 3, ny)):
+                    zlo, zhi = max(cz - 2, 0), min(cz + 3, nz)
+                    if zlo >= zhi:
+                        continue
+                    c0 = (ix * ny + iy) * nz
+                    a, b = start[c0 + zlo], start[c0 + zhi]   # the z-run of cells, contiguous
+                    if k + (b - a) > len(out):
+                        grown = np.empty(2 * len(out) + (b - a), np.int64)
+                        grown[:k] = out[:k]
+                        out = grown
+                    for m in range(a, b):
+                        dx, dy, dz = xyz[m, 0] - px, xyz[m, 1] - py, xyz[m, 2] - pz
+                        if dx * dx + dy * dy + dz * dz <= r2:
+                            j = members[m]
+                            if not (skip_self and j == i):
+                                out[k] = j
+                                k += 1
+            for a in range(row + 1, k):                # insertion sort of the row (about 30 senders)
+                x = out[a]
+                b = a - 1
+                while b >= row and out[b] > x:
+                    out[b + 1] = out[b]
+                    b -= 1
+                out[b + 1] = x
+            indptr[i + 1] = k
+        return indptr, out[:k].copy()
+
+
+def grid_neighbours(recv: np.ndarray, send: np.ndarray, radius: float, skip_self: bool = False):
+    """(indptr, senders) CSR from the grid, or None where the KD-tree must do it."""
+    if njit is None or len(send) == 0 or not (np.isfinite(send).all() and np.isfinite(recv).all()):
+        return None
+    if len(recv) and np.abs(recv).max() / radius > 1e12:   # cell indices would not fit an integer
+        return None
+    grid = _grid_shape(send, radius)
+    if grid is None:
+        return None
+    return _grid_csr(recv, send, float(radius), grid[0], grid[1], skip_self)
+
+
+def _from_csr(indptr: np.ndarray, senders: np.ndarray):
+    recv = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr))
+    return torch.from_numpy(recv), torch.from_numpy(senders)
 
 
 def _np(x) -> np.ndarray:
@@ -51,6 +153,10 @@ def radius_graph(positions, radius: float, max_neighbours: int | None = None,
     if n == 0:
         e = torch.zeros(0, dtype=torch.long)
         return e, e.clone()
+    if max_neighbours is None:
+        csr = grid_neighbours(pos, pos, radius, skip_self=not self_loops)
+        if csr is not None:
+            return _from_csr(*csr)
     tree = cKDTree(pos)
     if max_neighbours is None:
         pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.int64)
@@ -82,6 +188,10 @@ def radius_graph_bipartite(receiver_positions, sender_positions, radius: float,
     if len(rp) == 0 or len(sp) == 0:
         e = torch.zeros(0, dtype=torch.long)
         return e, e.clone()
+    if max_neighbours is None:
+        csr = grid_neighbours(rp, sp, radius)
+        if csr is not None:
+            return _from_csr(*csr)
     st = cKDTree(sp)
     if max_neighbours is None:
         m = cKDTree(rp).sparse_distance_matrix(st, radius, output_type="ndarray")

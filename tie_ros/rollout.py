@@ -17,6 +17,7 @@ import torch
 from tie_ros.episode import BoxShape, Episode
 from tie_ros.kinematics import compose, sample_box_surface, transform_points
 from tie_ros.models import SceneInput, denormalise, make_batch
+from tie_ros.neighbours import grid_neighbours
 from tie_ros.rigid import project_rigid
 
 
@@ -89,9 +90,13 @@ def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next
     if len(now) == 0 or len(state.positions) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     nxt = geometry.points(container_next, grippers_next)
-    from scipy.spatial import cKDTree
-    distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
-    near = np.isfinite(distance)
+    csr = grid_neighbours(now, np.ascontiguousarray(state.positions, dtype=np.float64), radius)
+    if csr is not None:
+        near = np.diff(csr[0]) > 0
+    else:
+        from scipy.spatial import cKDTree
+        distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
+        near = np.isfinite(distance)
     return now[near], (nxt[near] - now[near]) / dt
 
 

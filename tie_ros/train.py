@@ -53,12 +53,19 @@ class TrainConfig:
     log_every: int = 20
     valid_rollouts: int = 2           # validation episodes rolled out each epoch (0: off)
     valid_rollout_steps: int = 60     # steps per validation rollout; best_rollout.pt keeps the best
+    # pushforward (Brandstetter et al. 2022, LagrangeBench): a share of the samples start
+    # 1..pushforward_steps frames earlier and are stepped by the model itself (no
+    # gradient) up to frame t, so the trained step sees the model's own drift and learns
+    # to steer back to the true frame t+1. 0: off (input noise only).
+    pushforward_steps: int = 0
+    pushforward_share: float = 0.5
 
 
 class FrameSampler:
     """Builds model inputs and normalised targets for (episode, frame) pairs."""
 
-    def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float):
+    def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float,
+                 pushforward_steps: int = 0, pushforward_share: float = 0.0):
         self.episodes = [dataset.episode(n) for n in names]
         self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
                          for e in self.episodes]
@@ -67,14 +74,24 @@ class FrameSampler:
         self.history = history_length(model_config)
         self.radius = radius
         self.noise_std = noise_std
+        self.pushforward_steps = pushforward_steps
+        self.pushforward_share = pushforward_share
 
     def __len__(self):
         return len(self.index)
 
-    def sample(self, k: int, rng: np.random.Generator | None) -> tuple[SceneInput, np.ndarray]:
+    def sample(self, k: int, rng: np.random.Generator | None, push=None) -> tuple[SceneInput, np.ndarray]:
+        """Input scene and true next velocities for sample k; with rng, input noise and
+        (given push(i, state, frame, steps) -> state) pushforward."""
         i, t = self.index[k]
         episode = self.episodes[i]
         state = state_from_episode(episode, t, self.history)
+        if push is not None and rng is not None and self.pushforward_steps and t > 0 \
+                and rng.random() < self.pushforward_share:
+            steps = min(t, int(rng.integers(1, self.pushforward_steps + 1)))
+            pushed = push(i, state_from_episode(episode, t - steps, self.history), t - steps, steps)
+            if pushed.is_finite():   # an untrained model can blow up: keep the true state then
+                state = pushed
         if rng is not None and self.noise_std > 0:
             # Random walk over the velocity history whose last step has std noise_std (m/s);
             # the position carries the walk's integrated offset, so the target below asks
@@ -101,9 +118,29 @@ def model_stats(dataset_stats: dict, dt: float) -> dict:
     return stats
 
 
-def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng):
+class Pusher:
+    """push(i, state, frame, steps): the model steps episode i's state from `frame` on,
+    without gradient (the fast inference path), with the episode's true poses."""
+
+    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, radius, device):
+        self.sims = [Simulator(model=model, model_config=model_config, stats=stats,
+                               material_names=[m.name for m in materials], material_kinds=[m.kind for m in materials],
+                               geometry=g, dt=e.dt, radius=radius, device=device)
+                     for e, g in zip(sampler.episodes, sampler.geometry)]
+        self.sampler = sampler
+
+    def __call__(self, i: int, state, frame: int, steps: int):
+        sim, episode = self.sims[i], self.sampler.episodes[i]
+        sim.set_rest_shapes(state)
+        with torch.no_grad():
+            for k in range(frame + 1, frame + steps + 1):
+                state = sim.step(state, episode.container_poses[k], episode.gripper_poses[k])
+        return state
+
+
+def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng, push=None):
     """MSE of the normalised target over the dynamic particles of the concatenated scenes."""
-    scenes, next_velocities = zip(*(sampler.sample(int(k), rng) for k in indices))
+    scenes, next_velocities = zip(*(sampler.sample(int(k), rng, push) for k in indices))
     batch = make_batch(list(scenes), model_config, stats, num_materials=num_materials).to(device)
     next_velocity = torch.as_tensor(np.concatenate(next_velocities), dtype=torch.float32, device=device)
     target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
@@ -210,7 +247,10 @@ def train(cfg: TrainConfig) -> dict:
     model_config = dataclasses.replace(cfg.model, radius=radius)
     stats = model_stats(dataset.stats, info["dt"])
     materials = dataset.materials
-    train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise)
+    if cfg.pushforward_steps < 0 or not 0.0 <= cfg.pushforward_share <= 1.0:
+        raise ConfigError("pushforward_steps must be >= 0 and pushforward_share in [0, 1]")
+    train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise,
+                             cfg.pushforward_steps, cfg.pushforward_share)
     valid_names = dataset.split("valid") or dataset.split("train")[:1]
     valid_set = FrameSampler(dataset, valid_names, model_config, radius, 0.0)
     valid_rng = np.random.default_rng(cfg.seed + 1)
@@ -218,6 +258,7 @@ def train(cfg: TrainConfig) -> dict:
 
     model = build_model(model_config, [m.name for m in materials]).to(device)
     ddp_model = dist.wrap(model)
+    push = Pusher(model, train_set, stats, model_config, materials, radius, device) if cfg.pushforward_steps else None
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
@@ -264,7 +305,7 @@ def train(cfg: TrainConfig) -> dict:
         losses = []
         for i in bar:
             chunk = order[(i * cfg.batch_size) % len(order):][:cfg.batch_size]
-            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, len(materials), device, rng)
+            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, len(materials), device, rng, push)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:

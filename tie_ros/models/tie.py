@@ -143,17 +143,16 @@ class TIEBlock(nn.Module):
         object.__setattr__(self, "_fast_cache", (key, P))
         return P
 
-    def forward_fast(self, v, vg, r, s, rsg, pos, graph):
+    def forward_fast(self, v, vg, r, s, rsg, pos, graph, att):
         """Same block as forward() without autograd: v, r, s float32 (updated in place;
         r and s in the kernels' channel-major head order), vg = v and rsg = [r; s] in
         the GEMM dtype (updated in place; r, s, rsg None for the transformer); pos (M, 3)
-        float32."""
+        float32; att (M, D) GEMM dtype scratch for the attention output."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
         a = kernels.as_array
         rows = graph.row_slices
-        att = torch.zeros(M, D, dtype=vg.dtype)   # padding rows stay 0
         heads = lambda t: t.reshape(M, -1, H)  # noqa: E731 - (M, d, H) views
         if self.mode == "transformer":
             q, k, val = (np.empty((M, D), np.float32) for _ in range(3))
@@ -209,22 +208,44 @@ class TIE(nn.Module):
         CUDA uses torch ops."""
         return kernels.available() and recv.device.type == "cpu"
 
-    def _blocks_fast(self, v, r, s, pos, graph) -> torch.Tensor:
+    def _input_fast(self) -> dict:
+        """[W_r0; W_s0] and W_p with output channels in the kernels' head order, cached."""
+        prm = [self.w_r0.weight, self.w_s0.weight] + ([self.w_p.weight] if self.cfg.translation_invariant else [])
+        key = tuple(_version(p) for p in prm)
+        cache = getattr(self, "_input_cache", None)
+        if cache is None or cache[0] != key:
+            perm = kernels.head_interleave(self.cfg.heads, self.cfg.hidden)
+            with torch.no_grad():
+                cache = (key, dict(w_rs0=torch.cat([prm[0][perm], prm[1][perm]]),
+                                   w_p=prm[2][perm] if len(prm) > 2 else None))
+            object.__setattr__(self, "_input_cache", cache)
+        return cache[1]
+
+    def _forward_fast(self, x, pos, graph) -> torch.Tensor:
+        """Inference through the fused blocks (CPU kernels); -> v (M, D) float32."""
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
-        M, D = v.shape
+        M, D = x.shape[0], self.cfg.hidden
         # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
         # shape (~1 ms each), and the token count changes every step
         Mp = padded_rows(M)
-        rows = torch.arange(M)
-        pad = lambda t, w: torch.zeros(Mp, w).index_copy_(0, rows, t.float())  # noqa: E731
-        v, pos = pad(v, D), pad(pos, 3)
-        vg, rsg = v.to(dt), None
-        if r is not None:   # implicit edges; the transformer has no r, s
-            perm = kernels.head_interleave(self.cfg.heads, D)
-            r, s = pad(r[:, perm], D), pad(s[:, perm], D)
-            rsg = torch.cat([r, s]).to(dt)
+        v, p = torch.zeros(Mp, D), torch.zeros(Mp, 3)
+        v[:M] = F.relu(self.v0(x))
+        p[:M] = pos
+        vg = v.to(dt)           # the same tensor in float32
+        r = s = rsg = None
+        if self.implicit:       # the transformer has no r, s
+            W = self._input_fast()
+            rs = torch.zeros(2, Mp, D)
+            rs[:, :M] = F.linear(x, W["w_rs0"]).view(M, 2, D).transpose(0, 1)
+            if W["w_p"] is not None:
+                wp = F.linear(pos, W["w_p"])
+                rs[0, :M] += wp
+                rs[1, :M] -= wp
+            r, s = rs[0], rs[1]
+            rsg = rs.view(2 * Mp, D).to(dt)
+        att = torch.zeros(Mp, D, dtype=dt)   # kernels write rows < M; padding rows stay 0
         for blk in self.blocks:
-            blk.forward_fast(v, vg, r, s, rsg, pos, graph)
+            blk.forward_fast(v, vg, r, s, rsg, p, graph, att)
         return v[:M]
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
@@ -249,14 +270,17 @@ class TIE(nn.Module):
         recv, send = batch.receivers, batch.senders
         M = batch.num_tokens
         mask = graph = None
-        has_edges = torch.zeros(M, device=recv.device).index_fill_(0, recv, 1.0)
         if not dense and self.use_kernels(recv):
             graph = kernels.CsrGraph(recv, send, M)
+            if not torch.is_grad_enabled():
+                v = self._forward_fast(self.input_tokens(batch), batch.rel_positions, graph)
+                return self.head(v[batch.dynamic]).float()
         elif not dense:
             graph = EllGraph(recv, send, batch.token_kind != ABSTRACT, M)
         else:
             mask = torch.zeros(M, M, dtype=torch.bool, device=recv.device)
             mask[recv, send] = True
+        has_edges = torch.zeros(M, device=recv.device).index_fill_(0, recv, 1.0)
         # bf16: pre-cast weights without autograd (inference), autocast with autograd
         auto = self.cfg.bf16 and torch.is_grad_enabled()
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if auto else contextlib.nullcontext()
@@ -270,10 +294,7 @@ class TIE(nn.Module):
                 if self.cfg.translation_invariant:
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
-            if isinstance(graph, kernels.CsrGraph) and not torch.is_grad_enabled():
-                v = self._blocks_fast(v, r, s, pos, graph)
-            else:
-                for blk in self.blocks:
-                    v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
+            for blk in self.blocks:
+                v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
             out = self.head(v[batch.dynamic])
         return out.float()
