@@ -146,7 +146,7 @@ def main(argv=None):
     print(f"inference kernels: {'numba (fused)' if kernels.available() else 'torch ops only'}")
     t_nb = timeit(lambda: radius_graph(sc.positions, radius), args.repeats)
     t_mb = timeit(lambda: make_batch([sc], cfgs["TIE+ (D)"], STATS, len(MATERIALS)), args.repeats)
-    print(f"per step outside the model: neighbour search (cKDTree) {t_nb:.2f} ms, make_batch {t_mb:.2f} ms (incl. it)")
+    print(f"per step outside the model: neighbour search (cell grid) {t_nb:.2f} ms, make_batch {t_mb:.2f} ms (incl. it)")
     print(f"\n{'model':34s} {'params':>9s} {'fp32 ms':>9s} {'(min)':>8s} {'bf16 ms':>9s} {'(min)':>8s}   "
           "(median and min wall time of one forward, torch.inference_mode)")
     times = {}

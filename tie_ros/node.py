@@ -247,7 +247,7 @@ class PredictorNode(Node):
         if new["rate_hz"] != self.p["rate_hz"]:
             self._timer.cancel()
             self.destroy_timer(self._timer)
-            self._timer = self.create_timer(1.0 / new["rate_hz"], self._on_tick)
+            self._timer = self.create_timer(1.0 / new["rate_hz"], self._on_tick, callback_group=self._step_group)
         self.twin, self.p = twin, new
         return SetParametersResult(successful=True)
 
