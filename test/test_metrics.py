@@ -77,3 +77,9 @@ def test_failure_fires_on_an_exploding_rollout_and_not_on_truth():
     nan_run = true.copy()
     nan_run[7, 3, 1] = np.nan
     assert metrics.failure_step(nan_run, true, material, bounds, 0.1, 1e9) == (7, "non-finite")
+
+
+def test_evaluate_names_checkpoints_apart_when_their_files_share_a_name():
+    from tie_ros.evaluate import model_names
+    assert model_names(["runs/a/best.pt", "runs/b/best.pt", "x/rice.pt"]) == ["a/best", "b/best", "rice"]
+    assert model_names(["runs/a/best.pt", "pf/a/best.pt"]) == ["runs/a/best", "pf/a/best"]

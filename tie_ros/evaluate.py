@@ -148,6 +148,19 @@ SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10",
                 "chamfer_last", "emd_last", "kinetic_energy_error", "failure_step", "ms_per_step_median"]
 
 
+def model_names(paths: list[str]) -> list[str]:
+    """File stems, with as many parent folders as it takes to tell repeated stems apart
+    (runs/a/best.pt, runs/b/best.pt -> a/best, b/best)."""
+    parts = [Path(p).with_suffix("").parts for p in paths]
+    names = []
+    for own in parts:
+        depth = 1
+        while depth < len(own) and sum(p[-depth:] == own[-depth:] for p in parts) > 1:
+            depth += 1
+        names.append("/".join(own[-depth:]))
+    return names
+
+
 def write_outputs(out: Path, rows: list[dict]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(rows, indent=1))
@@ -228,8 +241,7 @@ def main(argv=None) -> int:
         print("evaluate: no episodes to evaluate", file=sys.stderr)
         return 2
     rows, pictures = [], {}
-    for payload in payloads:
-        model_name = Path(payload["path"]).stem
+    for payload, model_name in zip(payloads, model_names([p["path"] for p in payloads])):
         parameters = sum(v.numel() for k, v in payload["state_dict"].items())
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
