@@ -251,159 +251,171 @@ if numba is not None:
                         x += extra[i, c, h]
                     store(out, i, c * H + h, x)
 
-    # ---- backward passes (training): recompute each row's logits, then the chain rule
-    # per edge; sender gradients are scattered, so these run on one thread.
+    # ---- backward passes (training): recompute each receiver's logits, then the chain
+    # rule per edge, heads as vector lanes as in the forward kernels; sender gradients
+    # are scattered, so these run on one thread.
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _implicit_csr_backward(q, r, s, ms, ss, indptr, senders, normalise, eps, g, dq, dr, ds):
-        """Gradients of _implicit_csr's output (upstream g, (M, H, d)) into dq, dr, ds.
+    def _implicit_csr_backward(q, r, s, ms, ss, indptr, senders, normalise, eps, g, dq, dr, ds, lanes):
+        """Gradients of _implicit_csr's output (upstream g) into dq, dr, ds; all (M, d, H).
         With e_j = r_i + s_j - mu_j, w_j = a_j k_j (k = 1/sigma), out = sum_j w_j e_j."""
-        M, H, d = q.shape
+        M, d, H = q.shape
         c0 = np.float32(1.0 / math.sqrt(d))
         inv_d = np.float32(1.0 / d)
         two = np.float32(2.0)
         one = np.float32(1.0)
+        zero = np.float32(0.0)
         nmax = _max_degree(indptr)
-        lg = np.empty(nmax, np.float32)
-        kk = np.empty(nmax, np.float32)
-        nu = np.empty(nmax, np.float32)
-        mu = np.empty(nmax, np.float32)
-        vv = np.empty(nmax, np.float32)
-        da = np.empty(nmax, np.float32)
+        per_head = np.empty((13, H, nmax), np.float32)   # per head, edges contiguous
+        qs, rs, gs, msj, ssj = per_head[0], per_head[1], per_head[2], per_head[3], per_head[4]
+        kk, nu, mu, vv = per_head[5], per_head[6], per_head[7], per_head[8]
+        cw, cn, ct, cm = per_head[9], per_head[10], per_head[11], per_head[12]
+        per_edge = np.empty((4, nmax, H), np.float32)    # the coefficients again, edge-major
+        ew, en, et, em = per_edge[0], per_edge[1], per_edge[2], per_edge[3]
+        stat = np.empty((6, H), np.float32)         # mr, rr, qsum, qr, gsum, gr of the receiver
+        sums = np.empty((5, H), np.float32)         # W, sum dnum, sum dv, sum dm, sum dnum mu
+        acc_n = np.empty(d * H, np.float32)
+        acc_t = np.empty(d * H, np.float32)
         for i in range(M):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
             if n == 0:
                 continue
+            io = i * d * H
+            stat[:] = zero
+            for c in range(d):
+                for h in range(H):
+                    x, y, z = r[i, c, h], q[i, c, h], g[i, c, h]
+                    stat[0, h] += x
+                    stat[1, h] += x * x
+                    stat[2, h] += y
+                    stat[3, h] += y * x
+                    stat[4, h] += z
+                    stat[5, h] += z * x
+            for e in range(n):
+                j = senders[lo + e]
+                simd.head_dots3(lanes, q, io, r, io, g, io, s, j * d * H, d, qs, rs, gs, e, nmax)
+                for h in range(H):
+                    msj[h, e] = ms[j, h]
+                    ssj[h, e] = ss[j, h]
             for h in range(H):
-                mr = np.float32(0.0)
-                rr = np.float32(0.0)
-                qsum = np.float32(0.0)
-                qr = np.float32(0.0)
-                gsum = np.float32(0.0)
-                gr = np.float32(0.0)
-                for c in range(d):
-                    mr += r[i, h, c]
-                    rr += r[i, h, c] * r[i, h, c]
-                    qsum += q[i, h, c]
-                    qr += q[i, h, c] * r[i, h, c]
-                    gsum += g[i, h, c]
-                    gr += g[i, h, c] * r[i, h, c]
-                mr = mr * inv_d if normalise else np.float32(0.0)
-                top = -np.inf
+                mr, rr, qsum, qr, gsum, gr = stat[0, h], stat[1, h], stat[2, h], stat[3, h], stat[4, h], stat[5, h]
+                m = mr * inv_d if normalise else zero
                 for e in range(n):
-                    j = senders[lo + e]
-                    qs = np.float32(0.0)
-                    rs = np.float32(0.0)
-                    for c in range(d):
-                        qs += q[i, h, c] * s[j, h, c]
-                        rs += r[i, h, c] * s[j, h, c]
                     if normalise:
-                        m = mr + ms[j, h]
-                        v = (rr + ss[j, h] + two * rs) * inv_d + eps - m * m
+                        u = m + msj[h, e]
+                        v = (rr + ssj[h, e] + two * rs[h, e]) * inv_d + eps - u * u
                         k = one / np.sqrt(max(v, eps))
-                        num = qs + qr - qsum * m
+                        num = qs[h, e] + qr - qsum * u
                     else:
-                        m = np.float32(0.0)
-                        v = np.float32(0.0)
+                        u = zero
+                        v = zero
                         k = one
-                        num = qs + qr
-                    mu[e], vv[e], kk[e], nu[e] = m, v, k, num
-                    lg[e] = num * k * c0
-                    top = max(top, lg[e])
-                den = np.float32(0.0)
+                        num = qs[h, e] + qr
+                    mu[h, e], vv[h, e], kk[h, e], nu[h, e] = u, v, k, num
+                    rs[h, e] = num * k * c0               # logit
+                top = simd.row_max(rs, h * nmax, n)
+                den = zero
                 for e in range(n):
-                    lg[e] = _exp(lg[e] - top)
-                    den += lg[e]
+                    p = _exp(rs[h, e] - top)
+                    rs[h, e] = p
+                    den += p
+                inv = one / den
+                S = zero
+                W = zero
                 for e in range(n):
-                    lg[e] /= den                      # a_j
-                # dL/dw_j = g.e_j = g.r + g.s_j - mu_j sum(g); dL/da_j = dw_j k_j
-                S = np.float32(0.0)
-                W = np.float32(0.0)
+                    a = rs[h, e] * inv                    # a_j
+                    dw = gr + gs[h, e] - mu[h, e] * gsum  # dL/dw_j = g.e_j
+                    rs[h, e] = a
+                    gs[h, e] = dw
+                    S += a * dw * kk[h, e]
+                    W += a * kk[h, e]
+                sdn = zero
+                sdv = zero
+                sdm = zero
+                smu = zero
                 for e in range(n):
-                    j = senders[lo + e]
-                    gs = np.float32(0.0)
-                    for c in range(d):
-                        gs += g[i, h, c] * s[j, h, c]
-                    dw = gr + gs - mu[e] * gsum
-                    da[e] = dw
-                    S += lg[e] * dw * kk[e]
-                    W += lg[e] * kk[e]
-                sdn = np.float32(0.0)                # sum_j dnum_j
-                sdv = np.float32(0.0)                # sum_j dV_j
-                sdm = np.float32(0.0)                # sum_j dmu_j
-                for c in range(d):
-                    dr[i, h, c] += W * g[i, h, c]
-                for e in range(n):
-                    j = senders[lo + e]
-                    a = lg[e]
-                    k = kk[e]
-                    dw = da[e]
+                    a, k, dw = rs[h, e], kk[h, e], gs[h, e]
                     dlg = a * (dw * k - S)
                     dnum = dlg * k * c0
                     if normalise:
-                        dk = dw * a + dlg * nu[e] * c0
-                        dv = -np.float32(0.5) * dk * k * k * k if vv[e] > eps else np.float32(0.0)
-                        dm = -a * k * gsum - dnum * qsum - two * mu[e] * dv
+                        dk = dw * a + dlg * nu[h, e] * c0
+                        dv = -np.float32(0.5) * dk * k * k * k if vv[h, e] > eps else zero
+                        dm = -a * k * gsum - dnum * qsum - two * mu[h, e] * dv
                     else:
-                        dv = np.float32(0.0)
-                        dm = np.float32(0.0)
-                    w = a * k
+                        dv = zero
+                        dm = zero
+                    cw[h, e] = a * k
+                    cn[h, e] = dnum
+                    ct[h, e] = two * dv * inv_d
+                    cm[h, e] = dm * inv_d
                     sdn += dnum
                     sdv += dv
                     sdm += dm
-                    t = two * dv * inv_d
-                    for c in range(d):
-                        x = s[j, h, c]
-                        y = r[i, h, c]
-                        dq[i, h, c] += dnum * (y + x - mu[e])
-                        dr[i, h, c] += t * x
-                        ds[j, h, c] += w * g[i, h, c] + dnum * q[i, h, c] + t * (x + y) + dm * inv_d
-                for c in range(d):
-                    dr[i, h, c] += sdn * q[i, h, c] + two * sdv * inv_d * r[i, h, c] + sdm * inv_d
+                    smu += dnum * mu[h, e]
+                for e in range(n):                        # edge-major copies for the vector passes
+                    ew[e, h] = cw[h, e]
+                    en[e, h] = cn[h, e]
+                    et[e, h] = ct[h, e]
+                    em[e, h] = cm[h, e]
+                sums[0, h], sums[1, h], sums[2, h], sums[3, h], sums[4, h] = W, sdn, sdv, sdm, smu
+            simd.head_weighted_sum(lanes, en, s, senders, lo, n, d, acc_n)   # sum_j dnum_j s_j
+            simd.head_weighted_sum(lanes, et, s, senders, lo, n, d, acc_t)   # sum_j t_j s_j
+            for c in range(d):
+                for h in range(H):
+                    x, y, z = r[i, c, h], q[i, c, h], g[i, c, h]
+                    dq[i, c, h] += sums[1, h] * x + acc_n[c * H + h] - sums[4, h]
+                    dr[i, c, h] += (acc_t[c * H + h] + sums[0, h] * z + sums[1, h] * y
+                                    + two * sums[2, h] * inv_d * x + sums[3, h] * inv_d)
+            simd.implicit_sender_grads(lanes, ew, en, et, em, senders, lo, n, d, ds, g, q, r, s, io)
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _dot_csr_backward(q, k, v, indptr, senders, g, dq, dk, dv):
-        """Gradients of _dot_csr (no extra term) into dq, dk, dv."""
-        M, H, d = q.shape
+    def _dot_csr_backward(q, k, v, indptr, senders, g, dq, dk, dv, lanes):
+        """Gradients of _dot_csr (no extra term) into dq, dk, dv; all (M, d, H)."""
+        M, d, H = q.shape
         c0 = np.float32(1.0 / math.sqrt(d))
+        zero = np.float32(0.0)
         nmax = _max_degree(indptr)
-        a = np.empty(nmax, np.float32)
-        da = np.empty(nmax, np.float32)
+        lg = np.empty((H, nmax), np.float32)
+        da = np.empty((H, nmax), np.float32)
+        ea = np.empty((nmax, H), np.float32)
+        el = np.empty((nmax, H), np.float32)
+        acc = np.empty(d * H, np.float32)
         for i in range(M):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
             if n == 0:
                 continue
+            io = i * d * H
+            for e in range(n):
+                j = senders[lo + e]
+                simd.head_dot(lanes, q, io, k, j * d * H, d, lg, e, nmax)
+                simd.head_dot(lanes, g, io, v, j * d * H, d, da, e, nmax)
             for h in range(H):
-                top = -np.inf
                 for e in range(n):
-                    j = senders[lo + e]
-                    t = np.float32(0.0)
-                    for c in range(d):
-                        t += q[i, h, c] * k[j, h, c]
-                    a[e] = t * c0
-                    top = max(top, a[e])
-                den = np.float32(0.0)
+                    lg[h, e] *= c0
+                top = simd.row_max(lg, h * nmax, n)
+                den = zero
                 for e in range(n):
-                    a[e] = _exp(a[e] - top)
-                    den += a[e]
-                S = np.float32(0.0)
+                    p = _exp(lg[h, e] - top)
+                    lg[h, e] = p
+                    den += p
+                inv = np.float32(1.0) / den
+                S = zero
                 for e in range(n):
-                    j = senders[lo + e]
-                    a[e] /= den
-                    t = np.float32(0.0)
-                    for c in range(d):
-                        t += g[i, h, c] * v[j, h, c]
-                    da[e] = t
-                    S += a[e] * t
+                    lg[h, e] *= inv
+                    S += lg[h, e] * da[h, e]
                 for e in range(n):
-                    j = senders[lo + e]
-                    dlg = a[e] * (da[e] - S) * c0
-                    for c in range(d):
-                        dq[i, h, c] += dlg * k[j, h, c]
-                        dk[j, h, c] += dlg * q[i, h, c]
-                        dv[j, h, c] += a[e] * g[i, h, c]
+                    da[h, e] = lg[h, e] * (da[h, e] - S) * c0   # d logit (with the 1/sqrt(d))
+                for e in range(n):
+                    ea[e, h] = lg[h, e]
+                    el[e, h] = da[h, e]
+            simd.head_weighted_sum(lanes, el, k, senders, lo, n, d, acc)
+            for c in range(d):
+                for h in range(H):
+                    dq[i, c, h] += acc[c * H + h]
+            simd.head_scatter_add(lanes, el, senders, lo, n, d, dk, q, io)
+            simd.head_scatter_add(lanes, ea, senders, lo, n, d, dv, g, io)
 
     # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
     # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
@@ -583,26 +595,29 @@ class _Attention(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, a, b, c, graph, kind, eps):
-        ctx.save_for_backward(a, b, c)
-        ctx.graph, ctx.kind, ctx.eps = graph, kind, eps
-        return attention(kind, a, b, c, graph, eps)
+        q, x, y = heads_last(a), heads_last(b), heads_last(c)
+        M, d, H = q.shape
+        out = np.empty((M, d * H), np.float32)
+        attention_into(kind, q, x, y, graph, eps, out)
+        ctx.arrays, ctx.graph, ctx.kind, ctx.eps = (q, x, y), graph, kind, eps
+        return torch.from_numpy(out).view(M, d, H).transpose(1, 2).contiguous()
 
     @staticmethod
     def backward(ctx, grad):
-        a, b, c = ctx.saved_tensors
-        g = ctx.graph
-        q, x, y = (_np(t) for t in (a, b, c))
-        up = np.ascontiguousarray(grad.detach().float().numpy())
+        q, x, y = ctx.arrays
+        g, lanes = ctx.graph, (0,) * q.shape[2]
+        up = heads_last(grad)
         dq, dx, dy = np.zeros_like(q), np.zeros_like(x), np.zeros_like(y)
         if ctx.kind == "transformer":
-            _dot_csr_backward(q, x, y, g.indptr, g.senders, up, dq, dx, dy)
+            _dot_csr_backward(q, x, y, g.indptr, g.senders, up, dq, dx, dy, lanes)
         else:
-            M, H, _ = y.shape
+            M, _, H = y.shape
             ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
-            _sender_stats(np.ascontiguousarray(y.transpose(0, 2, 1)), ms, ss, np.array([0, M], np.int64))
+            _sender_stats(y, ms, ss, np.array([0, M], np.int64))
             _implicit_csr_backward(q, x, y, ms, ss, g.indptr, g.senders, ctx.kind == "tie", np.float32(ctx.eps),
-                                   up, dq, dx, dy)
-        return torch.from_numpy(dq), torch.from_numpy(dx), torch.from_numpy(dy), None, None, None
+                                   up, dq, dx, dy, lanes)
+        back = lambda t: torch.from_numpy(t).transpose(1, 2).contiguous()  # noqa: E731 - to (M, H, d)
+        return back(dq), back(dx), back(dy), None, None, None
 
 
 def attention_autograd(kind: str, a, b, c, g: CsrGraph, eps: float = 1e-5) -> torch.Tensor:

@@ -167,3 +167,74 @@ def row_max(typingctx, a, offset, n):
             builder.store(builder.call(smax, [builder.load(best), x]), best)
         return builder.load(best)
     return types.float32(a, offset, n), codegen
+
+
+@intrinsic
+def head_dots3(typingctx, lanes, a, ao, b, bo, c, co, x, xo, d, out_a, out_b, out_c, oo, ostride):
+    """head_dot for three queries a, b, c against the same x (the backward pass's q, r, g)."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(a, b, c, x, out_a, out_b, out_c)):
+        return None
+    sig = types.void(lanes, a, ao, b, bo, c, co, x, xo, d, out_a, out_b, out_c, oo, ostride)
+    return sig, _dots_codegen(lanes.count, 3)
+
+
+@intrinsic
+def head_scatter_add(typingctx, lanes, coef, senders, lo, n, d, dst, src, io):
+    """dst[j_e d W + c W + h] += coef[e W + h] * src[io + c W + h] for every edge e < n of a
+    receiver (j_e = senders[lo + e]): a backward pass's scatter into the senders' rows."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(coef, dst, src)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        cp, sp = _data(context, builder, tys[1], args[1]), _data(context, builder, tys[2], args[2])
+        lo, n, d = args[3], args[4], args[5]
+        dp, xp, io = _data(context, builder, tys[6], args[6]), _data(context, builder, tys[7], args[7]), args[8]
+        row = builder.mul(d, ir.Constant(_I64, width))
+        with cgutils.for_range(builder, n) as edge:
+            j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
+            cv = _load(builder, cp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
+            base = builder.mul(j, row)
+            with cgutils.for_range(builder, d) as channel:
+                col = builder.mul(channel.index, ir.Constant(_I64, width))
+                ptr = builder.bitcast(builder.gep(dp, [builder.add(base, col)]), _vector(width).as_pointer())
+                add = builder.fmul(cv, _load(builder, xp, builder.add(io, col), width), flags=_FAST)
+                builder.store(builder.fadd(builder.load(ptr, align=4), add, flags=_FAST), ptr, align=4)
+        return context.get_dummy_value()
+    return types.void(lanes, coef, senders, lo, n, d, dst, src, io), codegen
+
+
+@intrinsic
+def implicit_sender_grads(typingctx, lanes, cw, cn, ct, cm, senders, lo, n, d, ds, g, q, r, s, io):
+    """The implicit attention's gradient into every sender row of a receiver i (offset io):
+    ds_j += cw_e g_i + cn_e q_i + ct_e (s_j + r_i) + cm_e, all heads at once
+    (coefficients per edge and head: (n, W) arrays)."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(cw, cn, ct, cm, ds, g, q, r, s)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        coefs = [_data(context, builder, tys[k], args[k]) for k in range(1, 5)]
+        sp, lo, n, d = _data(context, builder, tys[5], args[5]), args[6], args[7], args[8]
+        dsp, gp, qp, rp, ssp = (_data(context, builder, tys[k], args[k]) for k in range(9, 14))
+        io = args[14]
+        row = builder.mul(d, ir.Constant(_I64, width))
+        with cgutils.for_range(builder, n) as edge:
+            j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
+            at = builder.mul(edge.index, ir.Constant(_I64, width))
+            cwv, cnv, ctv, cmv = (_load(builder, c, at, width) for c in coefs)
+            base = builder.mul(j, row)
+            with cgutils.for_range(builder, d) as channel:
+                col = builder.mul(channel.index, ir.Constant(_I64, width))
+                mine, theirs = builder.add(io, col), builder.add(base, col)
+                total = builder.fadd(builder.fmul(cwv, _load(builder, gp, mine, width), flags=_FAST),
+                                     builder.fmul(cnv, _load(builder, qp, mine, width), flags=_FAST), flags=_FAST)
+                pair = builder.fadd(_load(builder, ssp, theirs, width), _load(builder, rp, mine, width), flags=_FAST)
+                total = builder.fadd(total, builder.fmul(ctv, pair, flags=_FAST), flags=_FAST)
+                total = builder.fadd(total, cmv, flags=_FAST)
+                ptr = builder.bitcast(builder.gep(dsp, [theirs]), _vector(width).as_pointer())
+                builder.store(builder.fadd(builder.load(ptr, align=4), total, flags=_FAST), ptr, align=4)
+        return context.get_dummy_value()
+    return types.void(lanes, cw, cn, ct, cm, senders, lo, n, d, ds, g, q, r, s, io), codegen
