@@ -127,3 +127,26 @@ def test_training_gradients_equal_torch_path(name, monkeypatch):
     ref = grads()
     for k in ref:
         assert torch.allclose(fused[k], ref[k], atol=1e-4 * (ref[k].abs().max() + 1e-6), rtol=0), k
+
+
+@pytest.mark.parametrize("name", ["D", "A", "D-bf16"])
+def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
+    """Resting walls share one trajectory through the blocks (shared_kinematics): the
+    fused path with the sharing equals it without, and it really groups them."""
+    from tie_ros.models import shared_kinematics
+    from tie_ros.models.batch import KINEMATIC
+    cfg = CONFIGS[name]
+    torch.manual_seed(0)
+    model = build_model(cfg, ["a", "b"]).eval()
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.1)
+    batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
+    plan = shared_kinematics.SharedKinematics.find(model.input_tokens(batch), batch.token_kind, KINEMATIC)
+    assert plan is not None and plan.num_compact - plan.n_other == 1      # every wall point: one group
+    with torch.inference_mode():
+        shared = model(batch)
+        monkeypatch.setattr(shared_kinematics, "MIN_SHARED", 10 ** 9)
+        alone = model(batch)
+    tol = 2e-2 if cfg.bf16 else 1e-5
+    assert torch.allclose(shared, alone, atol=tol * alone.abs().max(), rtol=0), (shared - alone).abs().max()

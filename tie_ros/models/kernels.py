@@ -491,14 +491,18 @@ class CsrGraph:
     """Receivers-sorted edge list as CSR (numpy views of the torch index tensors), with
     the receiver range cut into one slice per thread of about equal edge counts."""
 
-    def __init__(self, receivers: torch.Tensor, senders: torch.Tensor, num_nodes: int):
+    def __init__(self, receivers: torch.Tensor, senders: torch.Tensor, num_nodes: int, rows: int | None = None):
+        """rows: the glue kernels' and receivers' row count when it is below num_nodes
+        (senders-only rows at the end, see shared_kinematics)."""
         counts = torch.bincount(receivers, minlength=num_nodes)
         self.num_nodes = num_nodes
         self.indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int64)
         self.senders = senders.numpy().astype(np.int64, copy=False)
         self.threads = max(1, torch.get_num_threads())
-        self.edge_slices = _slices(self.indptr, self.threads)
-        self.row_slices = _slices(np.arange(num_nodes + 1), self.threads)
+        rows = num_nodes if rows is None else rows
+        self.edge_slices = _slices(self.indptr[:rows + 1], self.threads)
+        self.row_slices = _slices(np.arange(rows + 1), self.threads)
+        self.sender_slices = _slices(np.arange(num_nodes + 1), self.threads)
 
 
 def _slices(cumulative: np.ndarray, parts: int) -> list[np.ndarray]:
@@ -570,7 +574,7 @@ def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray,
         return
     M, _, H = y.shape
     ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
-    run_rows(_sender_stats, g.row_slices, y, ms, ss)
+    run_rows(_sender_stats, g.sender_slices, y, ms, ss)
     run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
              np.float32(eps), out, lanes)
 

@@ -21,10 +21,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from . import kernels
-from .batch import ABSTRACT, StepBatch
+from .batch import ABSTRACT, KINEMATIC, StepBatch
 from .common import (EllGraph, _version, dense_dot_attention, dense_implicit_attention,
                      graph_attention, linear, mlp)
 from .config import ModelConfig
+from .shared_kinematics import SharedKinematics
 
 
 def padded_rows(n: int) -> int:
@@ -143,21 +144,24 @@ class TIEBlock(nn.Module):
         object.__setattr__(self, "_fast_cache", (key, P))
         return P
 
-    def forward_fast(self, v, vg, r, s, rsg, pos, graph, att):
+    def forward_fast(self, v, vg, r, s, rsg, pos, graph, att, shared=None):
         """Same block as forward() without autograd: v, r, s float32 (updated in place;
         r and s in the kernels' channel-major head order), vg = v and rsg = [r; s] in
         the GEMM dtype (updated in place; r, s, rsg None for the transformer); pos (M, 3)
-        float32; att (M, D) GEMM dtype scratch for the attention output."""
+        float32; att (M, D) GEMM dtype scratch for the attention output; shared: the
+        kinematic groups (shared_kinematics) whose sender rows follow the M rows."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
         a = kernels.as_array
         rows = graph.row_slices
-        heads = lambda t: t.reshape(M, -1, H)  # noqa: E731 - (M, d, H) views
+        heads = lambda t: t.reshape(t.shape[0], -1, H)  # noqa: E731 - (rows, d, H) views
         if self.mode == "transformer":
             q, k, val = (np.empty((M, D), np.float32) for _ in range(3))
             pkv = F.linear(pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
             kernels.run_rows(kernels.qkv_split, rows, a(F.linear(vg, P["w_qkv"])), pkv.numpy(), q, k, val)
+            if shared is not None:
+                k, val = shared.transformer_senders(k, val, P.get("w_pkv"))
             kernels.attention_into("transformer", heads(q), heads(k), heads(val), graph, 0.0, a(att),
                                    heads(pkv[:, D:].numpy()) if pkv.shape[1] else None)
         else:
@@ -167,7 +171,8 @@ class TIEBlock(nn.Module):
             rn, sn = r.numpy(), s.numpy()
             kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
                              np.float32(1e-5))
-            kernels.attention_into(self.mode, heads(q), heads(rn), heads(sn), graph, self.cfg.eps, a(att))
+            senders = sn if shared is None else shared.implicit_senders(sn, P["w_m"])
+            kernels.attention_into(self.mode, heads(q), heads(rn), heads(senders), graph, self.cfg.eps, a(att))
         vn = v.numpy()
         kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
                          *P["ln1"], np.float32(self.ln1.eps), a(vg))
@@ -221,13 +226,31 @@ class TIE(nn.Module):
             object.__setattr__(self, "_input_cache", cache)
         return cache[1]
 
-    def _forward_fast(self, x, pos, graph) -> torch.Tensor:
-        """Inference through the fused blocks (CPU kernels); -> v (M, D) float32."""
+    def _forward_fast(self, batch: StepBatch) -> torch.Tensor:
+        """Inference through the fused blocks (CPU kernels); -> head output (num_dynamic, 3)."""
+        x, pos = self.input_tokens(batch), batch.rel_positions
+        recv, send = batch.receivers, batch.senders
+        shared = (SharedKinematics.find(x, batch.token_kind, KINEMATIC)
+                  if self.cfg.translation_invariant and not self.cfg.rs_layernorm else None)
+        if shared is None:
+            M = x.shape[0]
+            # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
+            # shape (~1 ms each), and the token count changes every step
+            Mp = padded_rows(M)
+            graph = kernels.CsrGraph(recv, send, M)
+            out_rows = batch.dynamic
+        else:   # kinematic tokens with one input row run once (shared_kinematics)
+            x, M = shared.x_compact, shared.num_compact
+            Mp = padded_rows(M)
+            pos, recv, send, nodes = shared.place(Mp, pos, recv, send)
+            graph = kernels.CsrGraph(recv, send, nodes, rows=Mp)
+            out_rows = shared.output_rows(batch.dynamic)
+        v = self._blocks_fast(x, pos, graph, M, Mp, shared)
+        return self.head(v[out_rows]).float()
+
+    def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared) -> torch.Tensor:
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
-        M, D = x.shape[0], self.cfg.hidden
-        # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
-        # shape (~1 ms each), and the token count changes every step
-        Mp = padded_rows(M)
+        D = self.cfg.hidden
         v, p = torch.zeros(Mp, D), torch.zeros(Mp, 3)
         v[:M] = F.relu(self.v0(x))
         p[:M] = pos
@@ -235,6 +258,8 @@ class TIE(nn.Module):
         r = s = rsg = None
         if self.implicit:       # the transformer has no r, s
             W = self._input_fast()
+            if shared is not None:
+                shared.start(W["w_p"])
             rs = torch.zeros(2, Mp, D)
             rs[:, :M] = F.linear(x, W["w_rs0"]).view(M, 2, D).transpose(0, 1)
             if W["w_p"] is not None:
@@ -245,7 +270,7 @@ class TIE(nn.Module):
             rsg = rs.view(2 * Mp, D).to(dt)
         att = torch.zeros(Mp, D, dtype=dt)   # kernels write rows < M; padding rows stay 0
         for blk in self.blocks:
-            blk.forward_fast(v, vg, r, s, rsg, p, graph, att)
+            blk.forward_fast(v, vg, r, s, rsg, p, graph, att, shared)
         return v[:M]
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
@@ -271,10 +296,9 @@ class TIE(nn.Module):
         M = batch.num_tokens
         mask = graph = None
         if not dense and self.use_kernels(recv):
-            graph = kernels.CsrGraph(recv, send, M)
             if not torch.is_grad_enabled():
-                v = self._forward_fast(self.input_tokens(batch), batch.rel_positions, graph)
-                return self.head(v[batch.dynamic]).float()
+                return self._forward_fast(batch)
+            graph = kernels.CsrGraph(recv, send, M)
         elif not dense:
             graph = EllGraph(recv, send, batch.token_kind != ABSTRACT, M)
         else:

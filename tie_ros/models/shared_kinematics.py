@@ -1,0 +1,93 @@
+"""Kinematic tokens that share one trajectory through the TIE blocks (fused inference).
+
+Kinematic tokens receive no edges, so in translation-invariant mode a kinematic token's
+v after every block depends only on its input row x (type one-hot and velocity
+history; no position), and what other tokens read from it is linear in its position:
+implicit edges read s_l = S_l(x) + B_l p, with B_0 = -W_p and B_{l+1} = (I + W_m,l) B_l
+(the r, s updates are linear in r, s); the transformer reads k = W_k v - W_pk p and
+v = W_v v - W_pv p. Resting walls, or a gripper that only translates, are many tokens
+with one x: the blocks run once per distinct x and every token's sender row is rebuilt
+from it, so a kinematic object costs per distinct motion, not per surface sample.
+Exact up to float rounding.
+
+Row layout of the fused path's buffers: [0, n_other) the other tokens in batch order,
+then one row per group (its position term zero), padding up to `rows`, then the
+kinematic tokens' rebuilt sender rows at [rows, rows + K).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+MIN_SHARED = 16   # below this many kinematic tokens sharing rows, grouping does not pay
+
+
+class SharedKinematics:
+    def __init__(self, x: torch.Tensor, kind: torch.Tensor, kinematic_kind: int):
+        is_kin = kind == kinematic_kind
+        self.kinematic = torch.nonzero(is_kin).flatten()
+        self.other = torch.nonzero(~is_kin).flatten()
+        self.n_other = len(self.other)
+        unique, self.group = torch.unique(x[self.kinematic], dim=0, return_inverse=True)
+        self.x_compact = torch.cat([x[self.other], unique])
+        self.rows = 0          # set by place()
+        self.b = None          # position term of s (D, 3) after the last block (implicit)
+
+    @classmethod
+    def find(cls, x, kind, kinematic_kind: int):
+        """The grouping, or None when it would save fewer than MIN_SHARED rows."""
+        k = int((kind == kinematic_kind).sum())
+        if k < MIN_SHARED:
+            return None
+        plan = cls(x, kind, kinematic_kind)
+        return plan if k - len(plan.x_compact) + plan.n_other >= MIN_SHARED else None
+
+    @property
+    def num_compact(self) -> int:
+        return len(self.x_compact)
+
+    def place(self, rows: int, pos: torch.Tensor, receivers, senders):
+        """Fix the padded compact row count; -> (compact positions, receivers, senders,
+        node count) re-indexed into the buffer layout."""
+        self.rows = rows
+        self.pos_kin = pos[self.kinematic]
+        new = torch.empty(len(pos), dtype=torch.long)
+        new[self.other] = torch.arange(self.n_other)
+        new[self.kinematic] = rows + torch.arange(len(self.kinematic))
+        pos_c = torch.zeros(self.num_compact, 3)
+        pos_c[:self.n_other] = pos[self.other]
+        return pos_c, new[receivers], new[senders], rows + len(self.kinematic)
+
+    def output_rows(self, token_mask: torch.Tensor) -> torch.Tensor:
+        """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch order."""
+        rank = torch.full((len(token_mask),), -1, dtype=torch.long)
+        rank[self.other] = torch.arange(self.n_other)
+        return rank[token_mask]
+
+    def start(self, w_p: torch.Tensor) -> None:
+        self.b = -w_p.float()
+
+    def _rows_of(self, compact: np.ndarray) -> np.ndarray:
+        return compact[self.n_other + self.group.numpy()]
+
+    def implicit_senders(self, s: np.ndarray, w_m: torch.Tensor) -> np.ndarray:
+        """(rows + K, D) sender rows for this block: s (rows, D) compact, then every
+        kinematic token's s = s_group + B p."""
+        self.b = self.b + w_m.float() @ self.b
+        out = np.empty((self.rows + len(self.kinematic), s.shape[1]), np.float32)
+        out[:self.rows] = s
+        out[self.rows:] = self._rows_of(s) + (self.pos_kin @ self.b.T).numpy()
+        return out
+
+    def transformer_senders(self, k: np.ndarray, v: np.ndarray, w_pkv: torch.Tensor):
+        """(rows + K, D) keys and values: the groups' rows minus W_pk p, W_pv p."""
+        D = k.shape[1]
+        pkv = (self.pos_kin @ w_pkv.T).numpy() if w_pkv is not None else np.zeros((len(self.kinematic), 2 * D),
+                                                                                   np.float32)
+        outs = []
+        for a, shift in ((k, pkv[:, :D]), (v, pkv[:, D:])):
+            out = np.empty((self.rows + len(self.kinematic), D), np.float32)
+            out[:self.rows] = a
+            out[self.rows:] = self._rows_of(a) - shift
+            outs.append(out)
+        return outs
