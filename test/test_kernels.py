@@ -150,3 +150,10 @@ def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
         alone = model(batch)
     tol = 2e-2 if cfg.bf16 else 1e-5
     assert torch.allclose(shared, alone, atol=tol * alone.abs().max(), rtol=0), (shared - alone).abs().max()
+
+
+def test_gemm_rows_are_padded_to_few_shapes():
+    from tie_ros.models.tie import padded_rows
+    sizes = {padded_rows(n) for n in range(1025, 2049)}
+    assert len(sizes) == 16 and all(padded_rows(n) >= n for n in range(1, 5000))
+    assert max(padded_rows(n) / n for n in range(512, 5000)) <= 1 + 1 / 16

@@ -29,9 +29,9 @@ from .shared_kinematics import SharedKinematics
 
 
 def padded_rows(n: int) -> int:
-    """n rounded up to a multiple of 2^(floor(log2 n) - 3) (at least 64): <= 1/8 waste,
-    eight shapes per octave."""
-    step = max(64, 1 << max(0, n.bit_length() - 4))
+    """n rounded up to a multiple of 2^(floor(log2 n) - 4) (at least 32): <= 1/16 waste,
+    sixteen shapes per octave."""
+    step = max(32, 1 << max(0, n.bit_length() - 5))
     return -(-n // step) * step
 
 
