@@ -23,9 +23,10 @@ def random_graph(M=300, receivers_upto=250, E=4000, seed=0):
 
 @pytest.mark.parametrize("threads", [1, 3])
 @pytest.mark.parametrize("kind", ["tie", "implicit", "transformer"])
-def test_attention_kernel_equals_torch(kind, threads, monkeypatch):
+@pytest.mark.parametrize("heads", [(4, 16), (8, 16), (2, 5), (3, 7)])   # (H, d): packed, wide, leftover, odd
+def test_attention_kernel_equals_torch(kind, threads, heads, monkeypatch):
     monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
-    M, H, d = 300, 4, 16
+    M, (H, d) = 300, heads
     recv, send = random_graph(M)
     gen = torch.Generator().manual_seed(1)
     q, r, s = (torch.randn(M, H, d, generator=gen) * 2 for _ in range(3))
@@ -91,8 +92,9 @@ def test_fused_model_equals_torch_path(name, monkeypatch):
 
 
 @pytest.mark.parametrize("kind", ["tie", "implicit", "transformer"])
-def test_attention_backward_equals_autograd_of_torch_ops(kind):
-    M, H, d = 80, 2, 16
+@pytest.mark.parametrize("heads", [(2, 16), (8, 16), (4, 5)])
+def test_attention_backward_equals_autograd_of_torch_ops(kind, heads):
+    M, (H, d) = 80, heads
     recv, send = random_graph(M, 70, 900, seed=3)
     graph = kernels.CsrGraph(recv, send, M)
     gen = torch.Generator().manual_seed(4)

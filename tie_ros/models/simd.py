@@ -7,7 +7,10 @@ head. A per-edge dot product for all heads is then d vector multiply-adds with n
 horizontal sums, and the weighted sum over a receiver's edges keeps one vector
 accumulator per channel. (numba's own loop vectoriser turned the short per-head
 loops of the plain kernels into scalar code.) The lane count comes from the
-length of a tuple argument, so each head count compiles its own kernel.
+length of a tuple argument, so each head count compiles its own kernel. With fewer
+than 8 heads, P = 8 / H neighbouring channels share one 8-lane vector (the layout
+is unchanged: channels c .. c+P-1 of every head are contiguous), and the P partial
+sums are folded at the end; leftover channels (d % P) run H lanes wide.
 """
 from __future__ import annotations
 
@@ -34,6 +37,41 @@ def _load(builder, base, offset, width: int):
     return builder.load(ptr, align=4)
 
 
+def _packing(heads: int) -> int:
+    """Channels per vector: 8 lanes where the head count divides 8."""
+    return 8 // heads if heads < 8 and 8 % heads == 0 else 1
+
+
+def _tile(builder, v, heads: int, pack: int):
+    """(h0 .. hH-1) -> (h0 .. hH-1) repeated pack times."""
+    if pack == 1:
+        return v
+    mask = ir.Constant(ir.VectorType(ir.IntType(32), heads * pack), [i % heads for i in range(heads * pack)])
+    return builder.shuffle_vector(v, v, mask)
+
+
+def _fold(builder, v, heads: int, pack: int):
+    """Sum of the pack sub-vectors of H lanes."""
+    out = None
+    for k in range(pack):
+        mask = ir.Constant(ir.VectorType(ir.IntType(32), heads), list(range(k * heads, (k + 1) * heads)))
+        part = builder.shuffle_vector(v, v, mask) if pack > 1 else v
+        out = part if out is None else builder.fadd(out, part, flags=_FAST)
+    return out
+
+
+def _channel_units(builder, d, heads: int, pack: int, body):
+    """body(offset, width) over a token row of d channels x H heads: d // pack packed
+    units of pack*H floats, then the d % pack leftover channels of H floats."""
+    units = builder.udiv(d, ir.Constant(_I64, pack))
+    with cgutils.for_range(builder, units) as unit:
+        body(builder.mul(unit.index, ir.Constant(_I64, heads * pack)), heads * pack)
+    if pack > 1:
+        done = builder.mul(units, ir.Constant(_I64, pack))
+        with cgutils.for_range(builder, builder.sub(d, done)) as rest:
+            body(builder.mul(builder.add(done, rest.index), ir.Constant(_I64, heads)), heads)
+
+
 def _float32_arrays(*arrays) -> bool:
     return all(isinstance(a, types.Array) and a.dtype == types.float32 and a.layout == "C" for a in arrays)
 
@@ -47,26 +85,21 @@ def _dots_codegen(width: int, queries: int):
         x, xo, d = _data(context, builder, tys[p], args[p]), args[p + 1], args[p + 2]
         outs = [_data(context, builder, tys[p + 3 + k], args[p + 3 + k]) for k in range(queries)]
         oo, ostride = args[p + 3 + queries], args[p + 4 + queries]
-        zero = ir.Constant(_vector(width), [0.0] * width)
-        # two partial sums per query (channel c into sum c % 2): half the dependency chain
-        accs = [[cgutils.alloca_once_value(builder, zero) for _ in range(2)] for _ in range(queries)]
+        pack = _packing(width)
+        accs = {w: [cgutils.alloca_once_value(builder, ir.Constant(_vector(w), [0.0] * w)) for _ in range(queries)]
+                for w in {width, width * pack}}
 
-        def channel(c, part):
-            step = builder.mul(c, ir.Constant(_I64, width))
-            xv = _load(builder, x, builder.add(xo, step), width)
-            for (base, off), acc in zip(qs, accs):
-                prod = builder.fmul(_load(builder, base, builder.add(off, step), width), xv, flags=_FAST)
-                builder.store(builder.fadd(builder.load(acc[part]), prod, flags=_FAST), acc[part])
+        def unit(offset, w):
+            xv = _load(builder, x, builder.add(xo, offset), w)
+            for (base, off), acc in zip(qs, accs[w]):
+                prod = builder.fmul(_load(builder, base, builder.add(off, offset), w), xv, flags=_FAST)
+                builder.store(builder.fadd(builder.load(acc), prod, flags=_FAST), acc)
 
-        pairs = builder.udiv(d, ir.Constant(_I64, 2))
-        with cgutils.for_range(builder, pairs) as loop:
-            c = builder.mul(loop.index, ir.Constant(_I64, 2))
-            channel(c, 0)
-            channel(builder.add(c, ir.Constant(_I64, 1)), 1)
-        with builder.if_then(builder.icmp_unsigned("!=", builder.mul(pairs, ir.Constant(_I64, 2)), d)):
-            channel(builder.sub(d, ir.Constant(_I64, 1)), 0)
-        for acc, out in zip(accs, outs):
-            v = builder.fadd(builder.load(acc[0]), builder.load(acc[1]), flags=_FAST)
+        _channel_units(builder, d, width, pack, unit)
+        for k, out in enumerate(outs):
+            v = _fold(builder, builder.load(accs[width * pack][k]), width, pack)
+            if pack > 1:
+                v = builder.fadd(v, builder.load(accs[width][k]), flags=_FAST)
             for h in range(width):
                 at = builder.add(oo, builder.mul(ir.Constant(_I64, h), ostride))
                 builder.store(builder.extract_element(v, ir.Constant(ir.IntType(32), h)), builder.gep(out, [at]))
@@ -105,31 +138,40 @@ def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
         sp, lo, n, d = _data(context, builder, tys[3], args[3]), args[4], args[5], args[6]
         accp = _data(context, builder, tys[7], args[7])
         row = builder.mul(d, ir.Constant(_I64, width))
-        zero = ir.Constant(_vector(width), [0.0] * width)
-        totals = [cgutils.alloca_once_value(builder, zero) for _ in range(_BLOCK)]
+        pack = _packing(width)
+        wide = width * pack
+        totals = {w: [cgutils.alloca_once_value(builder, ir.Constant(_vector(w), [0.0] * w)) for _ in range(_BLOCK)]
+                  for w in {width, wide}}
 
-        def channels(first, count):
-            """Channels first .. first+count-1 over all edges: count independent accumulators."""
-            cols = [builder.mul(builder.add(first, ir.Constant(_I64, b)), ir.Constant(_I64, width))
-                    for b in range(count)]
-            for t in totals[:count]:
-                builder.store(zero, t)
+        def units(first, count, w):
+            """count units of w floats from float offset `first`, over all edges: count
+            independent accumulators."""
+            cols = [builder.add(first, ir.Constant(_I64, b * w)) for b in range(count)]
+            for t in totals[w][:count]:
+                builder.store(ir.Constant(_vector(w), [0.0] * w), t)
             with cgutils.for_range(builder, n) as edge:
                 j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
                 wv = _load(builder, wp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
+                wv = _tile(builder, wv, width, w // width)
                 base = builder.mul(j, row)
-                for col, t in zip(cols, totals):
-                    xv = _load(builder, xp, builder.add(base, col), width)
+                for col, t in zip(cols, totals[w]):
+                    xv = _load(builder, xp, builder.add(base, col), w)
                     builder.store(builder.fadd(builder.load(t), builder.fmul(wv, xv, flags=_FAST), flags=_FAST), t)
-            for col, t in zip(cols, totals):
-                ptr = builder.bitcast(builder.gep(accp, [col]), _vector(width).as_pointer())
+            for col, t in zip(cols, totals[w]):
+                ptr = builder.bitcast(builder.gep(accp, [col]), _vector(w).as_pointer())
                 builder.store(builder.load(t), ptr, align=4)
 
-        blocks = builder.udiv(d, ir.Constant(_I64, _BLOCK))
+        full = builder.udiv(d, ir.Constant(_I64, pack))              # packed units in a row
+        blocks = builder.udiv(full, ir.Constant(_I64, _BLOCK))
         with cgutils.for_range(builder, blocks) as blk:
-            channels(builder.mul(blk.index, ir.Constant(_I64, _BLOCK)), _BLOCK)
-        with cgutils.for_range(builder, builder.sub(d, builder.mul(blocks, ir.Constant(_I64, _BLOCK)))) as rest:
-            channels(builder.add(builder.mul(blocks, ir.Constant(_I64, _BLOCK)), rest.index), 1)
+            units(builder.mul(blk.index, ir.Constant(_I64, _BLOCK * wide)), _BLOCK, wide)
+        with cgutils.for_range(builder, builder.sub(full, builder.mul(blocks, ir.Constant(_I64, _BLOCK)))) as rest:
+            units(builder.mul(builder.add(builder.mul(blocks, ir.Constant(_I64, _BLOCK)), rest.index),
+                              ir.Constant(_I64, wide)), 1, wide)
+        if pack > 1:                                                  # leftover channels, H lanes
+            done = builder.mul(full, ir.Constant(_I64, pack))
+            with cgutils.for_range(builder, builder.sub(d, done)) as rest:
+                units(builder.mul(builder.add(done, rest.index), ir.Constant(_I64, width)), 1, width)
         return context.get_dummy_value()
     return types.void(lanes, w, x, senders, lo, n, d, acc), codegen
 
@@ -192,15 +234,18 @@ def head_scatter_add(typingctx, lanes, coef, senders, lo, n, d, dst, src, io):
         lo, n, d = args[3], args[4], args[5]
         dp, xp, io = _data(context, builder, tys[6], args[6]), _data(context, builder, tys[7], args[7]), args[8]
         row = builder.mul(d, ir.Constant(_I64, width))
+        pack = _packing(width)
         with cgutils.for_range(builder, n) as edge:
             j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
             cv = _load(builder, cp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
             base = builder.mul(j, row)
-            with cgutils.for_range(builder, d) as channel:
-                col = builder.mul(channel.index, ir.Constant(_I64, width))
-                ptr = builder.bitcast(builder.gep(dp, [builder.add(base, col)]), _vector(width).as_pointer())
-                add = builder.fmul(cv, _load(builder, xp, builder.add(io, col), width), flags=_FAST)
+
+            def unit(col, w):
+                ptr = builder.bitcast(builder.gep(dp, [builder.add(base, col)]), _vector(w).as_pointer())
+                add = builder.fmul(_tile(builder, cv, width, w // width), _load(builder, xp, builder.add(io, col), w),
+                                   flags=_FAST)
                 builder.store(builder.fadd(builder.load(ptr, align=4), add, flags=_FAST), ptr, align=4)
+            _channel_units(builder, d, width, pack, unit)
         return context.get_dummy_value()
     return types.void(lanes, coef, senders, lo, n, d, dst, src, io), codegen
 
@@ -221,20 +266,23 @@ def implicit_sender_grads(typingctx, lanes, cw, cn, ct, cm, senders, lo, n, d, d
         dsp, gp, qp, rp, ssp = (_data(context, builder, tys[k], args[k]) for k in range(9, 14))
         io = args[14]
         row = builder.mul(d, ir.Constant(_I64, width))
+        pack = _packing(width)
         with cgutils.for_range(builder, n) as edge:
             j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
             at = builder.mul(edge.index, ir.Constant(_I64, width))
-            cwv, cnv, ctv, cmv = (_load(builder, c, at, width) for c in coefs)
+            per_edge = [_load(builder, c, at, width) for c in coefs]
             base = builder.mul(j, row)
-            with cgutils.for_range(builder, d) as channel:
-                col = builder.mul(channel.index, ir.Constant(_I64, width))
+
+            def unit(col, w):
+                cwv, cnv, ctv, cmv = (_tile(builder, c, width, w // width) for c in per_edge)
                 mine, theirs = builder.add(io, col), builder.add(base, col)
-                total = builder.fadd(builder.fmul(cwv, _load(builder, gp, mine, width), flags=_FAST),
-                                     builder.fmul(cnv, _load(builder, qp, mine, width), flags=_FAST), flags=_FAST)
-                pair = builder.fadd(_load(builder, ssp, theirs, width), _load(builder, rp, mine, width), flags=_FAST)
+                total = builder.fadd(builder.fmul(cwv, _load(builder, gp, mine, w), flags=_FAST),
+                                     builder.fmul(cnv, _load(builder, qp, mine, w), flags=_FAST), flags=_FAST)
+                pair = builder.fadd(_load(builder, ssp, theirs, w), _load(builder, rp, mine, w), flags=_FAST)
                 total = builder.fadd(total, builder.fmul(ctv, pair, flags=_FAST), flags=_FAST)
                 total = builder.fadd(total, cmv, flags=_FAST)
-                ptr = builder.bitcast(builder.gep(dsp, [theirs]), _vector(width).as_pointer())
+                ptr = builder.bitcast(builder.gep(dsp, [theirs]), _vector(w).as_pointer())
                 builder.store(builder.fadd(builder.load(ptr, align=4), total, flags=_FAST), ptr, align=4)
+            _channel_units(builder, d, width, pack, unit)
         return context.get_dummy_value()
     return types.void(lanes, cw, cn, ct, cm, senders, lo, n, d, ds, g, q, r, s, io), codegen
