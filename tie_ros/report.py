@@ -615,8 +615,14 @@ def build_markdown(ctx: dict) -> str:
           "A = masked Transformer, B = + implicit edges, C = + normalisation (TIE), D = + abstract particles (TIE+). "
           "Networks and budgets as stored in the checkpoints (see above).", ""]
     rows3, abl = [], {}
+    fs = summaries.get("fluid_shake", [])
+    of = lambda fam, size: next((s for s in fs if s.entry.family == fam and s.entry.size == size), None)  # noqa: E731
+    fams = [fam for fam, *_ in ABLATION.values()]
+    # one network size for all four configurations: the one most of them were trained at (small first)
+    size = max(dict.fromkeys(s.entry.size for s in fs if s.entry.family in fams),
+               key=lambda z: (sum(of(f, z) is not None for f in fams), z == "small"), default="")
     for letter, (fam, implicit, norm, abstract) in ABLATION.items():
-        s = next((s for s in summaries.get("fluid_shake", []) if s.entry.family == fam), None)
+        s = of(fam, size)
         if s is None:
             rows3.append([letter, FAMILIES[fam][0], implicit, norm, abstract, "not trained", "", "", "", ""])
             continue
