@@ -1,10 +1,11 @@
-"""Radius neighbour lists: a uniform grid of cells of side R (numba), else a KD-tree
+"""Radius neighbour lists: a uniform grid of cells of side R/2 (numba), else a KD-tree
 (scipy cKDTree).
 
 Convention: an edge (receiver i, sender j) exists when |p_i - p_j| <= radius (a
 closed ball). Outputs are int64 torch tensors sorted by receiver, then sender. The
-grid search visits the 27 cells around each receiver and writes each receiver's
-senders already sorted, so no global sort is needed. RiceGrip block of 1000 particles
+grid search visits the 5^3 cells around each receiver (fewer candidates than 3^3
+cells of side R) and writes each receiver's senders already sorted, so no global sort
+is needed. RiceGrip block of 1000 particles
 (~30 neighbours, 619 gripper points near it): 0.71 ms vs 1.19 ms for cKDTree build +
 query_pairs + sort, 0.45 vs 1.08 ms for the particle <- gripper edges. The KD-tree
 serves max_neighbours, non-finite inputs and point sets too sparse for a grid (more
