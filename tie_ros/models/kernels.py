@@ -124,16 +124,21 @@ if numba is not None:
             store(out, i, c, 0.0)
 
     @njit(fastmath=True, inline="always", error_model="numpy")
-    def _softmax_weights(lg, kk, h, n, msj, we):
-        """Edges of head h: lg[h, :n] logits, kk[h, :n] per-edge scale (1/sigma or 1) ->
-        we[e, h] = a_e kk_e (a = softmax of the logits); returns (sum_e we, sum_e we msj)."""
+    def _exp_shifted(lg, h, n):
+        """lg[h, :n] <- exp(lg[h, :n] - max): softmax numerators of head h; -> 1 / their sum."""
         top = simd.row_max(lg, h * lg.shape[1], n)
         den = np.float32(0.0)
         for e in range(n):
             p = _exp(lg[h, e] - top)
             lg[h, e] = p
             den += p
-        inv = np.float32(1.0) / den
+        return np.float32(1.0) / den
+
+    @njit(fastmath=True, inline="always", error_model="numpy")
+    def _softmax_weights(lg, kk, h, n, msj, we):
+        """Edges of head h: lg[h, :n] logits, kk[h, :n] per-edge scale (1/sigma or 1) ->
+        we[e, h] = a_e kk_e (a = softmax of the logits); returns (sum_e we, sum_e we msj)."""
+        inv = _exp_shifted(lg, h, n)
         wsum = np.float32(0.0)
         wmu = np.float32(0.0)
         for e in range(n):
@@ -314,13 +319,7 @@ if numba is not None:
                         num = qs[h, e] + qr
                     mu[h, e], vv[h, e], kk[h, e], nu[h, e] = u, v, k, num
                     rs[h, e] = num * k * c0               # logit
-                top = simd.row_max(rs, h * nmax, n)
-                den = zero
-                for e in range(n):
-                    p = _exp(rs[h, e] - top)
-                    rs[h, e] = p
-                    den += p
-                inv = one / den
+                inv = _exp_shifted(rs, h, n)
                 S = zero
                 W = zero
                 for e in range(n):
@@ -394,13 +393,7 @@ if numba is not None:
             for h in range(H):
                 for e in range(n):
                     lg[h, e] *= c0
-                top = simd.row_max(lg, h * nmax, n)
-                den = zero
-                for e in range(n):
-                    p = _exp(lg[h, e] - top)
-                    lg[h, e] = p
-                    den += p
-                inv = np.float32(1.0) / den
+                inv = _exp_shifted(lg, h, n)
                 S = zero
                 for e in range(n):
                     lg[h, e] *= inv
@@ -556,10 +549,14 @@ def head_interleave(heads: int, width: int) -> torch.Tensor:
 def attention(kind: str, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, g: CsrGraph,
               eps: float = 1e-5) -> torch.Tensor:
     """kind 'tie' | 'implicit' | 'transformer'; (a, b, c) = (q, r, s) or (q, k, v), (M, H, d)."""
-    q, x, y = heads_last(a), heads_last(b), heads_last(c)
-    M, d, H = q.shape
+    return _attend(kind, (heads_last(a), heads_last(b), heads_last(c)), g, eps)
+
+
+def _attend(kind: str, arrays, g: CsrGraph, eps: float) -> torch.Tensor:
+    """attention() of (M, d, H) arrays -> (M, H, d) tensor."""
+    M, d, H = arrays[0].shape
     out = np.empty((M, d * H), np.float32)
-    attention_into(kind, q, x, y, g, eps, out)
+    attention_into(kind, *arrays, g, eps, out)
     return torch.from_numpy(out).view(M, d, H).transpose(1, 2).contiguous()
 
 
@@ -599,12 +596,8 @@ class _Attention(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, a, b, c, graph, kind, eps):
-        q, x, y = heads_last(a), heads_last(b), heads_last(c)
-        M, d, H = q.shape
-        out = np.empty((M, d * H), np.float32)
-        attention_into(kind, q, x, y, graph, eps, out)
-        ctx.arrays, ctx.graph, ctx.kind, ctx.eps = (q, x, y), graph, kind, eps
-        return torch.from_numpy(out).view(M, d, H).transpose(1, 2).contiguous()
+        ctx.arrays, ctx.graph, ctx.kind, ctx.eps = (heads_last(a), heads_last(b), heads_last(c)), graph, kind, eps
+        return _attend(kind, ctx.arrays, graph, eps)
 
     @staticmethod
     def backward(ctx, grad):

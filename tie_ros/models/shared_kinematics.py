@@ -80,10 +80,10 @@ class SharedKinematics:
         return out
 
     def transformer_senders(self, k: np.ndarray, v: np.ndarray, w_pkv: torch.Tensor):
-        """(rows + K, D) keys and values: the groups' rows minus W_pk p, W_pv p."""
+        """(rows + K, D) keys and values: the groups' rows minus W_pk p, W_pv p (groups exist
+        only in translation-invariant mode, which has W_pk, W_pv)."""
         D = k.shape[1]
-        pkv = (self.pos_kin @ w_pkv.T).numpy() if w_pkv is not None else np.zeros((len(self.kinematic), 2 * D),
-                                                                                   np.float32)
+        pkv = (self.pos_kin @ w_pkv.T).numpy()
         outs = []
         for a, shift in ((k, pkv[:, :D]), (v, pkv[:, D:])):
             out = np.empty((self.rows + len(self.kinematic), D), np.float32)

@@ -161,7 +161,7 @@ class TIEBlock(nn.Module):
             pkv = F.linear(pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
             kernels.run_rows(kernels.qkv_split, rows, a(F.linear(vg, P["w_qkv"])), pkv.numpy(), q, k, val)
             if shared is not None:
-                k, val = shared.transformer_senders(k, val, P.get("w_pkv"))
+                k, val = shared.transformer_senders(k, val, P["w_pkv"])
             kernels.attention_into("transformer", heads(q), heads(k), heads(val), graph, 0.0, a(att),
                                    heads(pkv[:, D:].numpy()) if pkv.shape[1] else None)
         else:
