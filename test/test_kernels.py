@@ -159,3 +159,14 @@ def test_gemm_rows_are_padded_to_few_shapes():
     sizes = {padded_rows(n) for n in range(1025, 2049)}
     assert len(sizes) == 16 and all(padded_rows(n) >= n for n in range(1, 5000))
     assert max(padded_rows(n) / n for n in range(512, 5000)) <= 1 + 1 / 16
+
+
+def test_unique_rows_equals_torch_unique():
+    from tie_ros.models.shared_kinematics import unique_rows
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randint(0, 3, (500, 7), generator=gen).float() * 0.25   # many repeated rows
+    ref, ref_inverse = torch.unique(x, dim=0, return_inverse=True)
+    rows, inverse = unique_rows(x.numpy())
+    assert np.array_equal(rows, ref.numpy()) and np.array_equal(inverse, ref_inverse.numpy())
+    empty, none = unique_rows(np.zeros((0, 7), np.float32))
+    assert empty.shape == (0, 7) and none.shape == (0,)

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -88,3 +90,32 @@ def test_grid_search_equals_kd_tree(monkeypatch):
     assert nb.grid_neighbours(np.array([[0.0, 0, 0], [100.0, 100, 100]]), np.array([[0.0, 0, 0], [100.0, 100, 100]]),
                               0.01) is None
     assert nb.grid_neighbours(np.array([[np.nan, 0, 0]]), p, 0.1) is None
+
+
+def test_kinematic_near_edges_equal_the_bipartite_search():
+    """The particle <- kinematic edges kinematic_near hands make_batch (so it skips its own
+    search) are exactly radius_graph_bipartite's over the tokens it kept."""
+    from tie_ros.episode import BoxShape
+    from tie_ros.models import ModelConfig, SceneInput, make_batch
+    from tie_ros.rollout import KinematicGeometry, TwinState, kinematic_near
+    rng = np.random.default_rng(4)
+    geometry = KinematicGeometry.from_shapes([BoxShape("floor", [0.3, 0.3, 0.01])],
+                                             [BoxShape("finger", [0.02, 0.02, 0.05])], 0.02)
+    positions = rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.15], (400, 3))
+    identity = np.array([0.0, 0, 0, 0, 0, 0, 1])
+    gripper = np.array([[0.05, 0.0, 0.08, 0, 0, 0, 1]])
+    state = TwinState(positions, rng.normal(0, 0.1, (2, 400, 3)), np.zeros(400, np.int64), identity, gripper)
+    moved = gripper.copy()
+    moved[0, 0] += 0.01
+    kin_pos, kin_vel, edges = kinematic_near(geometry, state, identity, moved, 0.01, 0.04)
+    assert edges is not None and edges[0] == 0.04 and len(kin_pos) > 0
+    ref_r, ref_s = radius_graph_bipartite(positions, kin_pos, 0.04)
+    assert np.array_equal(edges[1], ref_r.numpy()) and np.array_equal(edges[2], ref_s.numpy())
+    assert np.array_equal(np.unique(edges[2]), np.arange(len(kin_pos)))   # every kept token has an edge
+    cfg = ModelConfig(radius=0.04, hidden=32, heads=4, ffn=32, history=2)
+    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
+    stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    scene = SceneInput(positions, state.velocity_history, state.material, kin_pos, kin_vel)
+    given = make_batch([dataclasses.replace(scene, kin_edges=edges)], cfg, stats, 1)
+    searched = make_batch([scene], cfg, stats, 1)
+    assert torch.equal(given.receivers, searched.receivers) and torch.equal(given.senders, searched.senders)

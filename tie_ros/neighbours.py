@@ -99,6 +99,27 @@ if njit is not None:
         return indptr, out[:k].copy()
 
 
+    @njit(cache=True, nogil=True)
+    def _transpose_csr(indptr, cols, num_cols, keep):
+        """Edges (row, col) of a CSR, row in `keep` (bool per row), as a CSR over the
+        columns whose entries are the kept rows' ranks among the kept rows, each column's
+        list ascending (rows are visited in order)."""
+        rank = np.cumsum(keep) - 1
+        out_ptr = np.zeros(num_cols + 1, np.int64)
+        for k in range(len(cols)):
+            out_ptr[cols[k] + 1] += 1
+        for c in range(num_cols):
+            out_ptr[c + 1] += out_ptr[c]
+        fill = out_ptr[:-1].copy()
+        out = np.empty(len(cols), np.int64)
+        for row in range(len(indptr) - 1):
+            if keep[row]:
+                for k in range(indptr[row], indptr[row + 1]):
+                    out[fill[cols[k]]] = rank[row]
+                    fill[cols[k]] += 1
+        return out_ptr, out
+
+
 def grid_neighbours(recv: np.ndarray, send: np.ndarray, radius: float, skip_self: bool = False):
     """(indptr, senders) CSR from the grid, or None where the KD-tree must do it."""
     if njit is None or len(send) == 0 or not (np.isfinite(send).all() and np.isfinite(recv).all()):
@@ -109,6 +130,17 @@ def grid_neighbours(recv: np.ndarray, send: np.ndarray, radius: float, skip_self
     if grid is None:
         return None
     return _grid_csr(recv, send, float(radius), grid[0], grid[1], skip_self)
+
+
+def transposed_edges(indptr: np.ndarray, senders: np.ndarray, num_senders: int):
+    """The edges of a CSR (every row with at least one entry) reversed: (receivers,
+    senders) with the old senders as receivers and the old rows' ranks among the rows
+    with entries as senders, sorted, as radius_graph_bipartite lists them."""
+    keep = np.diff(indptr) > 0
+    if njit is None:
+        rows = np.repeat(np.cumsum(keep) - 1, np.diff(indptr))
+        return _sorted(senders, rows)
+    return _from_csr(*_transpose_csr(indptr, senders, num_senders, keep))
 
 
 def _from_csr(indptr: np.ndarray, senders: np.ndarray):

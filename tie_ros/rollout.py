@@ -17,7 +17,7 @@ import torch
 from tie_ros.episode import BoxShape, Episode
 from tie_ros.kinematics import compose, sample_box_surface, transform_points
 from tie_ros.models import SceneInput, denormalise, make_batch
-from tie_ros.neighbours import grid_neighbours
+from tie_ros.neighbours import grid_neighbours, transposed_edges
 from tie_ros.rigid import project_rigid
 
 
@@ -85,19 +85,24 @@ class TwinState:
 def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next: np.ndarray,
                    grippers_next: np.ndarray, dt: float, radius: float):
     """Kinematic tokens that can interact this step: samples within `radius` of a particle,
-    with the velocity that carries them from the current poses to the next ones."""
+    with the velocity that carries them from the current poses to the next ones, and the
+    particle <- token edges the search found (SceneInput.kin_edges; None when the KD-tree
+    fallback ran)."""
     now = geometry.points(state.container_pose, state.gripper_poses)
     if len(now) == 0 or len(state.positions) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros((0, 3)), None
     nxt = geometry.points(container_next, grippers_next)
-    csr = grid_neighbours(now, np.ascontiguousarray(state.positions, dtype=np.float64), radius)
+    particles = np.ascontiguousarray(state.positions, dtype=np.float64)
+    csr = grid_neighbours(now, particles, radius)
+    edges = None
     if csr is not None:
         near = np.diff(csr[0]) > 0
+        edges = (float(radius),) + tuple(t.numpy() for t in transposed_edges(*csr, len(particles)))
     else:
         from scipy.spatial import cKDTree
         distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
         near = np.isfinite(distance)
-    return now[near], (nxt[near] - now[near]) / dt
+    return now[near], (nxt[near] - now[near]) / dt, edges
 
 
 @dataclass
@@ -123,9 +128,11 @@ class Simulator:
 
     @torch.no_grad()
     def predict_velocities(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> np.ndarray:
-        kin_pos, kin_vel = kinematic_near(self.geometry, state, container_next, grippers_next, self.dt, self.radius)
+        kin_pos, kin_vel, kin_edges = kinematic_near(self.geometry, state, container_next, grippers_next, self.dt,
+                                                     self.radius)
         scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
-                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
+                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel,
+                           kin_edges=kin_edges)
         batch = make_batch([scene], self.model_config, self.stats, num_materials=len(self.material_names))
         batch = batch.to(self.device)
         pred = self.model(batch)

@@ -100,11 +100,12 @@ class FrameSampler:
             walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
             state.velocity_history = state.velocity_history + walk
             state.positions = state.positions + walk.sum(axis=0) * episode.dt
-        kin_pos, kin_vel = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
-                                          episode.gripper_poses[t + 1], episode.dt, self.radius)
+        kin_pos, kin_vel, kin_edges = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
+                                                     episode.gripper_poses[t + 1], episode.dt, self.radius)
         next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
         scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
-                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel)
+                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel,
+                           kin_edges=kin_edges)
         return scene, next_velocity
 
 

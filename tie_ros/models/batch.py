@@ -28,6 +28,11 @@ class SceneInput:
     material: np.ndarray          # (N,) int index into the model's material list
     kin_positions: np.ndarray | None = None   # (K, 3)
     kin_velocities: np.ndarray | None = None  # (K, 3)
+    # (radius, receivers, senders): the particle <- kinematic edges within radius as
+    # radius_graph_bipartite(positions, kin_positions) lists them, when the caller's
+    # search already found them (rollout.kinematic_near); used only if radius is the
+    # model's and the model has no max_neighbours cap
+    kin_edges: tuple[float, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -88,9 +93,13 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         kv = np.zeros((0, 3)) if sc.kin_velocities is None else np.asarray(sc.kin_velocities, np.float64).reshape(-1, 3)
         if len(kp) != len(kv):
             raise ValueError(f"scene {b}: kin_positions and kin_velocities differ in length")
-        r_dk, s_dk = radius_graph_bipartite(p, kp, R, cfg.max_neighbours)
-        r_dk, s_dk = r_dk.numpy(), s_dk.numpy()
-        used = np.unique(s_dk)
+        if sc.kin_edges is not None and sc.kin_edges[0] == R and cfg.max_neighbours is None:
+            r_dk, s_dk = (np.asarray(a, dtype=np.int64) for a in sc.kin_edges[1:])
+        else:
+            r_dk, s_dk = (t.numpy() for t in radius_graph_bipartite(p, kp, R, cfg.max_neighbours))
+        used = np.zeros(len(kp), bool)
+        used[s_dk] = True
+        used = np.flatnonzero(used)
         remap = np.full(len(kp), -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
         kp, kv = kp[used], kv[used]

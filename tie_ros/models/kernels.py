@@ -1,10 +1,11 @@
 """numba kernels for attention over a CSR edge list, and the glue between a TIE
 block's GEMMs (CPU).
 
-Same algebra as common.implicit_attention / dot_attention: per receiver, pass 1
-computes each edge's logit from the neighbour's row, then a max-shifted softmax
-with a polynomial exp (vectorisable), then the weighted sums: no (E, H, d) gather,
-no tiny batched matmuls (which dominated the torch path's time on this CPU).
+Same algebra as common.implicit_attention / dot_attention: per receiver, every
+edge's dot products with the neighbour's row, then the logits and a max-shifted
+softmax (polynomial exp) one vector of all heads per edge, then the weighted sum:
+no (E, H, d) gather, no tiny batched matmuls (which dominated the torch path's time
+on this CPU). The vector code comes from the intrinsics in simd.py.
 Inference runs these and the fused glue; training runs the attention kernels with
 their hand-written backward (the rest through torch autograd). Kernels release the
 GIL and run_rows splits the rows over plain Python threads (one slice per torch
@@ -134,108 +135,50 @@ if numba is not None:
             den += p
         return np.float32(1.0) / den
 
-    @njit(fastmath=True, inline="always", error_model="numpy")
-    def _softmax_weights(lg, kk, h, n, msj, we):
-        """Edges of head h: lg[h, :n] logits, kk[h, :n] per-edge scale (1/sigma or 1) ->
-        we[e, h] = a_e kk_e (a = softmax of the logits); returns (sum_e we, sum_e we msj)."""
-        inv = _exp_shifted(lg, h, n)
-        wsum = np.float32(0.0)
-        wmu = np.float32(0.0)
-        for e in range(n):
-            w = lg[h, e] * kk[h, e] * inv
-            wsum += w
-            wmu += w * msj[h, e]
-            lg[h, e] = w
-        for e in range(n):     # the transposed copy on its own keeps the loop above vectorised
-            we[e, h] = lg[h, e]
-        return wsum, wmu
-
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, lanes, rows):
-        """Per receiver: every edge's q.s_j and r.s_j for all heads (simd.head_dots), then
-        per head over the edges (contiguous, vectorised loops) sigma, logits and softmax,
-        then the weighted sum of the senders' rows (simd.head_weighted_sum).
+        """Per receiver: every edge's q.s_j and r.s_j for all heads (simd.head_dots), the
+        logits with the normalisation and the softmax one vector of heads per edge
+        (simd.edge_logits, edge_softmax), then the weighted sum of the senders' rows.
         q, r, s (M, d, H) heads channel-major; ms, ss (M, H) sender means / sums of
         squares; out (M, d*H) in the same channel order."""
         M, d, H = q.shape
-        scale = np.float32(1.0 / math.sqrt(d))
         inv_d = np.float32(1.0 / d)
-        two = np.float32(2.0)
-        one = np.float32(1.0)
-        zero = np.float32(0.0)
         nmax = _max_degree(indptr)
-        qs = np.empty((H, nmax), np.float32)       # per head, edges contiguous
-        rs = np.empty((H, nmax), np.float32)
-        msj = np.empty((H, nmax), np.float32)
-        ssj = np.empty((H, nmax), np.float32)
-        we = np.empty((nmax, H), np.float32)       # edge-major weights for the weighted sum
+        qs = np.empty((nmax, H), np.float32)    # edge-major: logits, then weights
+        rs = np.empty((nmax, H), np.float32)    # r.s_j, then 1 / sigma
         acc = np.empty(d * H, np.float32)
-        mr = np.empty(H, np.float32)
-        rr = np.empty(H, np.float32)
-        qsum = np.empty(H, np.float32)
-        qr = np.empty(H, np.float32)
-        wsum = np.empty(H, np.float32)
-        wmu = np.empty(H, np.float32)
+        rec = np.zeros((8, H), np.float32)      # the receiver's per-head sums (simd.REC_*)
+        mode = 2 if normalise else 1
+        mean_scale = inv_d if normalise else np.float32(0.0)
         for i in range(rows[0], rows[1]):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
             if n == 0:
                 _zero_row(out, i, H * d)
                 continue
-            for h in range(H):
-                mr[h] = zero
-                rr[h] = zero
-                qsum[h] = zero
-                qr[h] = zero
-            for c in range(d):
-                for h in range(H):
-                    x = r[i, c, h]
-                    y = q[i, c, h]
-                    mr[h] += x
-                    rr[h] += x * x
-                    qsum[h] += y
-                    qr[h] += y * x
+            io = i * d * H
+            simd.receiver_sums(lanes, q, r, io, d, rec, mean_scale)
             for e in range(n):
-                j = senders[lo + e]
-                simd.head_dots(lanes, q, i * d * H, r, i * d * H, s, j * d * H, d, qs, rs, e, nmax)
-                for h in range(H):
-                    msj[h, e] = ms[j, h]
-                    ssj[h, e] = ss[j, h]
-            for h in range(H):
-                if normalise:
-                    m = mr[h] * inv_d
-                    for e in range(n):
-                        mu = m + msj[h, e]
-                        var = (rr[h] + ssj[h, e] + two * rs[h, e]) * inv_d + eps - mu * mu
-                        k = one / np.sqrt(max(var, eps))
-                        qs[h, e] = (qs[h, e] + qr[h] - qsum[h] * mu) * k * scale
-                        rs[h, e] = k
-                else:
-                    m = zero
-                    for e in range(n):
-                        qs[h, e] = (qs[h, e] + qr[h]) * scale
-                        rs[h, e] = one
-                wsum[h], wmu[h] = _softmax_weights(qs, rs, h, n, msj, we)
-                mr[h] = m
-                if not normalise:
-                    wmu[h] = zero
-            simd.head_weighted_sum(lanes, we, s, senders, lo, n, d, acc)
+                simd.head_dots(lanes, q, io, r, io, s, senders[lo + e] * d * H, d, qs, rs, e * H, 1)
+            simd.edge_logits(lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, np.float32(1.0 / math.sqrt(d)))
+            simd.edge_softmax(lanes, qs, rs, ms, senders, lo, n, rec, normalise)
+            simd.head_weighted_sum(lanes, qs, s, senders, lo, n, d, acc)
             # sum_j w_j (r_i + s_j - mu_ij) = (r_i - mr_i) sum w + sum w s_j - sum w ms_j
-            for c in range(d):
-                for h in range(H):
-                    store(out, i, c * H + h, (r[i, c, h] - mr[h]) * wsum[h] + acc[c * H + h] - wmu[h])
+            simd.implicit_output(lanes, r, io, d, acc, rec)
+            for c in range(d * H):
+                store(out, i, c, acc[c])
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _dot_csr(q, k, v, indptr, senders, out, extra, lanes, rows):
         """Vanilla attention, same layout and passes as _implicit_csr; rows with edges
         get + extra[i] (when extra has rows)."""
         M, d, H = q.shape
-        scale = np.float32(1.0 / math.sqrt(d))
         nmax = _max_degree(indptr)
-        lg = np.empty((H, nmax), np.float32)
-        ones = np.ones((H, nmax), np.float32)
-        we = np.empty((nmax, H), np.float32)
+        lg = np.empty((nmax, H), np.float32)
         acc = np.empty(d * H, np.float32)
+        rec = np.zeros((8, H), np.float32)
+        unused = np.empty((1, H), np.float32)
         for i in range(rows[0], rows[1]):
             lo, hi = indptr[i], indptr[i + 1]
             n = hi - lo
@@ -243,15 +186,14 @@ if numba is not None:
                 _zero_row(out, i, H * d)
                 continue
             for e in range(n):
-                simd.head_dot(lanes, q, i * d * H, k, senders[lo + e] * d * H, d, lg, e, nmax)
-            for h in range(H):
-                for e in range(n):
-                    lg[h, e] *= scale
-                _softmax_weights(lg, ones, h, n, ones, we)
-            simd.head_weighted_sum(lanes, we, v, senders, lo, n, d, acc)
+                simd.head_dot(lanes, q, i * d * H, k, senders[lo + e] * d * H, d, lg, e * H, 1)
+            simd.edge_logits(lanes, lg, lg, unused, unused, senders, lo, n, rec, 0, np.float32(1.0),
+                             np.float32(0.0), np.float32(1.0 / math.sqrt(d)))
+            simd.edge_softmax(lanes, lg, lg, unused, senders, lo, n, rec, False)
+            simd.head_weighted_sum(lanes, lg, v, senders, lo, n, d, acc)
             for c in range(d):
                 for h in range(H):
-                    x = acc[c * H + h]
+                    x = acc[c * H + h] / rec[simd.REC_DEN, h]
                     if extra.shape[0]:
                         x += extra[i, c, h]
                     store(out, i, c * H + h, x)
@@ -445,6 +387,17 @@ if numba is not None:
             for c in range(D):
                 store(rs_next, i, c, r[i, c])
                 store(rs_next, M + i, c, s[i, c])
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
+    def kinematic_senders(s, rows, n_other, group, pos, b):
+        """s[rows + t] = s[n_other + group[t]] + b @ pos[t]: a kinematic token's sender row
+        from its group's row and its position term (shared_kinematics)."""
+        D = s.shape[1]
+        for t in range(len(group)):
+            src = n_other + group[t]
+            px, py, pz = pos[t, 0], pos[t, 1], pos[t, 2]
+            for c in range(D):
+                s[rows + t, c] = s[src, c] + b[c, 0] * px + b[c, 1] * py + b[c, 2] * pz
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def qkv_split(qkv, pkv, q, k, v, rows):

@@ -22,14 +22,29 @@ import torch
 MIN_SHARED = 16   # below this many kinematic tokens sharing rows, grouping does not pay
 
 
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct rows in lexicographic order, index of each row's distinct row): what
+    torch.unique(dim=0, return_inverse=True) gives, at a twentieth of its time here."""
+    if len(a) == 0:
+        return a[:0], np.zeros(0, np.int64)
+    order = np.lexsort(a.T[::-1])
+    ranked = a[order]
+    first = np.empty(len(a), bool)
+    first[0] = True
+    np.any(ranked[1:] != ranked[:-1], axis=1, out=first[1:])
+    inverse = np.empty(len(a), np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return ranked[first], inverse
+
+
 class SharedKinematics:
     def __init__(self, x: torch.Tensor, kind: torch.Tensor, kinematic_kind: int):
         is_kin = kind == kinematic_kind
         self.kinematic = torch.nonzero(is_kin).flatten()
         self.other = torch.nonzero(~is_kin).flatten()
         self.n_other = len(self.other)
-        unique, self.group = torch.unique(x[self.kinematic], dim=0, return_inverse=True)
-        self.x_compact = torch.cat([x[self.other], unique])
+        unique, self.group = unique_rows(x[self.kinematic].detach().numpy())
+        self.x_compact = torch.cat([x[self.other], torch.from_numpy(unique)])
         self.rows = 0          # set by place()
         self.b = None          # position term of s (D, 3) after the last block (implicit)
 
@@ -43,6 +58,10 @@ class SharedKinematics:
         return plan if k - len(plan.x_compact) + plan.n_other >= MIN_SHARED else None
 
     @property
+    def num_kinematic(self) -> int:
+        return len(self.kinematic)
+
+    @property
     def num_compact(self) -> int:
         return len(self.x_compact)
 
@@ -51,6 +70,7 @@ class SharedKinematics:
         node count) re-indexed into the buffer layout."""
         self.rows = rows
         self.pos_kin = pos[self.kinematic]
+        self.pos_kin_np = np.ascontiguousarray(self.pos_kin.numpy(), dtype=np.float32)
         new = torch.empty(len(pos), dtype=torch.long)
         new[self.other] = torch.arange(self.n_other)
         new[self.kinematic] = rows + torch.arange(len(self.kinematic))
@@ -68,16 +88,17 @@ class SharedKinematics:
         self.b = -w_p.float()
 
     def _rows_of(self, compact: np.ndarray) -> np.ndarray:
-        return compact[self.n_other + self.group.numpy()]
+        return compact[self.n_other + self.group]
 
     def implicit_senders(self, s: np.ndarray, w_m: torch.Tensor) -> np.ndarray:
-        """(rows + K, D) sender rows for this block: s (rows, D) compact, then every
-        kinematic token's s = s_group + B p."""
+        """Fill the kinematic tokens' sender rows of this block in place: s is
+        (rows + K, D), its first `rows` the compact rows (updated by the block), and row
+        rows + t becomes s_group(t) + B p_t."""
         self.b = self.b + w_m.float() @ self.b
-        out = np.empty((self.rows + len(self.kinematic), s.shape[1]), np.float32)
-        out[:self.rows] = s
-        out[self.rows:] = self._rows_of(s) + (self.pos_kin @ self.b.T).numpy()
-        return out
+        from . import kernels
+        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin_np,
+                                  np.ascontiguousarray(self.b.numpy()))
+        return s
 
     def transformer_senders(self, k: np.ndarray, v: np.ndarray, w_pkv: torch.Tensor):
         """(rows + K, D) keys and values: the groups' rows minus W_pk p, W_pv p (groups exist

@@ -286,3 +286,217 @@ def implicit_sender_grads(typingctx, lanes, cw, cn, ct, cm, senders, lo, n, d, d
             _channel_units(builder, d, width, pack, unit)
         return context.get_dummy_value()
     return types.void(lanes, cw, cn, ct, cm, senders, lo, n, d, ds, g, q, r, s, io), codegen
+
+
+# ---- per-edge softmax, edge-major: the (n, W) logit rows of a receiver's edges are
+# processed one W-lane vector per edge, so the per-head loops over a receiver's few
+# dozen edges (which LLVM left to their scalar remainder loops) become vector code and
+# the senders' (M, W) statistics are read as one vector per edge.
+
+_LOG2E = 1.4426950408889634
+_EXP_POLY = (1.5353362e-4, 1.3398874e-3, 9.6180854e-3, 5.5503408e-2, 2.4022652e-1, 6.9314718e-1, 1.0)
+# receiver-record rows (rec is a float32 array of at least 8 W): inputs, then outputs
+REC_MEAN, REC_SQ, REC_QSUM, REC_QR, REC_MAX, REC_DEN, REC_WSUM, REC_WMU = range(8)
+
+
+def _splat(builder, x, width: int):
+    v = builder.insert_element(ir.Constant(_vector(width), ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width))
+
+
+def _const(value: float, width: int):
+    return ir.Constant(_vector(width), [float(value)] * width)
+
+
+def _vcall(builder, name: str, width: int, *args):
+    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(width), [_vector(width)] * len(args)),
+                                        f"llvm.{name}.v{width}f32")
+    return builder.call(fn, list(args))
+
+
+def _vexp(builder, x, width: int):
+    """exp(x) for x <= 0 lane-wise: 2^k 2^f with a degree-6 polynomial (as kernels._exp)."""
+    t = builder.fmul(_vcall(builder, "maxnum", width, x, _const(-87.0, width)), _const(_LOG2E, width), flags=_FAST)
+    k = _vcall(builder, "floor", width, builder.fadd(t, _const(0.5, width), flags=_FAST))
+    f = builder.fsub(t, k, flags=_FAST)
+    p = _const(_EXP_POLY[0], width)
+    for c in _EXP_POLY[1:]:
+        p = builder.fadd(builder.fmul(p, f, flags=_FAST), _const(c, width), flags=_FAST)
+    ints = ir.VectorType(ir.IntType(32), width)
+    e = builder.add(builder.fptosi(k, ints), ir.Constant(ints, [127] * width))
+    scale = builder.bitcast(builder.shl(e, ir.Constant(ints, [23] * width)), _vector(width))
+    return builder.fmul(p, scale, flags=_FAST)
+
+
+def _store_vec(builder, base, offset, v, width: int):
+    builder.store(v, builder.bitcast(builder.gep(base, [offset]), _vector(width).as_pointer()), align=4)
+
+
+@intrinsic
+def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale):
+    """Logits of a receiver's n edges, in place, one vector of W heads per edge
+    (qs, rs: (n, W) dot products q.s_j and r.s_j; ms, ss: the senders' (M, W) means and
+    sums of squares; rec: the receiver's row sums).  mode 2 (TIE, normalised):
+    logit = (q.s + q.r - q_sum mu) k scale with mu = mean_r + ms_j and
+    k = 1 / sqrt(max((r.r + ss_j + 2 r.s) / d + eps - mu^2, eps)); rs <- k.
+    mode 1 (implicit): logit = (q.s + q.r) scale, rs <- 1.  mode 0 (dot): logit = q.s scale.
+    rec[REC_MAX] <- the per-head maximum logit."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(qs, rs, ms, ss, rec)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        qp, rp, mp, sp, rcp = (_data(context, builder, tys[k], args[k]) for k in (1, 2, 3, 4, 8))
+        snd, lo, n, mode = _data(context, builder, tys[5], args[5]), args[6], args[7], args[9]
+        inv_d, eps, scale = (_splat(builder, args[k], width) for k in (10, 11, 12))
+        W = ir.Constant(_I64, width)
+        row = lambda k: _load(builder, rcp, ir.Constant(_I64, k * width), width)  # noqa: E731
+        mean, sq, qsum, qr = row(REC_MEAN), row(REC_SQ), row(REC_QSUM), row(REC_QR)
+        top = cgutils.alloca_once_value(builder, _const(-3.0e38, width))
+        ones = _const(1.0, width)
+
+        def loop(body):
+            with cgutils.for_range(builder, n) as edge:
+                at = builder.mul(edge.index, W)
+                logit = body(edge.index, at)
+                _store_vec(builder, qp, at, logit, width)
+                builder.store(_vcall(builder, "maxnum", width, builder.load(top), logit), top)
+
+        def tie(e, at):
+            j = builder.load(builder.gep(snd, [builder.add(lo, e)]))
+            msj, ssj = _load(builder, mp, builder.mul(j, W), width), _load(builder, sp, builder.mul(j, W), width)
+            qs_e, rs_e = _load(builder, qp, at, width), _load(builder, rp, at, width)
+            mu = builder.fadd(mean, msj, flags=_FAST)
+            var = builder.fadd(builder.fadd(sq, ssj, flags=_FAST), builder.fadd(rs_e, rs_e, flags=_FAST), flags=_FAST)
+            var = builder.fsub(builder.fadd(builder.fmul(var, inv_d, flags=_FAST), eps, flags=_FAST),
+                               builder.fmul(mu, mu, flags=_FAST), flags=_FAST)
+            k = builder.fdiv(ones, _vcall(builder, "sqrt", width, _vcall(builder, "maxnum", width, var, eps)),
+                             flags=_FAST)
+            _store_vec(builder, rp, at, k, width)
+            num = builder.fsub(builder.fadd(qs_e, qr, flags=_FAST), builder.fmul(qsum, mu, flags=_FAST), flags=_FAST)
+            return builder.fmul(builder.fmul(num, k, flags=_FAST), scale, flags=_FAST)
+
+        def implicit(e, at):
+            _store_vec(builder, rp, at, ones, width)
+            return builder.fmul(builder.fadd(_load(builder, qp, at, width), qr, flags=_FAST), scale, flags=_FAST)
+
+        def dot(e, at):
+            return builder.fmul(_load(builder, qp, at, width), scale, flags=_FAST)
+
+        with builder.if_else(builder.icmp_signed("==", mode, ir.Constant(mode.type, 2))) as (is_tie, other):
+            with is_tie:
+                loop(tie)
+            with other:
+                with builder.if_else(builder.icmp_signed("==", mode, ir.Constant(mode.type, 1))) as (is_imp, is_dot):
+                    with is_imp:
+                        loop(implicit)
+                    with is_dot:
+                        loop(dot)
+        _store_vec(builder, rcp, ir.Constant(_I64, REC_MAX * width), builder.load(top), width)
+        return context.get_dummy_value()
+    return types.void(lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale), codegen
+
+
+@intrinsic
+def edge_softmax(typingctx, lanes, lg, kk, ms, senders, lo, n, rec, weighted):
+    """After edge_logits: lg[e] <- p_e k_e with p_e = exp(logit_e - max) (the softmax
+    numerators times the edges' scale; normalised by the caller).  rec[REC_DEN] <- sum p,
+    rec[REC_WSUM] <- sum p k, rec[REC_WMU] <- sum p k ms_j.  Not `weighted`: k = 1, no
+    ms (dot attention; kk and ms are not read)."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(lg, kk, ms, rec)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        lp, kp, mp, rcp = (_data(context, builder, tys[k], args[k]) for k in (1, 2, 3, 7))
+        snd, lo, n, weighted = _data(context, builder, tys[4], args[4]), args[5], args[6], args[8]
+        W = ir.Constant(_I64, width)
+        top = _load(builder, rcp, ir.Constant(_I64, REC_MAX * width), width)
+        zero = _const(0.0, width)
+        sums = [cgutils.alloca_once_value(builder, zero) for _ in range(3)]   # den, wsum, wmu
+
+        def add(slot, v):
+            builder.store(builder.fadd(builder.load(sums[slot]), v, flags=_FAST), sums[slot])
+
+        def loop(with_k):
+            with cgutils.for_range(builder, n) as edge:
+                at = builder.mul(edge.index, W)
+                p = _vexp(builder, builder.fsub(_load(builder, lp, at, width), top, flags=_FAST), width)
+                add(0, p)
+                if with_k:
+                    w = builder.fmul(p, _load(builder, kp, at, width), flags=_FAST)
+                    j = builder.load(builder.gep(snd, [builder.add(lo, edge.index)]))
+                    add(1, w)
+                    add(2, builder.fmul(w, _load(builder, mp, builder.mul(j, W), width), flags=_FAST))
+                else:
+                    w = p
+                _store_vec(builder, lp, at, w, width)
+
+        if weighted.type.width > 1:
+            weighted = builder.icmp_unsigned("!=", weighted, ir.Constant(weighted.type, 0))
+        with builder.if_else(weighted) as (yes, no):
+            with yes:
+                loop(True)
+            with no:
+                loop(False)
+                builder.store(builder.load(sums[0]), sums[1])
+        for slot, k in zip(sums, (REC_DEN, REC_WSUM, REC_WMU)):
+            _store_vec(builder, rcp, ir.Constant(_I64, k * width), builder.load(slot), width)
+        return context.get_dummy_value()
+    return types.void(lanes, lg, kk, ms, senders, lo, n, rec, weighted), codegen
+
+
+@intrinsic
+def receiver_sums(typingctx, lanes, q, r, io, d, rec, inv_d):
+    """rec[REC_MEAN] <- mean_c r_i (times inv_d: pass 0 for no normalisation),
+    rec[REC_SQ] <- sum r_i^2, rec[REC_QSUM] <- sum q_i, rec[REC_QR] <- q_i . r_i, per head
+    (the receiver's row at offset io)."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(q, r, rec)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        qp, rp, io, d, rcp = (_data(context, builder, tys[1], args[1]), _data(context, builder, tys[2], args[2]),
+                              args[3], args[4], _data(context, builder, tys[5], args[5]))
+        sums = [cgutils.alloca_once_value(builder, _const(0.0, width)) for _ in range(4)]
+        with cgutils.for_range(builder, d) as c:
+            at = builder.add(io, builder.mul(c.index, ir.Constant(_I64, width)))
+            x, y = _load(builder, rp, at, width), _load(builder, qp, at, width)
+            for slot, v in zip(sums, (x, builder.fmul(x, x, flags=_FAST), y, builder.fmul(x, y, flags=_FAST))):
+                builder.store(builder.fadd(builder.load(slot), v, flags=_FAST), slot)
+        mean = builder.fmul(builder.load(sums[0]), _splat(builder, args[6], width), flags=_FAST)
+        for k, v in zip((REC_MEAN, REC_SQ, REC_QSUM, REC_QR), [mean] + [builder.load(s) for s in sums[1:]]):
+            _store_vec(builder, rcp, ir.Constant(_I64, k * width), v, width)
+        return context.get_dummy_value()
+    return types.void(lanes, q, r, io, d, rec, inv_d), codegen
+
+
+@intrinsic
+def implicit_output(typingctx, lanes, r, io, d, acc, rec):
+    """acc <- (r_i - mean) wsum + acc / den - wmu per channel: the implicit attention's
+    output sum_j w_j (r_i + s_j - mu_ij) from the weighted sum of the senders' rows
+    (acc, unnormalised), with rec's per-head sums after edge_softmax."""
+    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(r, acc, rec)):
+        return None
+    width = lanes.count
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        rp, io, d = _data(context, builder, tys[1], args[1]), args[2], args[3]
+        ap, rcp = _data(context, builder, tys[4], args[4]), _data(context, builder, tys[5], args[5])
+        row = lambda k: _load(builder, rcp, ir.Constant(_I64, k * width), width)  # noqa: E731
+        ones = _const(1.0, width)
+        inv = builder.fdiv(ones, row(REC_DEN), flags=_FAST)
+        mean, wsum, wmu = row(REC_MEAN), builder.fmul(row(REC_WSUM), inv, flags=_FAST), \
+            builder.fmul(row(REC_WMU), inv, flags=_FAST)
+        with cgutils.for_range(builder, d) as c:
+            off = builder.mul(c.index, ir.Constant(_I64, width))
+            x = builder.fsub(_load(builder, rp, builder.add(io, off), width), mean, flags=_FAST)
+            v = builder.fadd(builder.fmul(x, wsum, flags=_FAST),
+                             builder.fmul(_load(builder, ap, off, width), inv, flags=_FAST), flags=_FAST)
+            _store_vec(builder, ap, off, builder.fsub(v, wmu, flags=_FAST), width)
+        return context.get_dummy_value()
+    return types.void(lanes, r, io, d, acc, rec), codegen

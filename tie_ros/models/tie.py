@@ -116,7 +116,11 @@ class TIEBlock(nn.Module):
         the GEMM dtype, the per-channel affine folded into the output projection, and
         the q, r, s (q, k, v) channels permuted into the kernels' channel-major head
         order (kernels.head_interleave), so the GEMMs write that order directly."""
-        key = (bf16,) + tuple(_version(p) for p in self.parameters())
+        params = self.__dict__.get("_fast_param_list")
+        if params is None:   # collected once: walking the module tree every step cost 0.1 ms a block
+            params = tuple(self.parameters())
+            object.__setattr__(self, "_fast_param_list", params)
+        key = (bf16,) + tuple(map(_version, params))
         cache = getattr(self, "_fast_cache", None)
         if cache is not None and cache[0] == key:
             return cache[1]
@@ -149,7 +153,7 @@ class TIEBlock(nn.Module):
         r and s in the kernels' channel-major head order), vg = v and rsg = [r; s] in
         the GEMM dtype (updated in place; r, s, rsg None for the transformer); pos (M, 3)
         float32; att (M, D) GEMM dtype scratch for the attention output; shared: the
-        kinematic groups (shared_kinematics) whose sender rows follow the M rows."""
+        kinematic groups (shared_kinematics) whose sender rows follow the M rows of s."""
         P = self.fast_params(vg.dtype == torch.bfloat16)
         M, D = v.shape
         H = self.heads
@@ -168,10 +172,11 @@ class TIEBlock(nn.Module):
             qrs = F.linear(vg, P["w_qrs"])
             m = F.linear(rsg, P["w_m"])
             q = np.empty((M, D), np.float32)
-            rn, sn = r.numpy(), s.numpy()
-            kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, sn, q, a(rsg), P["ln_rs"],
-                             np.float32(1e-5))
-            senders = sn if shared is None else shared.implicit_senders(sn, P["w_m"])
+            rn, senders = r.numpy(), s.numpy()
+            kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, senders[:M], q, a(rsg),
+                             P["ln_rs"], np.float32(1e-5))
+            if shared is not None:
+                shared.implicit_senders(senders, P["w_m"])
             kernels.attention_into(self.mode, heads(q), heads(rn), heads(senders), graph, self.cfg.eps, a(att))
         vn = v.numpy()
         kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
@@ -260,14 +265,15 @@ class TIE(nn.Module):
             W = self._input_fast()
             if shared is not None:
                 shared.start(W["w_p"])
-            rs = torch.zeros(2, Mp, D)
-            rs[:, :M] = F.linear(x, W["w_rs0"]).view(M, 2, D).transpose(0, 1)
+            # s has a row per kinematic token after the Mp compact rows (shared_kinematics)
+            r, s = torch.zeros(Mp, D), torch.zeros(Mp + (0 if shared is None else shared.num_kinematic), D)
+            rs0 = F.linear(x, W["w_rs0"])
+            r[:M], s[:M] = rs0[:, :D], rs0[:, D:]
             if W["w_p"] is not None:
                 wp = F.linear(pos, W["w_p"])
-                rs[0, :M] += wp
-                rs[1, :M] -= wp
-            r, s = rs[0], rs[1]
-            rsg = rs.view(2 * Mp, D).to(dt)
+                r[:M] += wp
+                s[:M] -= wp
+            rsg = torch.cat([r, s[:Mp]]).to(dt)
         att = torch.zeros(Mp, D, dtype=dt)   # kernels write rows < M; padding rows stay 0
         for blk in self.blocks:
             blk.forward_fast(v, vg, r, s, rsg, p, graph, att, shared)
