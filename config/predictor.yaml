@@ -14,3 +14,4 @@ predictor:
     publish_velocities: true         # vx vy vz fields in published clouds
     input_timeout_s: 0.5             # inputs older than this are held still (stale in diagnostics)
     preview_max_steps: 600           # longest preview plan, in model steps
+    preview_worker: true             # previews in a worker process (another core), else on a node thread

@@ -183,6 +183,7 @@ def test_reset_and_initial_state(predictor, probe, scene_files):
 
 
 def test_preview_round_trip(predictor, probe):
+    wait_diag(probe, lambda v: v.get("preview_worker") == "ready", timeout=60)
     before = len(probe.particles)
     start_preview = len(probe.preview)
     g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
@@ -193,7 +194,7 @@ def test_preview_round_trip(predictor, probe):
     probe.plan.publish(msg)
     assert probe.spin_until(lambda: len(probe.done) > 0, 30), "no ~/preview/done"
     done = json.loads(probe.done[-1].data)
-    assert done["ok"] and done["steps"] == 100, done
+    assert done["ok"] and done["steps"] == 100 and done["ran_in"] == "worker", done
     assert probe.spin_until(lambda: len(probe.preview) >= start_preview + 100, 5)
     clouds = probe.preview[start_preview:start_preview + 100]
     stamps = np.array([stamp_s(m.header.stamp) for m in clouds])
@@ -203,6 +204,18 @@ def test_preview_round_trip(predictor, probe):
     assert len(probe.particles) > before  # the live twin kept publishing
     print(f"\npreview 100 steps / 100 particles over DDS: {done['elapsed_ms']:.0f} ms "
           f"(rollout {done['rollout_ms']:.0f} ms)")
+    # and on a node thread
+    (result,) = probe.set_parameters(preview_worker=False)
+    assert result.successful, result.reason
+    wait_diag(probe, lambda v: v.get("preview_worker", "").startswith("off"))
+    start_thread = len(probe.preview)
+    probe.plan.publish(msg)
+    assert probe.spin_until(lambda: len(probe.done) > 1, 30), "no ~/preview/done"
+    done = json.loads(probe.done[-1].data)
+    assert done["ok"] and done["ran_in"] == "node thread", done
+    assert probe.spin_until(lambda: len(probe.preview) >= start_thread + 100, 5)
+    (result,) = probe.set_parameters(preview_worker=True)
+    assert result.successful, result.reason
 
 
 def test_parameter_validation(predictor, probe, scene_files):

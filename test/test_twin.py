@@ -242,3 +242,65 @@ def test_build_twin_from_bag_and_mismatches(tmp_path, payload, scene):
         twin_from_episode(payload, other)
     with pytest.raises(checkpoint.CheckpointError):
         build_twin(str(tmp_path / "missing.pt"), str(bag))
+
+
+# ---------------------------------------------------------------- previews in a worker process
+
+@pytest.fixture(scope="module")
+def scene_bag(tmp_path_factory, scene):
+    from tie_ros.bags import write_episode_bag
+    return str(write_episode_bag(scene, tmp_path_factory.mktemp("bag") / "scene_bag"))
+
+
+def wait_ready(worker, seconds=60.0):
+    import time
+    end = time.monotonic() + seconds
+    while not worker.ready() and time.monotonic() < end and worker.state == "starting":
+        time.sleep(0.05)
+    return worker.ready()
+
+
+def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
+    from tie_ros.preview_worker import PreviewWorker
+    twin = build_twin(payload["path"], scene_bag, precision="fp32")
+    worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
+    try:
+        assert wait_ready(worker), worker.state
+        twin.tick(1.0)
+        plan = [PlanPoint(0.5, grippers_at(0.02)), PlanPoint(60 * DT, grippers_at(0.05))]
+        here, there = twin.preview(plan, 200), twin.preview(plan, 200, worker=worker)
+        assert len(there.states) == len(here.states) == 60
+        for a, b in zip(here.states, there.states):
+            np.testing.assert_array_equal(a.positions, b.positions)
+            assert a.time == b.time
+        # a caller that stops early (an exception in on_state) leaves the worker in step
+        with pytest.raises(KeyError):
+            twin.preview(plan, 200, on_state=lambda k, t, s: {}[k] if k == 3 else None, worker=worker)
+        again = twin.preview(plan, 200, worker=worker)
+        np.testing.assert_array_equal(again.states[-1].positions, here.states[-1].positions)
+    finally:
+        worker.close()
+    assert worker.state == "closed" and worker._proc.poll() is not None
+
+
+def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
+    from tie_ros.preview_worker import PreviewWorker
+    twin = build_twin(payload["path"], scene_bag, precision="fp32")
+    worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
+    assert wait_ready(worker), worker.state
+    twin.tick(1.0)
+    plan = [PlanPoint(300 * DT, grippers_at(0.03))]   # more states than the socket buffers: the worker is mid-plan
+    here = twin.preview(plan, 400)
+
+    def kill_at_10(k, t, state):
+        if k == 10:
+            worker._proc.kill()
+            worker._proc.wait()
+    result = twin.preview(plan, 400, on_state=kill_at_10, worker=worker)
+    assert len(result.states) == 300 and twin.events["preview_worker_lost"] == 1
+    assert worker.state.startswith("failed")
+    np.testing.assert_allclose(result.states[-1].positions, here.states[-1].positions, atol=1e-9)
+    # a worker that cannot start says why and is never used
+    bad = PreviewWorker(payload["path"] + ".missing", scene_bag)
+    assert not wait_ready(bad) and "not found" in bad.state.lower(), bad.state
+    bad.close()

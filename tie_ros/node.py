@@ -52,8 +52,11 @@ PARAMETERS = {
     "publish_velocities": (True, "add vx vy vz fields to published clouds", None),
     "input_timeout_s": (0.5, "inputs older than this are held still (reported as stale)", (0.001, 3600.0)),
     "preview_max_steps": (600, "longest preview plan accepted, in model steps", (1, 100_000)),
+    "preview_worker": (True, "roll previews out in a worker process (another core; the live twin keeps its pace); "
+                       "false, or until the worker is up: on a node thread", None),
 }
 RELOAD = ("checkpoint", "scene", "device", "precision")
+WORKER = RELOAD + ("torch_threads", "preview_worker")   # a change restarts the preview worker
 
 USAGE = f"""usage: ros2 run tie_ros predictor [--ros-args --params-file config/predictor.yaml -p NAME:=VALUE ...]
 
@@ -155,6 +158,7 @@ class PredictorNode(Node):
             self.twin = self._build(self.p)
         except ValueError as err:  # CheckpointError, SceneError (torch is imported lazily)
             raise StartupError(str(err)) from None
+        self._worker = self._start_worker(self.p)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         # Stepping has its own callback group: a model slower than the rate keeps the tick
@@ -188,7 +192,6 @@ class PredictorNode(Node):
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=True),
             post_callback=self._on_time_jump)
         self._halt_logged = False
-        self._previewing = threading.Event()
         self._last_rejected_total = 0
         self.get_logger().info(
             f"twin ready: model {self.twin.model_name}, scene {self.twin.scene_name}, "
@@ -214,6 +217,24 @@ class PredictorNode(Node):
     def _build(self, p: dict):
         return build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
                           input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"])
+
+    @staticmethod
+    def _start_worker(p: dict):
+        if not p["preview_worker"]:
+            return None
+        from tie_ros.preview_worker import PreviewWorker
+        return PreviewWorker(p["checkpoint"], p["scene"], p["device"], p["precision"], p["torch_threads"])
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
+
+    def _worker_status(self) -> str:
+        worker = self._worker
+        if worker is None:
+            return "off (previews on a node thread)"
+        worker.ready()
+        return worker.state
 
     @staticmethod
     def _apply_torch_threads(n: int):
@@ -248,6 +269,10 @@ class PredictorNode(Node):
             self._timer.cancel()
             self.destroy_timer(self._timer)
             self._timer = self.create_timer(1.0 / new["rate_hz"], self._on_tick, callback_group=self._step_group)
+        if any(new[k] != self.p[k] for k in WORKER):
+            old, self._worker = self._worker, self._start_worker(new)
+            if old is not None:
+                old.close()
         self.twin, self.p = twin, new
         return SetParametersResult(successful=True)
 
@@ -363,11 +388,19 @@ class PredictorNode(Node):
             def on_state(_k, t_from_start, state):
                 self.preview_pub.publish(rc.state_to_cloud(state, frame, with_vel, stamp=start + t_from_start))
 
-            result = twin.preview(points, int(self.p["preview_max_steps"]), on_state)
+            worker = self._worker if self._worker is not None and self._worker.ready() else None
+            lost = twin.events["preview_worker_lost"]
+            result = twin.preview(points, int(self.p["preview_max_steps"]), on_state, worker=worker)
+            if worker is not None and not worker.ready():
+                self._warn("preview_worker", f"preview worker {worker.state}; previews now run on a node thread",
+                           "error")
             steps = len(result.states)
+            ran_in = "node thread" if worker is None else \
+                "worker" if twin.events["preview_worker_lost"] == lost else "worker, then node thread"
             done = dict(ok=True, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
                         rollout_ms=round(1000 * result.elapsed_s, 2), start_stamp=start,
-                        last_stamp=start + float(result.times_from_start[-1]), dt=twin.dt, reason="")
+                        last_stamp=start + float(result.times_from_start[-1]), dt=twin.dt, ran_in=ran_in,
+                        reason="")
         except InputRejected as err:
             self._rejected(err, twin)
             done = dict(ok=False, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
@@ -384,7 +417,8 @@ class PredictorNode(Node):
         now = self._now()
         status = twin.status(now)
         status.update(checkpoint_path=self.p["checkpoint"], rate_hz_target=self.p["rate_hz"],
-                      frame_id=self.p["frame_id"], use_sim_time=self.get_parameter("use_sim_time").value)
+                      frame_id=self.p["frame_id"], use_sim_time=self.get_parameter("use_sim_time").value,
+                      preview_worker=self._worker_status())
         new_rejections = status["rejected_total"] - self._last_rejected_total
         self._last_rejected_total = status["rejected_total"]
         if twin.halted:
@@ -432,6 +466,7 @@ def main(argv=None) -> int:
         pass
     finally:
         executor.shutdown()
+        node.close()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -441,9 +441,11 @@ class Twin:
         return out
 
     # ------------------------------------------------------------ preview
-    def preview(self, points: list[PlanPoint], max_steps: int, on_state=None) -> PreviewResult:
+    def preview(self, points: list[PlanPoint], max_steps: int, on_state=None, worker=None) -> PreviewResult:
         """Roll a plan out from a copy of the current state; the twin is not touched.
-        `on_state(k, time_from_start, state)` is called per step as it is computed."""
+        `on_state(k, time_from_start, state)` is called per step as it is computed.
+        `worker`: a ready preview_worker.PreviewWorker to roll out in (another process);
+        if it fails the rollout goes on here from the last state it delivered."""
         start_state = self.state.copy()
         try:
             if self.halted:
@@ -454,9 +456,9 @@ class Twin:
             self._reject(err)
             raise
         began = time.perf_counter()
-        state, states = start_state, []
-        for k in range(len(times)):
-            state = self.sim.step(state, containers[k], grippers[k])
+        states: list = []
+        for state in self._preview_steps(start_state, containers, grippers, worker, states):
+            k = len(states)
             state.time = start_state.time + float(times[k])
             if not state.is_finite():
                 err = InputRejected("preview_non_finite", f"preview state became non-finite at step {k + 1}")
@@ -469,6 +471,21 @@ class Twin:
         self.preview_time.add(elapsed)
         self.events["preview"] += 1
         return PreviewResult(states, times, elapsed)
+
+    def _preview_steps(self, state, containers, grippers, worker, done: list):
+        """The states after each plan step: from the worker while it answers, then here
+        (`done`: the states the caller has taken so far)."""
+        if worker is not None:
+            from tie_ros.preview_worker import WorkerError
+            try:
+                yield from worker.rollout(state, self.sim.rigid_rest, containers, grippers)
+                return
+            except WorkerError:
+                self.events["preview_worker_lost"] += 1
+                state = done[-1] if done else state
+        for k in range(len(done), len(containers)):
+            state = self.sim.step(state, containers[k], grippers[k])
+            yield state
 
     # ------------------------------------------------------------ reporting
     def achieved_rate(self, window_s: float = 2.0) -> float:
