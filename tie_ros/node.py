@@ -218,12 +218,15 @@ class PredictorNode(Node):
         return build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
                           input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"])
 
-    @staticmethod
-    def _start_worker(p: dict):
+    def _start_worker(self, p: dict):
         if not p["preview_worker"]:
             return None
         from tie_ros.preview_worker import PreviewWorker
-        return PreviewWorker(p["checkpoint"], p["scene"], p["device"], p["precision"], p["torch_threads"])
+        try:
+            return PreviewWorker(p["checkpoint"], p["scene"], p["device"], p["precision"], p["torch_threads"])
+        except OSError as err:   # no process could be started: previews stay on a node thread
+            self.get_logger().error(f"preview worker not started ({err}); previews run on a node thread")
+            return None
 
     def close(self) -> None:
         if self._worker is not None:

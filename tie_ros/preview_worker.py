@@ -19,6 +19,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from multiprocessing.connection import Connection
 
@@ -47,10 +48,11 @@ class PreviewWorker:
         child.close()
         self.state = "starting"       # starting | ready | failed: <reason> | closed
         self.info: dict = {}
+        self._starting = threading.Lock()   # diagnostics and previews both ask ready()
 
     def ready(self) -> bool:
         """True once the child has built its simulator (never blocks)."""
-        if self.state == "starting":
+        if self.state == "starting" and self._starting.acquire(blocking=False):
             try:
                 if self._conn.poll(0):
                     kind, payload = self._conn.recv()
@@ -60,8 +62,10 @@ class PreviewWorker:
                         self._fail(str(payload))
                 elif self._proc.poll() is not None:
                     self._fail(f"exited with code {self._proc.returncode} while starting")
-            except (EOFError, OSError) as err:
+            except (EOFError, OSError, ValueError) as err:
                 self._fail(f"lost while starting: {err}")
+            finally:
+                self._starting.release()
         return self.state == "ready"
 
     def rollout(self, state, rigid_rest: dict, containers: np.ndarray, grippers: np.ndarray):
@@ -100,7 +104,7 @@ class PreviewWorker:
             if not self._conn.poll(STEP_TIMEOUT_S):
                 raise WorkerError(f"no answer for {STEP_TIMEOUT_S:g} s")
             return self._conn.recv()
-        except (EOFError, OSError) as err:
+        except (EOFError, OSError, ValueError) as err:   # ValueError: closed meanwhile (a reload)
             self._fail(f"lost: {err}")
             raise WorkerError(self.state) from None
         except WorkerError as err:

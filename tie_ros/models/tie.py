@@ -265,15 +265,17 @@ class TIE(nn.Module):
             W = self._input_fast()
             if shared is not None:
                 shared.start(W["w_p"])
-            # s has a row per kinematic token after the Mp compact rows (shared_kinematics)
-            r, s = torch.zeros(Mp, D), torch.zeros(Mp + (0 if shared is None else shared.num_kinematic), D)
+            # [r; s] in one buffer, s with a row per kinematic token after its Mp compact
+            # rows (shared_kinematics); in float32 the GEMM operand rsg is that memory
+            rs = torch.zeros(2 * Mp + (0 if shared is None else shared.num_kinematic), D)
+            r, s = rs[:Mp], rs[Mp:]
             rs0 = F.linear(x, W["w_rs0"])
             r[:M], s[:M] = rs0[:, :D], rs0[:, D:]
             if W["w_p"] is not None:
                 wp = F.linear(pos, W["w_p"])
                 r[:M] += wp
                 s[:M] -= wp
-            rsg = torch.cat([r, s[:Mp]]).to(dt)
+            rsg = rs[:2 * Mp].to(dt)
         att = torch.zeros(Mp, D, dtype=dt)   # kernels write rows < M; padding rows stay 0
         for blk in self.blocks:
             blk.forward_fast(v, vg, r, s, rsg, p, graph, att, shared)
