@@ -74,6 +74,8 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     try:
         spin(60, lambda: grippers.get_subscription_count() > 0 and plan_pub.get_subscription_count() > 0
              and len(clouds) > 3)
+        # the preview worker builds its model in the first second or so: measure after that
+        spin(60, lambda: diag.get("preview_worker", "starting") != "starting")
         base = episode.gripper_poses[0]
         start = time.perf_counter()
         period = episode.dt
@@ -118,6 +120,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "preview_steps": preview.get("steps"),
         "preview_ms": preview.get("elapsed_ms"),
         "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,
+        "preview_ran_in": preview.get("ran_in"),
     }
 
 
@@ -142,4 +145,4 @@ def format_row(r: dict) -> str:
             f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_mean'])} ms"
             f" ({r.get('precision')})"
             f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
-            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms)")
+            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms, {r.get('preview_ran_in')})")
