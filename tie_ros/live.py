@@ -124,8 +124,9 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     stamps = episode.stamps()
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="tie_ros_live_"))
     log_dir.mkdir(parents=True, exist_ok=True)
+    # a replay sends no plans: no preview worker competing for the CPU while it starts
     params = {"checkpoint": str(checkpoint), "scene": str(Path(bag).resolve()), "use_sim_time": True,
-              **(extra_params or {})}
+              "preview_worker": False, **(extra_params or {})}
     session = PredictorSession(params, log_dir / "predictor.log", "tie_ros_replay")
     node, spin_until = session.node, session.spin_until
     clouds: dict[int, tuple[float, PointCloud2]] = {}
