@@ -388,6 +388,19 @@ if numba is not None:
                 store(rs_next, i, c, r[i, c])
                 store(rs_next, M + i, c, s[i, c])
 
+    @njit(cache=_CACHE, nogil=True)
+    def remap_csr(receivers, senders, new, num_nodes):
+        """(indptr over num_nodes, senders) of an edge list sorted by receiver whose node
+        indices are renumbered by `new`, a map that keeps the receivers' order."""
+        indptr = np.zeros(num_nodes + 1, np.int64)
+        out = np.empty(len(senders), np.int64)
+        for e in range(len(receivers)):
+            indptr[new[receivers[e]] + 1] += 1
+            out[e] = new[senders[e]]
+        for i in range(num_nodes):
+            indptr[i + 1] += indptr[i]
+        return indptr, out
+
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def kinematic_senders(s, rows, n_other, group, pos, b):
         """s[rows + t] = s[n_other + group[t]] + b @ pos[t]: a kinematic token's sender row
@@ -437,13 +450,17 @@ class CsrGraph:
     """Receivers-sorted edge list as CSR (numpy views of the torch index tensors), with
     the receiver range cut into one slice per thread of about equal edge counts."""
 
-    def __init__(self, receivers: torch.Tensor, senders: torch.Tensor, num_nodes: int, rows: int | None = None):
+    def __init__(self, receivers: torch.Tensor, senders: torch.Tensor, num_nodes: int, rows: int | None = None,
+                 indptr: np.ndarray | None = None):
         """rows: the glue kernels' and receivers' row count when it is below num_nodes
-        (senders-only rows at the end, see shared_kinematics)."""
-        counts = torch.bincount(receivers, minlength=num_nodes)
+        (senders-only rows at the end, see shared_kinematics). indptr: the CSR row
+        pointers when the caller has them (receivers is then not read)."""
+        if indptr is None:
+            counts = torch.bincount(receivers, minlength=num_nodes)
+            indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int64)
         self.num_nodes = num_nodes
-        self.indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int64)
-        self.senders = senders.numpy().astype(np.int64, copy=False)
+        self.indptr = indptr
+        self.senders = senders.numpy().astype(np.int64, copy=False) if isinstance(senders, torch.Tensor) else senders
         self.threads = max(1, torch.get_num_threads())
         rows = num_nodes if rows is None else rows
         self.edge_slices = _slices(self.indptr[:rows + 1], self.threads)
@@ -453,6 +470,8 @@ class CsrGraph:
 
 def _slices(cumulative: np.ndarray, parts: int) -> list[np.ndarray]:
     """Row ranges [lo, hi) with about equal shares of cumulative[-1]."""
+    if parts == 1:
+        return [np.array([0, len(cumulative) - 1], np.int64)]
     cuts = np.searchsorted(cumulative, np.linspace(0, cumulative[-1], parts + 1)[1:-1])
     bounds = np.concatenate([[0], cuts, [len(cumulative) - 1]]).astype(np.int64)
     return [bounds[k:k + 2].copy() for k in range(parts) if bounds[k + 1] > bounds[k]]

@@ -66,17 +66,21 @@ class SharedKinematics:
         return len(self.x_compact)
 
     def place(self, rows: int, pos: torch.Tensor, receivers, senders):
-        """Fix the padded compact row count; -> (compact positions, receivers, senders,
-        node count) re-indexed into the buffer layout."""
+        """Fix the padded compact row count; -> (compact positions, CSR row pointers and
+        senders re-indexed into the buffer layout, node count). Receivers are never
+        kinematic, and the other tokens keep their order, so the receivers stay sorted."""
+        from . import kernels
         self.rows = rows
         self.pos_kin = pos[self.kinematic]
         self.pos_kin_np = np.ascontiguousarray(self.pos_kin.numpy(), dtype=np.float32)
-        new = torch.empty(len(pos), dtype=torch.long)
-        new[self.other] = torch.arange(self.n_other)
-        new[self.kinematic] = rows + torch.arange(len(self.kinematic))
+        new = np.empty(len(pos), np.int64)
+        new[self.other.numpy()] = np.arange(self.n_other)
+        new[self.kinematic.numpy()] = rows + np.arange(len(self.kinematic))
         pos_c = torch.zeros(self.num_compact, 3)
         pos_c[:self.n_other] = pos[self.other]
-        return pos_c, new[receivers], new[senders], rows + len(self.kinematic)
+        nodes = rows + len(self.kinematic)
+        indptr, send = kernels.remap_csr(receivers.numpy(), senders.numpy(), new, nodes)
+        return pos_c, indptr, send, nodes
 
     def output_rows(self, token_mask: torch.Tensor) -> torch.Tensor:
         """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch order."""

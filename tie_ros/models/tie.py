@@ -247,8 +247,8 @@ class TIE(nn.Module):
         else:   # kinematic tokens with one input row run once (shared_kinematics)
             x, M = shared.x_compact, shared.num_compact
             Mp = padded_rows(M)
-            pos, recv, send, nodes = shared.place(Mp, pos, recv, send)
-            graph = kernels.CsrGraph(recv, send, nodes, rows=Mp)
+            pos, indptr, send, nodes = shared.place(Mp, pos, recv, send)
+            graph = kernels.CsrGraph(None, send, nodes, rows=Mp, indptr=indptr)
             out_rows = shared.output_rows(batch.dynamic)
         v = self._blocks_fast(x, pos, graph, M, Mp, shared)
         return self.head(v[out_rows]).float()
