@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -266,6 +267,8 @@ def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
     worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
     try:
         assert wait_ready(worker), worker.state
+        import tie_ros   # the child runs the same copy of the package as this process
+        assert worker.info["tie_ros"] == str(Path(tie_ros.__file__).resolve())
         twin.tick(1.0)
         plan = [PlanPoint(0.5, grippers_at(0.02)), PlanPoint(60 * DT, grippers_at(0.05))]
         here, there = twin.preview(plan, 200), twin.preview(plan, 200, worker=worker)

@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from multiprocessing.connection import Connection
+from pathlib import Path
 
 import numpy as np
 
@@ -42,9 +43,15 @@ class PreviewWorker:
         self._conn = Connection(os.dup(parent.fileno()))
         parent.close()
         fd = child.fileno()
-        cmd = [sys.executable, "-m", "tie_ros.preview_worker", str(fd), checkpoint, scene, device, precision,
+        # the child imports the very tie_ros this process runs (installed or source tree),
+        # not whatever the working directory holds: -P, and that copy first on the path
+        import tie_ros
+        root = str(Path(tie_ros.__file__).resolve().parent.parent)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "")
+                                                                    .split(os.pathsep) if p]))
+        cmd = [sys.executable, "-P", "-m", "tie_ros.preview_worker", str(fd), checkpoint, scene, device, precision,
                str(int(torch_threads))]
-        self._proc = subprocess.Popen(cmd, pass_fds=(fd,), stdin=subprocess.DEVNULL)
+        self._proc = subprocess.Popen(cmd, pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env)
         child.close()
         self.state = "starting"       # starting | ready | failed: <reason> | closed
         self.info: dict = {}
@@ -149,7 +156,9 @@ def _serve(conn: Connection, checkpoint: str, scene: str, device: str, precision
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
     sim = twin.sim
-    conn.send(("ready", {"model": twin.model_name, "build_s": round(time.perf_counter() - began, 2)}))
+    import tie_ros
+    conn.send(("ready", {"model": twin.model_name, "build_s": round(time.perf_counter() - began, 2),
+                         "tie_ros": str(Path(tie_ros.__file__).resolve())}))
     while True:
         try:
             message = conn.recv()
