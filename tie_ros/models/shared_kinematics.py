@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import kernels
+
 MIN_SHARED = 16   # below this many kinematic tokens sharing rows, grouping does not pay
 
 
@@ -69,7 +71,6 @@ class SharedKinematics:
         """Fix the padded compact row count; -> (compact positions, CSR row pointers and
         senders re-indexed into the buffer layout, node count). Receivers are never
         kinematic, and the other tokens keep their order, so the receivers stay sorted."""
-        from . import kernels
         self.rows = rows
         self.pos_kin = pos[self.kinematic]
         self.pos_kin_np = np.ascontiguousarray(self.pos_kin.numpy(), dtype=np.float32)
@@ -99,7 +100,6 @@ class SharedKinematics:
         (rows + K, D), its first `rows` the compact rows (updated by the block), and row
         rows + t becomes s_group(t) + B p_t."""
         self.b = self.b + w_m.float() @ self.b
-        from . import kernels
         kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin_np,
                                   np.ascontiguousarray(self.b.numpy()))
         return s
