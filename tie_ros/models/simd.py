@@ -11,6 +11,10 @@ length of a tuple argument, so each head count compiles its own kernel. With few
 than 8 heads, P = 8 / H neighbouring channels share one 8-lane vector (the layout
 is unchanged: channels c .. c+P-1 of every head are contiguous), and the P partial
 sums are folded at the end; leftover channels (d % P) run H lanes wide.
+
+numba's cache keys the kernels in kernels.py on that file's own stamp, not on this
+one: after editing this file, touch kernels.py (or clear .cache/numba), else cached
+kernels keep the old intrinsics.
 """
 from __future__ import annotations
 
