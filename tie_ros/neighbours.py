@@ -133,14 +133,10 @@ def grid_neighbours(recv: np.ndarray, send: np.ndarray, radius: float, skip_self
 
 
 def transposed_edges(indptr: np.ndarray, senders: np.ndarray, num_senders: int):
-    """The edges of a CSR (every row with at least one entry) reversed: (receivers,
+    """The edges of a grid_neighbours CSR (so numba is there) reversed: (receivers,
     senders) with the old senders as receivers and the old rows' ranks among the rows
     with entries as senders, sorted, as radius_graph_bipartite lists them."""
-    keep = np.diff(indptr) > 0
-    if njit is None:
-        rows = np.repeat(np.cumsum(keep) - 1, np.diff(indptr))
-        return _sorted(senders, rows)
-    return _from_csr(*_transpose_csr(indptr, senders, num_senders, keep))
+    return _from_csr(*_transpose_csr(indptr, senders, num_senders, np.diff(indptr) > 0))
 
 
 def _from_csr(indptr: np.ndarray, senders: np.ndarray):

@@ -132,10 +132,11 @@ class PreviewWorker:
             self._conn.send(None)
         except (OSError, ValueError):
             pass
-        try:
-            self._proc.wait(timeout=wait_s) if wait_s else None
-        except subprocess.TimeoutExpired:
-            pass
+        if wait_s:
+            try:
+                self._proc.wait(timeout=wait_s)
+            except subprocess.TimeoutExpired:
+                pass
         if self._proc.poll() is None:
             self._proc.kill()
             self._proc.wait()

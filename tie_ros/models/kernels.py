@@ -503,10 +503,6 @@ def as_array(t: torch.Tensor) -> np.ndarray:
     return t.numpy()
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return t.detach().float().contiguous().numpy()
-
-
 def heads_last(t: torch.Tensor) -> np.ndarray:
     """(M, H, d) tensor -> (M, d, H) float32 array, the kernels' channel-major head layout."""
     return np.ascontiguousarray(t.detach().float().numpy().transpose(0, 2, 1))

@@ -72,8 +72,7 @@ class SharedKinematics:
         senders re-indexed into the buffer layout, node count). Receivers are never
         kinematic, and the other tokens keep their order, so the receivers stay sorted."""
         self.rows = rows
-        self.pos_kin = pos[self.kinematic]
-        self.pos_kin_np = np.ascontiguousarray(self.pos_kin.numpy(), dtype=np.float32)
+        self.pos_kin = pos[self.kinematic]          # (K, 3) float32, contiguous (a gather)
         new = np.empty(len(pos), np.int64)
         new[self.other.numpy()] = np.arange(self.n_other)
         new[self.kinematic.numpy()] = rows + np.arange(len(self.kinematic))
@@ -100,7 +99,7 @@ class SharedKinematics:
         (rows + K, D), its first `rows` the compact rows (updated by the block), and row
         rows + t becomes s_group(t) + B p_t."""
         self.b = self.b + w_m.float() @ self.b
-        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin_np,
+        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin.numpy(),
                                   np.ascontiguousarray(self.b.numpy()))
         return s
 

@@ -41,6 +41,25 @@ def _load(builder, base, offset, width: int):
     return builder.load(ptr, align=4)
 
 
+def _store_vec(builder, base, offset, v, width: int):
+    builder.store(v, builder.bitcast(builder.gep(base, [offset]), _vector(width).as_pointer()), align=4)
+
+
+def _splat(builder, x, width: int):
+    v = builder.insert_element(ir.Constant(_vector(width), ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width))
+
+
+def _const(value: float, width: int):
+    return ir.Constant(_vector(width), [float(value)] * width)
+
+
+def _vcall(builder, name: str, width: int, *args):
+    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(width), [_vector(width)] * len(args)),
+                                        f"llvm.{name}.v{width}f32")
+    return builder.call(fn, list(args))
+
+
 def _packing(heads: int) -> int:
     """Channels per vector: 8 lanes where the head count divides 8."""
     return 8 // heads if heads < 8 and 8 % heads == 0 else 1
@@ -90,7 +109,7 @@ def _dots_codegen(width: int, queries: int):
         outs = [_data(context, builder, tys[p + 3 + k], args[p + 3 + k]) for k in range(queries)]
         oo, ostride = args[p + 3 + queries], args[p + 4 + queries]
         pack = _packing(width)
-        accs = {w: [cgutils.alloca_once_value(builder, ir.Constant(_vector(w), [0.0] * w)) for _ in range(queries)]
+        accs = {w: [cgutils.alloca_once_value(builder, _const(0.0, w)) for _ in range(queries)]
                 for w in {width, width * pack}}
 
         def unit(offset, w):
@@ -144,7 +163,7 @@ def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
         row = builder.mul(d, ir.Constant(_I64, width))
         pack = _packing(width)
         wide = width * pack
-        totals = {w: [cgutils.alloca_once_value(builder, ir.Constant(_vector(w), [0.0] * w)) for _ in range(_BLOCK)]
+        totals = {w: [cgutils.alloca_once_value(builder, _const(0.0, w)) for _ in range(_BLOCK)]
                   for w in {width, wide}}
 
         def units(first, count, w):
@@ -152,7 +171,7 @@ def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
             independent accumulators."""
             cols = [builder.add(first, ir.Constant(_I64, b * w)) for b in range(count)]
             for t in totals[w][:count]:
-                builder.store(ir.Constant(_vector(w), [0.0] * w), t)
+                builder.store(_const(0.0, w), t)
             with cgutils.for_range(builder, n) as edge:
                 j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
                 wv = _load(builder, wp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
@@ -162,8 +181,7 @@ def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
                     xv = _load(builder, xp, builder.add(base, col), w)
                     builder.store(builder.fadd(builder.load(t), builder.fmul(wv, xv, flags=_FAST), flags=_FAST), t)
             for col, t in zip(cols, totals[w]):
-                ptr = builder.bitcast(builder.gep(accp, [col]), _vector(w).as_pointer())
-                builder.store(builder.load(t), ptr, align=4)
+                _store_vec(builder, accp, col, builder.load(t), w)
 
         full = builder.udiv(d, ir.Constant(_I64, pack))              # packed units in a row
         blocks = builder.udiv(full, ir.Constant(_I64, _BLOCK))
@@ -189,19 +207,14 @@ def row_max(typingctx, a, offset, n):
 
     def codegen(context, builder, sig, args):
         base, off, n = _data(context, builder, sig.args[0], args[0]), args[1], args[2]
-        vmax = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(8), [_vector(8)] * 2),
-                                              "llvm.maxnum.v8f32")
         smax = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.FloatType(), [ir.FloatType()] * 2),
                                               "llvm.maxnum.f32")
         first = builder.load(builder.gep(base, [off]))
-        top = cgutils.alloca_once_value(builder, builder.insert_element(
-            ir.Constant(_vector(8), ir.Undefined), first, ir.Constant(ir.IntType(32), 0)))
-        builder.store(builder.shuffle_vector(builder.load(top), builder.load(top),
-                                             ir.Constant(ir.VectorType(ir.IntType(32), 8), [0] * 8)), top)
+        top = cgutils.alloca_once_value(builder, _splat(builder, first, 8))
         chunks = builder.udiv(n, ir.Constant(_I64, 8))
         with cgutils.for_range(builder, chunks) as loop:
             v = _load(builder, base, builder.add(off, builder.mul(loop.index, ir.Constant(_I64, 8))), 8)
-            builder.store(builder.call(vmax, [builder.load(top), v]), top)
+            builder.store(_vcall(builder, "maxnum", 8, builder.load(top), v), top)
         v = builder.load(top)
         best = cgutils.alloca_once_value(builder, builder.extract_element(v, ir.Constant(ir.IntType(32), 0)))
         for k in range(1, 8):
@@ -303,21 +316,6 @@ _EXP_POLY = (1.5353362e-4, 1.3398874e-3, 9.6180854e-3, 5.5503408e-2, 2.4022652e-
 REC_MEAN, REC_SQ, REC_QSUM, REC_QR, REC_MAX, REC_DEN, REC_WSUM, REC_WMU = range(8)
 
 
-def _splat(builder, x, width: int):
-    v = builder.insert_element(ir.Constant(_vector(width), ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
-    return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width))
-
-
-def _const(value: float, width: int):
-    return ir.Constant(_vector(width), [float(value)] * width)
-
-
-def _vcall(builder, name: str, width: int, *args):
-    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(width), [_vector(width)] * len(args)),
-                                        f"llvm.{name}.v{width}f32")
-    return builder.call(fn, list(args))
-
-
 def _vexp(builder, x, width: int):
     """exp(x) for x <= 0 lane-wise: 2^k 2^f with a degree-6 polynomial (as kernels._exp)."""
     t = builder.fmul(_vcall(builder, "maxnum", width, x, _const(-87.0, width)), _const(_LOG2E, width), flags=_FAST)
@@ -330,10 +328,6 @@ def _vexp(builder, x, width: int):
     e = builder.add(builder.fptosi(k, ints), ir.Constant(ints, [127] * width))
     scale = builder.bitcast(builder.shl(e, ir.Constant(ints, [23] * width)), _vector(width))
     return builder.fmul(p, scale, flags=_FAST)
-
-
-def _store_vec(builder, base, offset, v, width: int):
-    builder.store(v, builder.bitcast(builder.gep(base, [offset]), _vector(width).as_pointer()), align=4)
 
 
 @intrinsic
