@@ -81,13 +81,11 @@ if njit is not None:
                         grown = np.empty(2 * len(out) + (b - a), np.int64)
                         grown[:k] = out[:k]
                         out = grown
-                    for m in range(a, b):
+                    for m in range(a, b):     # branch-free: about 1 candidate in 4 is kept
                         dx, dy, dz = xyz[m, 0] - px, xyz[m, 1] - py, xyz[m, 2] - pz
-                        if dx * dx + dy * dy + dz * dz <= r2:
-                            j = members[m]
-                            if not (skip_self and j == i):
-                                out[k] = j
-                                k += 1
+                        j = members[m]
+                        out[k] = j
+                        k += (dx * dx + dy * dy + dz * dz <= r2) and not (skip_self and j == i)
             for a in range(row + 1, k):                # insertion sort of the row (about 30 senders)
                 x = out[a]
                 b = a - 1

@@ -18,6 +18,11 @@ import torch
 from tie_ros.neighbours import radius_graph, radius_graph_bipartite
 from .config import ModelConfig
 
+try:
+    from numba import njit
+except ImportError:   # make_batch sorts the edge list with numpy instead
+    njit = None
+
 DYNAMIC, KINEMATIC, ABSTRACT = 0, 1, 2
 
 
@@ -67,6 +72,56 @@ def _stat(stats: dict, key: str) -> np.ndarray:
     return np.asarray(stats[key], dtype=np.float64).reshape(3)
 
 
+def _scene_edges_sorted(r_dd, s_dd, r_dk, s_dk, slot, N: int, A: int, first_abstract: int):
+    """One scene's edge list in (receiver, sender) order, by numpy: the concatenated
+    groups sorted by one int64 key (unique per edge)."""
+    recv, send = [r_dd, r_dk], [s_dd, s_dk]
+    if A:
+        parts = np.arange(N)
+        recv += [first_abstract + slot, parts]      # abstract <- particles, particles <- abstract
+        send += [parts, first_abstract + slot]
+    recv, send = np.concatenate(recv), np.concatenate(send)
+    order = np.argsort(recv * (first_abstract + A + 1) + send, kind="stable")
+    return recv[order], send[order]
+
+
+if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _merge_scene_edges(r_dd, s_dd, r_dk, s_dk, slot, N, A, first_abstract):
+        """_scene_edges_sorted without a sort: the inputs are sorted by (receiver, sender)
+        and the groups' sender ranges are ordered (particles < kinematic < abstract), so
+        a particle's row is its dynamic senders, then its kinematic ones, then its
+        abstract token; abstract rows list their particles in index order."""
+        E = len(r_dd) + len(r_dk) + (2 * N if A else 0)
+        recv, send = np.empty(E, np.int64), np.empty(E, np.int64)
+        a = b = k = 0
+        for i in range(N):
+            while a < len(r_dd) and r_dd[a] == i:
+                recv[k], send[k] = i, s_dd[a]
+                a += 1
+                k += 1
+            while b < len(r_dk) and r_dk[b] == i:
+                recv[k], send[k] = i, s_dk[b]
+                b += 1
+                k += 1
+            if A:
+                recv[k], send[k] = i, first_abstract + slot[i]
+                k += 1
+        if A:
+            start = np.zeros(A + 1, np.int64)
+            for i in range(N):
+                start[slot[i] + 1] += 1
+            for t in range(A):
+                start[t + 1] += start[t]
+            for i in range(N):
+                j = k + start[slot[i]]
+                recv[j], send[j] = first_abstract + slot[i], i
+                start[slot[i]] += 1
+        return recv, send
+else:
+    _merge_scene_edges = None
+
+
 def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
                num_materials: int) -> StepBatch:
     """Normalise, build the radius graph and abstract tokens for a list of scenes."""
@@ -87,7 +142,6 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         if N and (mat.min() < 0 or mat.max() >= num_materials):
             raise ValueError(f"scene {b}: material index out of range [0, {num_materials})")
         r_dd, s_dd = radius_graph(p, R, cfg.max_neighbours, self_loops=True)
-        recv, send = [r_dd.numpy()], [s_dd.numpy()]
         # kinematic points within R of a particle
         kp = np.zeros((0, 3)) if sc.kin_positions is None else np.asarray(sc.kin_positions, np.float64).reshape(-1, 3)
         kv = np.zeros((0, 3)) if sc.kin_velocities is None else np.asarray(sc.kin_velocities, np.float64).reshape(-1, 3)
@@ -104,46 +158,45 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         remap[used] = np.arange(len(used))
         kp, kv = kp[used], kv[used]
         K = len(kp)
-        recv.append(r_dk)
-        send.append(N + remap[s_dk])
         tpos = [p, kp]
         ttype = [mat, np.full(K, num_materials, dtype=np.int64)]
         tkind = [np.zeros(N, np.int64), np.ones(K, np.int64)]
-        # abstract tokens
+        # abstract tokens: one per material present, at its particles' centroid
+        A, slot = 0, np.zeros(N, np.int64)
         if cfg.uses_abstract and N:
-            present = np.unique(mat)
+            counts = np.bincount(mat, minlength=num_materials)
+            present = np.flatnonzero(counts)
             A = len(present)
-            cent = np.stack([p[mat == m].mean(0) for m in present])
-            a_idx = N + K + np.arange(A)
             slot = np.searchsorted(present, mat)       # abstract slot of each particle
-            parts = np.arange(N)
-            recv += [a_idx[slot], parts]               # abstract <- particles, particles <- abstract
-            send += [parts, a_idx[slot]]
-            tpos.append(cent)
+            cent = np.stack([np.bincount(slot, weights=p[:, c], minlength=A) for c in range(3)], 1)
+            tpos.append(cent / counts[present, None])
             ttype.append(present.astype(np.int64))
             tkind.append(np.full(A, ABSTRACT, np.int64))
+        merge = _merge_scene_edges if _merge_scene_edges is not None else _scene_edges_sorted
+        r, s = merge(r_dd.numpy(), s_dd.numpy(), r_dk, N + remap[s_dk], slot, N, A, N + K)
         tpos = np.concatenate(tpos)
         M = len(tpos)
         centre = p.mean(0) if N else np.zeros(3)
-        vel = np.zeros((H, M, 3))
+        vel = np.empty((H, M, 3))
         vel[:, :N] = vh
         vel[:, N:N + K] = kv[None]
-        vel[:, :N + K] = (vel[:, :N + K] - vm) / vs
+        vel[:, N + K:] = 0.0
+        # z-scored through flat rows (numpy broadcasts over a last axis of 3 slowly)
+        flat = vel.reshape(H, -1)[:, :3 * (N + K)]
+        flat -= np.tile(vm, N + K)
+        flat *= np.tile(1.0 / vs, N + K)
         pos_l.append(tpos)
         rel_l.append((tpos - centre) / R)
         vh_l.append(vel)
         type_l += ttype
         kind_l += tkind
         scene_l.append(np.full(M, b, np.int64))
-        r = np.concatenate(recv) + offset
-        s = np.concatenate(send) + offset
-        recv_l.append(r)
-        send_l.append(s)
+        recv_l.append(r + offset)    # scenes follow each other: the whole list stays sorted
+        send_l.append(s + offset)
         cur_l.append(vh[-1])
         offset += M
-    recv = np.concatenate(recv_l).astype(np.int64)
-    send = np.concatenate(send_l).astype(np.int64)
-    order = np.argsort(recv * (offset + 1) + send, kind="stable")   # unique keys; timsort merges the sorted runs
+    recv = recv_l[0] if len(recv_l) == 1 else np.concatenate(recv_l)
+    send = send_l[0] if len(send_l) == 1 else np.concatenate(send_l)
     kind = np.concatenate(kind_l)
     pos = np.concatenate(pos_l)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
@@ -157,8 +210,8 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         token_kind=i64(kind),
         scene=i64(np.concatenate(scene_l)),
         dynamic=torch.from_numpy(kind == DYNAMIC),
-        receivers=i64(recv[order]),
-        senders=i64(send[order]),
+        receivers=i64(recv),
+        senders=i64(send),
         current_velocity=f32(np.concatenate(cur_l)),
         num_scenes=len(scenes),
     )

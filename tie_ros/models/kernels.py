@@ -80,6 +80,32 @@ if numba is not None:
             a[i, c] = x
         return st32
 
+    def load1(a, c):
+        pass
+
+    def store1(a, c, x):
+        pass
+
+    # 1-D twins for row views: a kernel that works on x = a[i] lets LLVM vectorise
+    # the row loops (with 2-D indexing it re-derived addresses per element, 2x slower)
+    @overload(load1, inline="always")
+    def _load1(a, c):
+        if a.dtype == types.uint16:
+            return lambda a, c: _f32_of_bits(types.uint32(a[c]) << types.uint32(16))
+        return lambda a, c: np.float32(a[c])
+
+    @overload(store1, inline="always")
+    def _store1(a, c, x):
+        if a.dtype == types.uint16:
+            def st(a, c, x):
+                b = _bits_of_f32(np.float32(x))
+                a[c] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+            return st
+
+        def st32(a, c, x):
+            a[c] = x
+        return st32
+
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def _sender_stats(s, mean, sq, rows):
         """Per token and head of s (M, d, H): mean and sum of squares over the channels."""
@@ -355,20 +381,24 @@ if numba is not None:
     # ---- fused glue between the GEMMs of a TIE block (inference). GEMM operands and
     # results are float32 or bfloat16 (uint16) arrays; the residual stream stays float32.
 
-    @njit(inline="always", error_model="numpy")
-    def _layernorm_row(x, i, gamma, beta, eps):
-        D = x.shape[1]
+    @njit(fastmath=True, inline="always", error_model="numpy")
+    def _layernorm_row(x, gamma, beta, eps, out):
+        """x (one row) = LayerNorm(x) in place, and out = the result in its dtype."""
+        D = len(x)
+        inv = np.float32(1.0 / D)
         mean = np.float32(0.0)
         for c in range(D):
-            mean += x[i, c]
-        mean /= D
+            mean += x[c]
+        mean *= inv
         var = np.float32(0.0)
         for c in range(D):
-            t = x[i, c] - mean
+            t = x[c] - mean
             var += t * t
-        k = np.float32(1.0) / np.sqrt(var / D + eps)
+        k = np.float32(1.0) / np.sqrt(var * inv + eps)
         for c in range(D):
-            x[i, c] = (x[i, c] - mean) * k * gamma[c] + beta[c]
+            y = (x[c] - mean) * k * gamma[c] + beta[c]
+            x[c] = y
+            store1(out, c, y)
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def rs_update(qrs, b_rs, m, r, s, q, rs_next, ln, eps, rows):
@@ -376,17 +406,21 @@ if numba is not None:
         optional LayerNorm of r and s (ln rows: gamma_r, beta_r, gamma_s, beta_s);
         rs_next = [r; s] in the GEMM dtype for the next block's W_m."""
         M, D = r.shape
-        for i in range(rows[0], rows[1]):
+        for i in range(rows[0], rows[1]):   # one loop per output array: each vectorises
             for c in range(D):
                 q[i, c] = load(qrs, i, c)
+            for c in range(D):
                 r[i, c] += load(qrs, i, D + c) + b_rs[c] + load(m, i, c)
+            for c in range(D):
                 s[i, c] += load(qrs, i, 2 * D + c) + b_rs[D + c] + load(m, M + i, c)
             if ln.shape[0]:
-                _layernorm_row(r, i, ln[0], ln[1], eps)
-                _layernorm_row(s, i, ln[2], ln[3], eps)
-            for c in range(D):
-                store(rs_next, i, c, r[i, c])
-                store(rs_next, M + i, c, s[i, c])
+                _layernorm_row(r[i], ln[0], ln[1], eps, rs_next[i])
+                _layernorm_row(s[i], ln[2], ln[3], eps, rs_next[M + i])
+            else:
+                for c in range(D):
+                    store(rs_next, i, c, r[i, c])
+                for c in range(D):
+                    store(rs_next, M + i, c, s[i, c])
 
     @njit(cache=_CACHE, nogil=True)
     def remap_csr(receivers, senders, new, num_nodes):
@@ -431,19 +465,19 @@ if numba is not None:
         """v = LayerNorm(v + y + bias) in place; v_next = v in the GEMM dtype."""
         M, D = v.shape
         for i in range(rows[0], rows[1]):
+            vi, yi = v[i], y[i]
             for c in range(D):
-                v[i, c] += load(y, i, c) + bias[c]
-            _layernorm_row(v, i, gamma, beta, eps)
-            for c in range(D):
-                store(v_next, i, c, v[i, c])
+                vi[c] += load1(yi, c) + bias[c]
+            _layernorm_row(vi, gamma, beta, eps, v_next[i])
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def bias_relu(h, bias, rows):
         """h = max(h + bias, 0) in place."""
         M, F = h.shape
         for i in range(rows[0], rows[1]):
+            hi = h[i]
             for c in range(F):
-                store(h, i, c, max(load(h, i, c) + bias[c], np.float32(0.0)))
+                store1(hi, c, max(load1(hi, c) + bias[c], np.float32(0.0)))
 
 
 class CsrGraph:

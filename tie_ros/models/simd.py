@@ -57,7 +57,7 @@ def _const(value: float, width: int):
 def _vcall(builder, name: str, width: int, *args):
     fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_vector(width), [_vector(width)] * len(args)),
                                         f"llvm.{name}.v{width}f32")
-    return builder.call(fn, list(args))
+    return builder.call(fn, list(args), fastmath=_FAST)
 
 
 def _packing(heads: int) -> int:
@@ -330,6 +330,49 @@ def _vexp(builder, x, width: int):
     return builder.fmul(p, scale, flags=_FAST)
 
 
+def _edge_pack(heads: int) -> int:
+    """Edges per vector in the per-edge passes: 16 lanes where the head count divides 16
+    (the (n, W) logit arrays hold consecutive edges' heads contiguously)."""
+    return 16 // heads if heads < 16 and 16 % heads == 0 else 1
+
+
+def _edge_loop(builder, n, width: int, pack: int, body):
+    """body(e0, count) over a receiver's n edges, `pack` edges at a time, then the
+    leftover edges one at a time (count 1)."""
+    done = ir.Constant(_I64, 0)
+    if pack > 1:
+        chunks = builder.udiv(n, ir.Constant(_I64, pack))
+        with cgutils.for_range(builder, chunks) as chunk:
+            body(builder.mul(chunk.index, ir.Constant(_I64, pack)), pack)
+        done = builder.mul(chunks, ir.Constant(_I64, pack))
+    with cgutils.for_range(builder, builder.sub(n, done)) as rest:
+        body(builder.add(done, rest.index), 1)
+
+
+def _sender_rows(builder, base, senders, lo, e0, width: int, count: int):
+    """The W-float rows base[j W : j W + W] of the senders of edges e0 .. e0 + count - 1,
+    side by side in one vector of count W lanes (count a power of two)."""
+    parts = []
+    for k in range(count):
+        j = builder.load(builder.gep(senders, [builder.add(lo, builder.add(e0, ir.Constant(_I64, k)))]))
+        parts.append(_load(builder, base, builder.mul(j, ir.Constant(_I64, width)), width))
+    while len(parts) > 1:
+        w = 2 * parts[0].type.count
+        mask = ir.Constant(ir.VectorType(ir.IntType(32), w), list(range(w)))
+        parts = [builder.shuffle_vector(parts[k], parts[k + 1], mask) for k in range(0, len(parts), 2)]
+    return parts[0]
+
+
+def _fold_max(builder, v, heads: int, pack: int):
+    """Lane-wise maximum of the pack sub-vectors of H lanes."""
+    out = None
+    for k in range(pack):
+        mask = ir.Constant(ir.VectorType(ir.IntType(32), heads), list(range(k * heads, (k + 1) * heads)))
+        part = builder.shuffle_vector(v, v, mask) if pack > 1 else v
+        out = part if out is None else _vcall(builder, "maxnum", heads, out, part)
+    return out
+
+
 @intrinsic
 def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale):
     """Logits of a receiver's n edges, in place, one vector of W heads per edge
@@ -338,49 +381,57 @@ def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv
     logit = (q.s + q.r - q_sum mu) k scale with mu = mean_r + ms_j and
     k = 1 / sqrt(max((r.r + ss_j + 2 r.s) / d + eps - mu^2, eps)); rs <- k.
     mode 1 (implicit): logit = (q.s + q.r) scale, rs <- 1.  mode 0 (dot): logit = q.s scale.
-    rec[REC_MAX] <- the per-head maximum logit."""
+    rec[REC_MAX] <- the per-head maximum logit. 16 / W edges share one vector where W
+    divides 16 (the receiver's sums tiled across them)."""
     if not (isinstance(lanes, types.UniTuple) and _float32_arrays(qs, rs, ms, ss, rec)):
         return None
     width = lanes.count
+    pack = _edge_pack(width)
 
     def codegen(context, builder, sig, args):
         tys = sig.args
         qp, rp, mp, sp, rcp = (_data(context, builder, tys[k], args[k]) for k in (1, 2, 3, 4, 8))
         snd, lo, n, mode = _data(context, builder, tys[5], args[5]), args[6], args[7], args[9]
-        inv_d, eps, scale = (_splat(builder, args[k], width) for k in (10, 11, 12))
-        W = ir.Constant(_I64, width)
+        widths = {width, width * pack}
         row = lambda k: _load(builder, rcp, ir.Constant(_I64, k * width), width)  # noqa: E731
-        mean, sq, qsum, qr = row(REC_MEAN), row(REC_SQ), row(REC_QSUM), row(REC_QR)
-        top = cgutils.alloca_once_value(builder, _const(-3.0e38, width))
-        ones = _const(1.0, width)
+        rec_rows = (row(REC_MEAN), row(REC_SQ), row(REC_QSUM), row(REC_QR))
+        c = {w: dict(zip(("mean", "sq", "qsum", "qr"), (_tile(builder, v, width, w // width) for v in rec_rows)),
+                     inv_d=_splat(builder, args[10], w), eps=_splat(builder, args[11], w),
+                     scale=_splat(builder, args[12], w), ones=_const(1.0, w)) for w in widths}
+        top = {w: cgutils.alloca_once_value(builder, _const(-3.0e38, w)) for w in widths}
+        W = ir.Constant(_I64, width)
 
         def loop(body):
-            with cgutils.for_range(builder, n) as edge:
-                at = builder.mul(edge.index, W)
-                logit = body(edge.index, at)
-                _store_vec(builder, qp, at, logit, width)
-                builder.store(_vcall(builder, "maxnum", width, builder.load(top), logit), top)
+            def step(e0, count):
+                w, at = width * count, builder.mul(e0, W)
+                logit = body(e0, at, count, w, c[w])
+                _store_vec(builder, qp, at, logit, w)
+                builder.store(_vcall(builder, "maxnum", w, builder.load(top[w]), logit), top[w])
+            _edge_loop(builder, n, width, pack, step)
 
-        def tie(e, at):
-            j = builder.load(builder.gep(snd, [builder.add(lo, e)]))
-            msj, ssj = _load(builder, mp, builder.mul(j, W), width), _load(builder, sp, builder.mul(j, W), width)
-            qs_e, rs_e = _load(builder, qp, at, width), _load(builder, rp, at, width)
-            mu = builder.fadd(mean, msj, flags=_FAST)
-            var = builder.fadd(builder.fadd(sq, ssj, flags=_FAST), builder.fadd(rs_e, rs_e, flags=_FAST), flags=_FAST)
-            var = builder.fsub(builder.fadd(builder.fmul(var, inv_d, flags=_FAST), eps, flags=_FAST),
+        def tie(e0, at, count, w, c):
+            msj = _sender_rows(builder, mp, snd, lo, e0, width, count)
+            ssj = _sender_rows(builder, sp, snd, lo, e0, width, count)
+            qs_e, rs_e = _load(builder, qp, at, w), _load(builder, rp, at, w)
+            mu = builder.fadd(c["mean"], msj, flags=_FAST)
+            var = builder.fadd(builder.fadd(c["sq"], ssj, flags=_FAST), builder.fadd(rs_e, rs_e, flags=_FAST),
+                               flags=_FAST)
+            var = builder.fsub(builder.fadd(builder.fmul(var, c["inv_d"], flags=_FAST), c["eps"], flags=_FAST),
                                builder.fmul(mu, mu, flags=_FAST), flags=_FAST)
-            k = builder.fdiv(ones, _vcall(builder, "sqrt", width, _vcall(builder, "maxnum", width, var, eps)),
+            k = builder.fdiv(c["ones"], _vcall(builder, "sqrt", w, _vcall(builder, "maxnum", w, var, c["eps"])),
                              flags=_FAST)
-            _store_vec(builder, rp, at, k, width)
-            num = builder.fsub(builder.fadd(qs_e, qr, flags=_FAST), builder.fmul(qsum, mu, flags=_FAST), flags=_FAST)
-            return builder.fmul(builder.fmul(num, k, flags=_FAST), scale, flags=_FAST)
+            _store_vec(builder, rp, at, k, w)
+            num = builder.fsub(builder.fadd(qs_e, c["qr"], flags=_FAST), builder.fmul(c["qsum"], mu, flags=_FAST),
+                               flags=_FAST)
+            return builder.fmul(builder.fmul(num, k, flags=_FAST), c["scale"], flags=_FAST)
 
-        def implicit(e, at):
-            _store_vec(builder, rp, at, ones, width)
-            return builder.fmul(builder.fadd(_load(builder, qp, at, width), qr, flags=_FAST), scale, flags=_FAST)
+        def implicit(e0, at, count, w, c):
+            _store_vec(builder, rp, at, c["ones"], w)
+            return builder.fmul(builder.fadd(_load(builder, qp, at, w), c["qr"], flags=_FAST), c["scale"],
+                                flags=_FAST)
 
-        def dot(e, at):
-            return builder.fmul(_load(builder, qp, at, width), scale, flags=_FAST)
+        def dot(e0, at, count, w, c):
+            return builder.fmul(_load(builder, qp, at, w), c["scale"], flags=_FAST)
 
         with builder.if_else(builder.icmp_signed("==", mode, ir.Constant(mode.type, 2))) as (is_tie, other):
             with is_tie:
@@ -391,7 +442,11 @@ def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv
                         loop(implicit)
                     with is_dot:
                         loop(dot)
-        _store_vec(builder, rcp, ir.Constant(_I64, REC_MAX * width), builder.load(top), width)
+        best = builder.load(top[width])
+        if pack > 1:
+            best = _vcall(builder, "maxnum", width, best, _fold_max(builder, builder.load(top[width * pack]), width,
+                                                                    pack))
+        _store_vec(builder, rcp, ir.Constant(_I64, REC_MAX * width), best, width)
         return context.get_dummy_value()
     return types.void(lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale), codegen
 
@@ -401,36 +456,39 @@ def edge_softmax(typingctx, lanes, lg, kk, ms, senders, lo, n, rec, weighted):
     """After edge_logits: lg[e] <- p_e k_e with p_e = exp(logit_e - max) (the softmax
     numerators times the edges' scale; normalised by the caller).  rec[REC_DEN] <- sum p,
     rec[REC_WSUM] <- sum p k, rec[REC_WMU] <- sum p k ms_j.  Not `weighted`: k = 1, no
-    ms (dot attention; kk and ms are not read)."""
+    ms (dot attention; kk and ms are not read). Edges packed as in edge_logits."""
     if not (isinstance(lanes, types.UniTuple) and _float32_arrays(lg, kk, ms, rec)):
         return None
     width = lanes.count
+    pack = _edge_pack(width)
 
     def codegen(context, builder, sig, args):
         tys = sig.args
         lp, kp, mp, rcp = (_data(context, builder, tys[k], args[k]) for k in (1, 2, 3, 7))
         snd, lo, n, weighted = _data(context, builder, tys[4], args[4]), args[5], args[6], args[8]
         W = ir.Constant(_I64, width)
-        top = _load(builder, rcp, ir.Constant(_I64, REC_MAX * width), width)
-        zero = _const(0.0, width)
-        sums = [cgutils.alloca_once_value(builder, zero) for _ in range(3)]   # den, wsum, wmu
+        widths = {width, width * pack}
+        top_h = _load(builder, rcp, ir.Constant(_I64, REC_MAX * width), width)
+        top = {w: _tile(builder, top_h, width, w // width) for w in widths}
+        sums = {w: [cgutils.alloca_once_value(builder, _const(0.0, w)) for _ in range(3)]   # den, wsum, wmu
+                for w in widths}
 
-        def add(slot, v):
-            builder.store(builder.fadd(builder.load(sums[slot]), v, flags=_FAST), sums[slot])
+        def add(w, slot, v):
+            builder.store(builder.fadd(builder.load(sums[w][slot]), v, flags=_FAST), sums[w][slot])
 
         def loop(with_k):
-            with cgutils.for_range(builder, n) as edge:
-                at = builder.mul(edge.index, W)
-                p = _vexp(builder, builder.fsub(_load(builder, lp, at, width), top, flags=_FAST), width)
-                add(0, p)
+            def step(e0, count):
+                w, at = width * count, builder.mul(e0, W)
+                p = _vexp(builder, builder.fsub(_load(builder, lp, at, w), top[w], flags=_FAST), w)
+                add(w, 0, p)
                 if with_k:
-                    w = builder.fmul(p, _load(builder, kp, at, width), flags=_FAST)
-                    j = builder.load(builder.gep(snd, [builder.add(lo, edge.index)]))
-                    add(1, w)
-                    add(2, builder.fmul(w, _load(builder, mp, builder.mul(j, W), width), flags=_FAST))
+                    wgt = builder.fmul(p, _load(builder, kp, at, w), flags=_FAST)
+                    add(w, 1, wgt)
+                    add(w, 2, builder.fmul(wgt, _sender_rows(builder, mp, snd, lo, e0, width, count), flags=_FAST))
                 else:
-                    w = p
-                _store_vec(builder, lp, at, w, width)
+                    wgt = p
+                _store_vec(builder, lp, at, wgt, w)
+            _edge_loop(builder, n, width, pack, step)
 
         if weighted.type.width > 1:
             weighted = builder.icmp_unsigned("!=", weighted, ir.Constant(weighted.type, 0))
@@ -439,9 +497,13 @@ def edge_softmax(typingctx, lanes, lg, kk, ms, senders, lo, n, rec, weighted):
                 loop(True)
             with no:
                 loop(False)
-                builder.store(builder.load(sums[0]), sums[1])
-        for slot, k in zip(sums, (REC_DEN, REC_WSUM, REC_WMU)):
-            _store_vec(builder, rcp, ir.Constant(_I64, k * width), builder.load(slot), width)
+                for w in widths:
+                    builder.store(builder.load(sums[w][0]), sums[w][1])
+        for slot, k in enumerate((REC_DEN, REC_WSUM, REC_WMU)):
+            v = builder.load(sums[width][slot])
+            if pack > 1:
+                v = builder.fadd(v, _fold(builder, builder.load(sums[width * pack][slot]), width, pack), flags=_FAST)
+            _store_vec(builder, rcp, ir.Constant(_I64, k * width), v, width)
         return context.get_dummy_value()
     return types.void(lanes, lg, kk, ms, senders, lo, n, rec, weighted), codegen
 
