@@ -135,6 +135,21 @@ def test_abstract_and_kinematic_connectivity():
     assert b.dynamic.sum() == N and torch.all(b.dynamic[:N])
 
 
+def test_edge_list_sorted_and_merge_equals_numpy_sort(monkeypatch):
+    """make_batch's numba merge of the sorted edge groups lists exactly the edges, in
+    exactly the order, of concatenating the groups and sorting them by (receiver, sender)."""
+    import tie_ros.models.batch as batch_module
+    cfg = ModelConfig(**SMALL)
+    scenes = [scene(n=5, seed=1), scene(n=3, seed=2, kin=False), scene(n=4, seed=3, materials=(1, 1))]
+    merged = make_batch(scenes, cfg, STATS, len(MATERIALS))
+    key = merged.receivers * merged.num_tokens + merged.senders
+    assert torch.all(key[1:] > key[:-1])           # sorted by receiver, then sender; no duplicates
+    monkeypatch.setattr(batch_module, "_merge_scene_edges", None)
+    sorted_ = make_batch(scenes, cfg, STATS, len(MATERIALS))
+    assert torch.equal(merged.receivers, sorted_.receivers) and torch.equal(merged.senders, sorted_.senders)
+    assert torch.equal(merged.positions, sorted_.positions)
+
+
 def test_batched_scenes_do_not_interact():
     cfg, model = make("D")
     s1, s2 = scene(seed=1), scene(seed=2)  # same region of space
