@@ -170,3 +170,41 @@ def test_unique_rows_equals_torch_unique():
     assert np.array_equal(rows, ref.numpy()) and np.array_equal(inverse, ref_inverse.numpy())
     empty, none = unique_rows(np.zeros((0, 7), np.float32))
     assert empty.shape == (0, 7) and none.shape == (0,)
+
+
+@pytest.mark.parametrize("name", ["D", "A", "D-bf16"])
+def test_reused_forward_buffers_leave_no_trace(name):
+    """The fused forward keeps its buffers between calls (fast_buffers): a batch gives
+    the same output bit for bit after a larger batch of the same padded shape (stale
+    padding rows) and while another thread runs forwards (buffers per thread)."""
+    import threading
+    from tie_ros.models import fast_buffers
+    cfg = CONFIGS[name]
+    torch.manual_seed(0)
+    model = build_model(cfg, ["a", "b"]).eval()
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.1)
+    small, large = make_batch([scene(150, 1)], cfg, STATS, 2), make_batch([scene(156, 1)], cfg, STATS, 2)
+    with torch.inference_mode():
+        first = model(small)
+        buffers = fast_buffers._LOCAL.buffers
+        model(large)
+        assert fast_buffers._LOCAL.buffers is buffers          # the same padded shape: reused
+        assert torch.equal(model(small), first)
+    results, errors = [], []
+
+    def other_thread():
+        try:
+            with torch.inference_mode():
+                results.extend(model(large) for _ in range(5))
+        except Exception as err:  # noqa: BLE001 - reported by the assert below
+            errors.append(err)
+    worker = threading.Thread(target=other_thread)
+    with torch.inference_mode():
+        worker.start()
+        here = [model(small) for _ in range(5)]
+        worker.join()
+        alone = model(large)
+    assert not errors and all(torch.equal(out, first) for out in here)
+    assert all(torch.equal(out, alone) for out in results)

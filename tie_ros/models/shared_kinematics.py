@@ -48,7 +48,6 @@ class SharedKinematics:
         unique, self.group = unique_rows(x[self.kinematic].detach().numpy())
         self.x_compact = torch.cat([x[self.other], torch.from_numpy(unique)])
         self.rows = 0          # set by place()
-        self.b = None          # position term of s (D, 3) after the last block (implicit)
 
     @classmethod
     def find(cls, x, kind, kinematic_kind: int):
@@ -88,19 +87,15 @@ class SharedKinematics:
         rank[self.other] = torch.arange(self.n_other)
         return rank[token_mask]
 
-    def start(self, w_p: torch.Tensor) -> None:
-        self.b = -w_p.float()
-
     def _rows_of(self, compact: np.ndarray) -> np.ndarray:
         return compact[self.n_other + self.group]
 
-    def implicit_senders(self, s: np.ndarray, w_m: torch.Tensor) -> np.ndarray:
+    def implicit_senders(self, s: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Fill the kinematic tokens' sender rows of this block in place: s is
         (rows + K, D), its first `rows` the compact rows (updated by the block), and row
-        rows + t becomes s_group(t) + B p_t."""
-        self.b = self.b + w_m.float() @ self.b
-        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin.numpy(),
-                                  np.ascontiguousarray(self.b.numpy()))
+        rows + t becomes s_group(t) + B p_t, B (D, 3) the block's position term
+        (TIE.kinematic_terms)."""
+        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin.numpy(), b)
         return s
 
     def transformer_senders(self, k: np.ndarray, v: np.ndarray, w_pkv: torch.Tensor):

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from . import kernels
+from . import fast_buffers, kernels
 from .batch import ABSTRACT, KINEMATIC, StepBatch
 from .common import (EllGraph, _version, dense_dot_attention, dense_implicit_attention,
                      graph_attention, linear, mlp)
@@ -145,46 +145,51 @@ class TIEBlock(nn.Module):
                          ln_rs=(np.stack([f32(ln.weight[perm]) if k == 0 else f32(ln.bias[perm])
                                           for ln in (self.ln_r, self.ln_s) for k in (0, 1)])
                                 if self.cfg.rs_layernorm else np.empty((0, D), np.float32)))
+            P["transposed"] = {k: P[k].t() for k in ("w_qkv", "w_qrs", "w_m", "w_proj", "w1", "w2") if k in P}
+            if "w_m" in P:
+                P["w_m32"] = P["w_m"].float()    # the GEMM's (rounded) W_m, for kinematic_terms
         object.__setattr__(self, "_fast_cache", (key, P))
         return P
 
-    def forward_fast(self, v, vg, r, s, rsg, pos, graph, att, shared=None):
-        """Same block as forward() without autograd: v, r, s float32 (updated in place;
-        r and s in the kernels' channel-major head order), vg = v and rsg = [r; s] in
-        the GEMM dtype (updated in place; r, s, rsg None for the transformer); pos (M, 3)
-        float32; att (M, D) GEMM dtype scratch for the attention output; shared: the
-        kinematic groups (shared_kinematics) whose sender rows follow the M rows of s."""
-        P = self.fast_params(vg.dtype == torch.bfloat16)
-        M, D = v.shape
+    def forward_fast(self, buf, graph, shared=None, kin_b=None):
+        """Same block as forward() without autograd, on a forward's buffers
+        (fast_buffers): v, r, s float32 updated in place (r and s in the kernels'
+        channel-major head order), vg = v and rsg = [r; s] in the GEMM dtype (updated in
+        place; no r, s for the transformer); shared: the kinematic groups
+        (shared_kinematics) whose sender rows follow the rows of s, with kin_b this
+        block's position term of those rows (TIE.kinematic_terms)."""
+        P = self.fast_params(buf.dtype == torch.bfloat16)
+        T, a = P["transposed"], buf.np
+        M, D = buf.v.shape
         H = self.heads
-        a = kernels.as_array
         rows = graph.row_slices
         heads = lambda t: t.reshape(t.shape[0], -1, H)  # noqa: E731 - (rows, d, H) views
         if self.mode == "transformer":
-            q, k, val = (np.empty((M, D), np.float32) for _ in range(3))
-            pkv = F.linear(pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
-            kernels.run_rows(kernels.qkv_split, rows, a(F.linear(vg, P["w_qkv"])), pkv.numpy(), q, k, val)
+            q, k, val = buf.q, buf.k, buf.val
+            pkv = F.linear(buf.pos, P["w_pkv"]) if "w_pkv" in P else torch.zeros(M, 0)
+            torch.mm(buf.vg, T["w_qkv"], out=buf.wide)
+            kernels.run_rows(kernels.qkv_split, rows, a["wide"], pkv.numpy(), q, k, val)
             if shared is not None:
                 k, val = shared.transformer_senders(k, val, P["w_pkv"])
-            kernels.attention_into("transformer", heads(q), heads(k), heads(val), graph, 0.0, a(att),
+            kernels.attention_into("transformer", heads(q), heads(k), heads(val), graph, 0.0, a["att"],
                                    heads(pkv[:, D:].numpy()) if pkv.shape[1] else None)
         else:
-            qrs = F.linear(vg, P["w_qrs"])
-            m = F.linear(rsg, P["w_m"])
-            q = np.empty((M, D), np.float32)
-            rn, senders = r.numpy(), s.numpy()
-            kernels.run_rows(kernels.rs_update, rows, a(qrs), P["b_rs"], a(m), rn, senders[:M], q, a(rsg),
+            torch.mm(buf.vg, T["w_qrs"], out=buf.wide)
+            torch.mm(buf.rsg, T["w_m"], out=buf.m)
+            rn, senders = a["r"], a["s"]
+            kernels.run_rows(kernels.rs_update, rows, a["wide"], P["b_rs"], a["m"], rn, senders[:M], buf.q, a["rsg"],
                              P["ln_rs"], np.float32(1e-5))
             if shared is not None:
-                shared.implicit_senders(senders, P["w_m"])
-            kernels.attention_into(self.mode, heads(q), heads(rn), heads(senders), graph, self.cfg.eps, a(att))
-        vn = v.numpy()
-        kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(att, P["w_proj"])), P["b_proj"],
-                         *P["ln1"], np.float32(self.ln1.eps), a(vg))
-        h = F.linear(vg, P["w1"])
-        kernels.run_rows(kernels.bias_relu, rows, a(h), P["b1"])
-        kernels.run_rows(kernels.residual_layernorm, rows, vn, a(F.linear(h, P["w2"])), P["b2"],
-                         *P["ln2"], np.float32(self.ln2.eps), a(vg))
+                shared.implicit_senders(senders, kin_b)
+            kernels.attention_into(self.mode, heads(buf.q), heads(rn), heads(senders), graph, self.cfg.eps, a["att"])
+        torch.mm(buf.att, T["w_proj"], out=buf.y)
+        kernels.run_rows(kernels.residual_layernorm, rows, a["v"], a["y"], P["b_proj"], *P["ln1"],
+                         np.float32(self.ln1.eps), a["vg"])
+        torch.mm(buf.vg, T["w1"], out=buf.h)
+        kernels.run_rows(kernels.bias_relu, rows, a["h"], P["b1"])
+        torch.mm(buf.h, T["w2"], out=buf.y)
+        kernels.run_rows(kernels.residual_layernorm, rows, a["v"], a["y"], P["b2"], *P["ln2"],
+                         np.float32(self.ln2.eps), a["vg"])
 
 
 class TIE(nn.Module):
@@ -254,32 +259,46 @@ class TIE(nn.Module):
         return self.head(v[out_rows]).float()
 
     def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared) -> torch.Tensor:
+        """-> v of the M real rows: a view into this thread's reused buffers, valid until
+        its next forward."""
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
         D = self.cfg.hidden
-        v, p = torch.zeros(Mp, D), torch.zeros(Mp, 3)
-        v[:M] = F.relu(self.v0(x))
-        p[:M] = pos
-        vg = v.to(dt)           # the same tensor in float32
-        r = s = rsg = None
+        K = 0 if shared is None else shared.num_kinematic
+        buf = fast_buffers.buffers(Mp, K, D, self.cfg.ffn, dt, self.implicit)
+        buf.begin(M, K)
+        buf.v[:M] = F.relu(self.v0(x))
+        buf.pos[:M] = pos
         if self.implicit:       # the transformer has no r, s
             W = self._input_fast()
-            if shared is not None:
-                shared.start(W["w_p"])
-            # [r; s] in one buffer, s with a row per kinematic token after its Mp compact
-            # rows (shared_kinematics); in float32 the GEMM operand rsg is that memory
-            rs = torch.zeros(2 * Mp + (0 if shared is None else shared.num_kinematic), D)
-            r, s = rs[:Mp], rs[Mp:]
             rs0 = F.linear(x, W["w_rs0"])
-            r[:M], s[:M] = rs0[:, :D], rs0[:, D:]
+            buf.r[:M], buf.s[:M] = rs0[:, :D], rs0[:, D:]
             if W["w_p"] is not None:
                 wp = F.linear(pos, W["w_p"])
-                r[:M] += wp
-                s[:M] -= wp
-            rsg = rs[:2 * Mp].to(dt)
-        att = torch.zeros(Mp, D, dtype=dt)   # kernels write rows < M; padding rows stay 0
-        for blk in self.blocks:
-            blk.forward_fast(v, vg, r, s, rsg, p, graph, att, shared)
-        return v[:M]
+                buf.r[:M] += wp
+                buf.s[:M] -= wp
+        buf.sync_gemm_operands()
+        # shared kinematic rows exist only with implicit edges (TIE._forward_fast)
+        kin_b = self.kinematic_terms(dt == torch.bfloat16) if shared is not None and self.implicit else \
+            [None] * len(self.blocks)
+        for blk, b in zip(self.blocks, kin_b):
+            blk.forward_fast(buf, graph, shared, b)
+        return buf.v[:M]
+
+    def kinematic_terms(self, bf16: bool) -> list[np.ndarray]:
+        """Per block k, the position term B_k (D, 3) of a kinematic token's sender row
+        after that block (s = s_group + B_k p, shared_kinematics): B_0 = -W_p and
+        B_k = B_{k-1} + W_m^(k) B_{k-1}. Weights only, so cached until one changes."""
+        Ps = [blk.fast_params(bf16) for blk in self.blocks]
+        key = (bf16, _version(self.w_p.weight)) + tuple(blk._fast_cache[0] for blk in self.blocks)
+        cache = getattr(self, "_kin_terms", None)
+        if cache is None or cache[0] != key:
+            b, terms = -self._input_fast()["w_p"].detach().float(), []
+            for P in Ps:
+                b = b + P["w_m32"] @ b
+                terms.append(np.ascontiguousarray(b.numpy()))
+            cache = (key, terms)
+            object.__setattr__(self, "_kin_terms", cache)
+        return cache[1]
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
         vh = batch.velocity_history                       # (H, M, 3)
