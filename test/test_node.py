@@ -150,6 +150,7 @@ def test_publishes_particles_with_fields_and_stamps(predictor, probe, scene_file
     values = wait_diag(probe, lambda v: v.get("particles") == "100")
     assert values["model"] == "tiny" and values["state_finite"] == "True"
     assert float(values["step_time_ms_mean"]) > 0 and float(values["achieved_rate_hz"]) > 5
+    assert float(values["step_time_ms_median"]) > 0
 
 
 def test_follows_stamped_gripper_poses(predictor, probe):

@@ -116,6 +116,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "latency_ms_p95": 1000 * float(np.percentile(latency, 95)) if latency else None,
         "achieved_rate_hz": len(window) / seconds,
         "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
+        "step_time_ms_median": float(diag["step_time_ms_median"]) if "step_time_ms_median" in diag else None,
         "precision": diag.get("precision"),
         "preview_steps": preview.get("steps"),
         "preview_ms": preview.get("elapsed_ms"),
@@ -142,7 +143,7 @@ def format_row(r: dict) -> str:
     def f(v, spec=".1f"):
         return "n/a" if v is None else format(v, spec)
     return (f"{r['particles']:>6} particles | latency {f(r['latency_ms_median'])} ms median, "
-            f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_mean'])} ms"
-            f" ({r.get('precision')})"
+            f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_median'])} ms"
+            f" median, {f(r['step_time_ms_mean'])} mean ({r.get('precision')})"
             f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
             f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms, {r.get('preview_ran_in')})")

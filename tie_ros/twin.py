@@ -254,6 +254,11 @@ class _Timing:
     def mean(self) -> float:
         return float(np.mean(self.window)) if self.window else float("nan")
 
+    @property
+    def median(self) -> float:
+        """Robust to the odd slow step (a page-in, another process taking the core)."""
+        return float(np.median(self.window)) if self.window else float("nan")
+
 
 class Twin:
     """A Simulator and its scene's initial state, stepped in time with the latest inputs.
@@ -518,6 +523,7 @@ class Twin:
             "steps": self.steps,
             "step_time_ms_last": round(1000 * self.step_time.last, 3),
             "step_time_ms_mean": round(1000 * self.step_time.mean, 3),
+            "step_time_ms_median": round(1000 * self.step_time.median, 3),
             "achieved_rate_hz": round(self.achieved_rate(), 2),
             "lag_s": round(now - self.state.time, 4) if self._anchored else 0.0,
             "gripper_input_age_s": age(self.grippers),
