@@ -18,6 +18,19 @@ import argparse
 import sys
 
 
+# SCHED_IDLE, not just nice 19: the scheduler then places a waking task on this loop's
+# CPU as on an idle one (a nice-19 loop kept a core to itself while the node and the
+# preview worker shared the other: the worker got 70 % of a core during a preview)
+KEEP_AWAKE = """import os
+try:
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+except (AttributeError, OSError):
+    os.nice(19)
+while True:
+    pass
+"""
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -36,7 +49,7 @@ def main(argv=None) -> int:
     node.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     node.add_argument("--threads", type=int, default=1, help="the node's torch_threads")
     node.add_argument("--keep-awake", action="store_true",
-                      help="run a lowest-priority busy loop meanwhile: on a VM whose idle vCPUs halt (this one), "
+                      help="run a lowest-priority (SCHED_IDLE) busy loop meanwhile: on a VM whose idle vCPUs halt (this one), "
                            "timer wake-ups otherwise take milliseconds and dominate latency and rate")
     args, rest = parser.parse_known_args(argv)
     if args.what == "models":
@@ -56,8 +69,8 @@ def main(argv=None) -> int:
     spinner = None
     if args.keep_awake:
         import subprocess
-        spinner = subprocess.Popen([sys.executable, "-c", "import os; os.nice(19)\nwhile True: pass"])
-        print("keep-awake: a nice-19 busy loop runs during the measurement")
+        spinner = subprocess.Popen([sys.executable, "-c", KEEP_AWAKE])
+        print("keep-awake: a SCHED_IDLE busy loop runs during the measurement")
     try:
         bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
                        preview_steps=args.preview_steps,

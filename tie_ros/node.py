@@ -5,6 +5,7 @@ No physics and no model code here.  Run with --help for parameters and topics.""
 from __future__ import annotations
 
 import functools
+import queue
 import sys
 import threading
 import time
@@ -13,10 +14,9 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
@@ -34,6 +34,7 @@ NODE_NAME = "predictor"
 LOG_THROTTLE_S = 5.0
 DIAGNOSTICS_PERIOD_S = 1.0
 PREVIEW_QUEUE_DEPTH = 256                   # reliable keep-last depth of ~/preview/particles
+PLAN_QUEUE_DEPTH = 5                        # plans waiting for the preview thread (as the subscription's depth)
 
 # name: (default, description, range (lo, hi) or choices or None)
 PARAMETERS = {
@@ -161,38 +162,42 @@ class PredictorNode(Node):
         self._worker = self._start_worker(self.p)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        # Stepping has its own callback group: a model slower than the rate keeps the tick
-        # timer always due, and in one group it would starve inputs, services and
-        # diagnostics. Callbacks that change the twin's state take _twin_lock.
-        self._step_group = MutuallyExclusiveCallbackGroup()
-        self._io_group = MutuallyExclusiveCallbackGroup()
-        self._preview_group = MutuallyExclusiveCallbackGroup()
+        # Stepping and previews run on threads of their own, woken by the tick timer and
+        # the plan subscription, so every executor callback is short (a slow model or a
+        # long preview never holds up inputs, services or diagnostics), and one executor
+        # thread serves them all (see main). Callbacks that change the twin's state take
+        # _twin_lock.
         self._twin_lock = threading.Lock()
-        io = {"callback_group": self._io_group}
+        self._stopping = False
+        self._tick_due = threading.Event()
+        self._plans: queue.Queue = queue.Queue(maxsize=PLAN_QUEUE_DEPTH)
         sensor = qos_profile_sensor_data
         reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor, **io)
-        self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor, **io)
-        self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable, **io)
-        self.create_subscription(MultiDOFJointTrajectory, "~/preview/plan", self._on_plan,
-                                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE),
-                                 callback_group=self._preview_group)
+        self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor)
+        self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor)
+        self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable)
+        self.create_subscription(MultiDOFJointTrajectory, "~/preview/plan", self._queue_plan,
+                                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
         self.particles_pub = self.create_publisher(PointCloud2, "particles", reliable)
         self.preview_pub = self.create_publisher(
             PointCloud2, "~/preview/particles",
             QoSProfile(depth=PREVIEW_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
         self.preview_done_pub = self.create_publisher(String, "~/preview/done", QoSProfile(depth=10))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
-        self.create_service(Trigger, "~/reset", self._on_reset, **io)
-        self._timer = self.create_timer(1.0 / self.p["rate_hz"], self._on_tick, callback_group=self._step_group)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self._timer = self.create_timer(1.0 / self.p["rate_hz"], self._tick_due.set)
         # diagnostics on the steady clock: reported even while a replayed /clock is paused
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME), **io)
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=True),
             post_callback=self._on_time_jump)
         self._halt_logged = False
         self._last_rejected_total = 0
+        self._threads = [threading.Thread(target=loop, name=name, daemon=True)
+                         for loop, name in ((self._step_loop, "twin_stepper"), (self._preview_loop, "previews"))]
+        for thread in self._threads:
+            thread.start()
         self.get_logger().info(
             f"twin ready: model {self.twin.model_name}, scene {self.twin.scene_name}, "
             f"{self.twin.num_particles} particles, {self.twin.num_grippers} gripper(s), dt {self.twin.dt:.4g} s, "
@@ -229,6 +234,15 @@ class PredictorNode(Node):
             return None
 
     def close(self) -> None:
+        """Stop the stepping and preview threads and the preview worker."""
+        self._stopping = True
+        self._tick_due.set()
+        try:
+            self._plans.put_nowait(None)
+        except queue.Full:
+            pass
+        for thread in getattr(self, "_threads", []):
+            thread.join(timeout=5.0)
         if self._worker is not None:
             self._worker.close()
 
@@ -271,7 +285,7 @@ class PredictorNode(Node):
         if new["rate_hz"] != self.p["rate_hz"]:
             self._timer.cancel()
             self.destroy_timer(self._timer)
-            self._timer = self.create_timer(1.0 / new["rate_hz"], self._on_tick, callback_group=self._step_group)
+            self._timer = self.create_timer(1.0 / new["rate_hz"], self._tick_due.set)
         if any(new[k] != self.p[k] for k in WORKER):
             old, self._worker = self._worker, self._start_worker(new)
             if old is not None:
@@ -360,6 +374,16 @@ class PredictorNode(Node):
             self._warn("time_jump_error", f"time jump handling failed: {err}", "error")
 
     # -------------------------------------------------------- stepping
+    def _step_loop(self):
+        """The stepping thread: one _on_tick per timer tick; ticks that come while a step
+        runs fold into the next (Twin.tick catches up with the clock)."""
+        while True:
+            self._tick_due.wait()
+            self._tick_due.clear()
+            if self._stopping:
+                return
+            self._on_tick()
+
     @guarded
     def _on_tick(self):
         twin = self.twin
@@ -379,6 +403,24 @@ class PredictorNode(Node):
             self._halt_logged = True
 
     # -------------------------------------------------------- preview
+    @guarded
+    def _queue_plan(self, msg):
+        """Plan subscription: hand the plan to the preview thread (one plan at a time)."""
+        try:
+            self._plans.put_nowait(msg)
+        except queue.Full:
+            err = InputRejected("preview_busy", f"preview refused: {PLAN_QUEUE_DEPTH} plans already waiting")
+            self._rejected(err)
+            self.preview_done_pub.publish(String(data=rc.done_message(ok=False, steps=0, start_stamp=0.0,
+                                                                      reason=f"{err.reason}: {err}")))
+
+    def _preview_loop(self):
+        while True:
+            msg = self._plans.get()
+            if msg is None or self._stopping:
+                return
+            self._on_plan(msg)
+
     @guarded
     def _on_plan(self, msg):
         twin, frame, with_vel = self.twin, self.p["frame_id"], self.p["publish_velocities"]
@@ -461,7 +503,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-    executor = MultiThreadedExecutor(num_threads=3)  # stepping, inputs/diagnostics, previews
+    # one executor thread: every callback is short (stepping and previews have threads
+    # of their own), and rclpy's MultiThreadedExecutor held the interpreter lock 30 % of
+    # the time at 1000 particles while waiting on its pool, slowing the steps
+    executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
         executor.spin()
