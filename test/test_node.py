@@ -219,6 +219,31 @@ def test_preview_round_trip(predictor, probe):
     assert result.successful, result.reason
 
 
+def test_plans_roll_out_in_order_and_a_full_queue_refuses(predictor, probe):
+    """Plans wait for the preview thread in arrival order; with PLAN_QUEUE_DEPTH waiting,
+    the next is refused at once with a done message (preview_busy)."""
+    from tie_ros.node import PLAN_QUEUE_DEPTH
+    wait_diag(probe, lambda v: v.get("preview_worker") == "ready", timeout=60)
+    (result,) = probe.set_parameters(preview_max_steps=400)
+    assert result.successful, result.reason
+    g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
+    before = len(probe.done)
+    sent = PLAN_QUEUE_DEPTH + 3
+    for k in range(sent):   # a little apart: the subscription keeps the last 5 undelivered
+        msg = plan_msg([(400 * DT, g0)])
+        msg.header.stamp.sec = 1000 + k
+        probe.plan.publish(msg)
+        probe.spin_for(0.01)
+    assert probe.spin_until(lambda: len(probe.done) >= before + sent, 60), probe.done[before:]
+    done = [json.loads(m.data) for m in probe.done[before:]]
+    refused = [d for d in done if not d["ok"]]
+    ran = [d["start_stamp"] for d in done if d["ok"]]
+    assert refused and all(d["reason"].startswith("preview_busy") for d in refused), refused
+    assert len(ran) >= PLAN_QUEUE_DEPTH + 1 and ran == sorted(ran), done
+    (result,) = probe.set_parameters(preview_max_steps=150)
+    assert result.successful, result.reason
+
+
 def test_parameter_validation(predictor, probe, scene_files):
     cases = {"rate_hz": -5.0, "device": "tpu", "preview_max_steps": 0, "checkpoint": "/no/such/file.pt",
              "scene": "/no/such/bag", "input_timeout_s": "fast", "precision": "half"}
