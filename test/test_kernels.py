@@ -73,14 +73,20 @@ CONFIGS = {
 }
 
 
+def perturbed_model(cfg):
+    """A model of cfg moved off its (partly zero) init, so every term matters."""
+    torch.manual_seed(0)
+    model = build_model(cfg, ["a", "b"])
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.1)
+    return model
+
+
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_fused_model_equals_torch_path(name, monkeypatch):
     cfg = CONFIGS[name]
-    torch.manual_seed(0)
-    model = build_model(cfg, ["a", "b"]).eval()
-    with torch.no_grad():   # move off the zero init so every term matters
-        for prm in model.parameters():
-            prm.add_(torch.randn_like(prm) * 0.1)
+    model = perturbed_model(cfg).eval()
     batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
     with torch.inference_mode():
         fused = model(batch)
@@ -112,11 +118,7 @@ def test_attention_backward_equals_autograd_of_torch_ops(kind, heads):
 @pytest.mark.parametrize("name", ["D", "A", "paper"])
 def test_training_gradients_equal_torch_path(name, monkeypatch):
     cfg = CONFIGS[name]
-    torch.manual_seed(0)
-    model = build_model(cfg, ["a", "b"])
-    with torch.no_grad():
-        for prm in model.parameters():
-            prm.add_(torch.randn_like(prm) * 0.1)
+    model = perturbed_model(cfg)
     batch = make_batch([scene(), scene(120, 2)], cfg, STATS, 2)
     assert model.use_kernels(batch.receivers)
 
@@ -138,11 +140,7 @@ def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
     from tie_ros.models import shared_kinematics
     from tie_ros.models.batch import KINEMATIC
     cfg = CONFIGS[name]
-    torch.manual_seed(0)
-    model = build_model(cfg, ["a", "b"]).eval()
-    with torch.no_grad():
-        for prm in model.parameters():
-            prm.add_(torch.randn_like(prm) * 0.1)
+    model = perturbed_model(cfg).eval()
     batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
     plan = shared_kinematics.SharedKinematics.find(model.input_tokens(batch), batch.token_kind, KINEMATIC)
     assert plan is not None and plan.num_compact - plan.n_other == 1      # every wall point: one group
@@ -180,11 +178,7 @@ def test_reused_forward_buffers_leave_no_trace(name):
     import threading
     from tie_ros.models import fast_buffers
     cfg = CONFIGS[name]
-    torch.manual_seed(0)
-    model = build_model(cfg, ["a", "b"]).eval()
-    with torch.no_grad():
-        for prm in model.parameters():
-            prm.add_(torch.randn_like(prm) * 0.1)
+    model = perturbed_model(cfg).eval()
     small, large = make_batch([scene(150, 1)], cfg, STATS, 2), make_batch([scene(156, 1)], cfg, STATS, 2)
     with torch.inference_mode():
         first = model(small)
