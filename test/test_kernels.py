@@ -163,9 +163,12 @@ def test_unique_rows_equals_torch_unique():
     from tie_ros.models.shared_kinematics import unique_rows
     gen = torch.Generator().manual_seed(3)
     x = torch.randint(0, 3, (500, 7), generator=gen).float() * 0.25   # many repeated rows
-    ref, ref_inverse = torch.unique(x, dim=0, return_inverse=True)
-    rows, inverse = unique_rows(x.numpy())
-    assert np.array_equal(rows, ref.numpy()) and np.array_equal(inverse, ref_inverse.numpy())
+    constant_column = x.clone()
+    constant_column[:, 2] = 0.5
+    for a in (x, constant_column, x[:1].repeat(40, 1)):                 # every column varies, one does not, none does
+        ref, ref_inverse = torch.unique(a, dim=0, return_inverse=True)
+        rows, inverse = unique_rows(a.numpy())
+        assert np.array_equal(rows, ref.numpy()) and np.array_equal(inverse, ref_inverse.numpy())
     empty, none = unique_rows(np.zeros((0, 7), np.float32))
     assert empty.shape == (0, 7) and none.shape == (0,)
 

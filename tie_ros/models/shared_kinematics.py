@@ -26,33 +26,40 @@ MIN_SHARED = 16   # below this many kinematic tokens sharing rows, grouping does
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(distinct rows in lexicographic order, index of each row's distinct row): what
-    torch.unique(dim=0, return_inverse=True) gives, at a twentieth of its time here."""
+    torch.unique(dim=0, return_inverse=True) gives, at a twentieth of its time here.
+    Columns equal in every row (a kinematic token's type one-hot) are left out of the
+    sort: they cannot change the order."""
     if len(a) == 0:
         return a[:0], np.zeros(0, np.int64)
-    order = np.lexsort(a.T[::-1])
-    ranked = a[order]
+    keys = a[:, np.flatnonzero((a != a[0]).any(axis=0))]
+    if keys.shape[1] == 0:
+        return a[:1].copy(), np.zeros(len(a), np.int64)
+    order = np.lexsort(keys.T[::-1])
+    ranked = keys[order]
     first = np.empty(len(a), bool)
     first[0] = True
     np.any(ranked[1:] != ranked[:-1], axis=1, out=first[1:])
     inverse = np.empty(len(a), np.int64)
     inverse[order] = np.cumsum(first) - 1
-    return ranked[first], inverse
+    return a[order[first]], inverse
 
 
 class SharedKinematics:
-    def __init__(self, x: torch.Tensor, kind: torch.Tensor, kinematic_kind: int):
+    def __init__(self, x: torch.Tensor, kind: np.ndarray, kinematic_kind: int):
         is_kin = kind == kinematic_kind
-        self.kinematic = torch.nonzero(is_kin).flatten()
-        self.other = torch.nonzero(~is_kin).flatten()
+        self.kinematic, self.other = np.flatnonzero(is_kin), np.flatnonzero(~is_kin)   # token indices
         self.n_other = len(self.other)
-        unique, self.group = unique_rows(x[self.kinematic].detach().numpy())
-        self.x_compact = torch.cat([x[self.other], torch.from_numpy(unique)])
+        xn = x.detach().numpy()
+        unique, self.group = unique_rows(xn[self.kinematic])
+        self.x_compact = torch.from_numpy(np.concatenate([xn[self.other], unique]))
         self.rows = 0          # set by place()
+        self.pos_kin = None    # (K, 3) float32 positions of the kinematic tokens, set by place()
 
     @classmethod
     def find(cls, x, kind, kinematic_kind: int):
         """The grouping, or None when it would save fewer than MIN_SHARED rows."""
-        k = int((kind == kinematic_kind).sum())
+        kind = kind.numpy() if isinstance(kind, torch.Tensor) else np.asarray(kind)
+        k = int(np.count_nonzero(kind == kinematic_kind))
         if k < MIN_SHARED:
             return None
         plan = cls(x, kind, kinematic_kind)
@@ -71,21 +78,22 @@ class SharedKinematics:
         senders re-indexed into the buffer layout, node count). Receivers are never
         kinematic, and the other tokens keep their order, so the receivers stay sorted."""
         self.rows = rows
-        self.pos_kin = pos[self.kinematic]          # (K, 3) float32, contiguous (a gather)
+        pos = pos.numpy()
+        self.pos_kin = pos[self.kinematic]            # a gather: contiguous
         new = np.empty(len(pos), np.int64)
-        new[self.other.numpy()] = np.arange(self.n_other)
-        new[self.kinematic.numpy()] = rows + np.arange(len(self.kinematic))
-        pos_c = torch.zeros(self.num_compact, 3)
+        new[self.other] = np.arange(self.n_other)
+        new[self.kinematic] = rows + np.arange(len(self.kinematic))
+        pos_c = np.zeros((self.num_compact, 3), np.float32)
         pos_c[:self.n_other] = pos[self.other]
         nodes = rows + len(self.kinematic)
         indptr, send = kernels.remap_csr(receivers.numpy(), senders.numpy(), new, nodes)
-        return pos_c, indptr, send, nodes
+        return torch.from_numpy(pos_c), indptr, send, nodes
 
     def output_rows(self, token_mask: torch.Tensor) -> torch.Tensor:
         """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch order."""
-        rank = torch.full((len(token_mask),), -1, dtype=torch.long)
-        rank[self.other] = torch.arange(self.n_other)
-        return rank[token_mask]
+        rank = np.full(len(token_mask), -1, np.int64)
+        rank[self.other] = np.arange(self.n_other)
+        return torch.from_numpy(rank[token_mask.numpy()])
 
     def _rows_of(self, compact: np.ndarray) -> np.ndarray:
         return compact[self.n_other + self.group]
@@ -95,14 +103,14 @@ class SharedKinematics:
         (rows + K, D), its first `rows` the compact rows (updated by the block), and row
         rows + t becomes s_group(t) + B p_t, B (D, 3) the block's position term
         (TIE.kinematic_terms)."""
-        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin.numpy(), b)
+        kernels.kinematic_senders(s, self.rows, self.n_other, self.group, self.pos_kin, b)
         return s
 
     def transformer_senders(self, k: np.ndarray, v: np.ndarray, w_pkv: torch.Tensor):
         """(rows + K, D) keys and values: the groups' rows minus W_pk p, W_pv p (groups exist
         only in translation-invariant mode, which has W_pk, W_pv)."""
         D = k.shape[1]
-        pkv = (self.pos_kin @ w_pkv.T).numpy()
+        pkv = (torch.from_numpy(self.pos_kin) @ w_pkv.T).numpy()
         outs = []
         for a, shift in ((k, pkv[:, :D]), (v, pkv[:, D:])):
             out = np.empty((self.rows + len(self.kinematic), D), np.float32)

@@ -302,12 +302,12 @@ class TIE(nn.Module):
 
     def input_tokens(self, batch: StepBatch) -> torch.Tensor:
         vh = batch.velocity_history                       # (H, M, 3)
-        M = vh.shape[1]
-        parts = [F.one_hot(batch.token_type.clamp_max(self.num_materials), self.num_materials + 1).float(),
-                 vh.permute(1, 0, 2).reshape(M, -1)]
+        M, types = vh.shape[1], self.num_materials + 1
+        x = torch.zeros(M, self.in_dim, device=vh.device)  # [one-hot type, history (, z-scored position)]
+        x[torch.arange(M, device=vh.device), batch.token_type.clamp_max(self.num_materials)] = 1.0
+        x[:, types:types + vh.shape[0] * 3] = vh.permute(1, 0, 2).reshape(M, -1)
         if not self.cfg.translation_invariant:
-            parts.append(batch.positions_z)
-        x = torch.cat(parts, 1)
+            x[:, types + vh.shape[0] * 3:] = batch.positions_z
         if self.cfg.abstract_particles:
             a_idx = torch.nonzero(batch.token_kind == ABSTRACT).flatten()
             if len(a_idx):
