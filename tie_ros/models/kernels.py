@@ -54,31 +54,22 @@ if numba is not None:
             return builder.bitcast(args[0], ir.IntType(32))
         return types.uint32(types.float32), codegen
 
+    @njit(inline="always")
+    def _from_bf16(u):
+        """float32 of a bfloat16 bit pattern (uint16)."""
+        return _f32_of_bits(types.uint32(u) << types.uint32(16))
+
+    @njit(inline="always")
+    def _to_bf16(x):
+        """x rounded to the nearest-even bfloat16, as its uint16 bit pattern."""
+        b = _bits_of_f32(np.float32(x))
+        return np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
     def load(a, i, c):
         pass
 
     def store(a, i, c, x):
         pass
-
-    @overload(load, inline="always")
-    def _load(a, i, c):
-        """a[i, c] as float32; uint16 arrays hold bfloat16 bit patterns."""
-        if a.dtype == types.uint16:
-            return lambda a, i, c: _f32_of_bits(types.uint32(a[i, c]) << types.uint32(16))
-        return lambda a, i, c: np.float32(a[i, c])
-
-    @overload(store, inline="always")
-    def _store(a, i, c, x):
-        """a[i, c] = x, rounded to nearest-even bfloat16 for uint16 arrays."""
-        if a.dtype == types.uint16:
-            def st(a, i, c, x):
-                b = _bits_of_f32(np.float32(x))
-                a[i, c] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
-            return st
-
-        def st32(a, i, c, x):
-            a[i, c] = x
-        return st32
 
     def load1(a, c):
         pass
@@ -86,20 +77,38 @@ if numba is not None:
     def store1(a, c, x):
         pass
 
-    # 1-D twins for row views: a kernel that works on x = a[i] lets LLVM vectorise
-    # the row loops (with 2-D indexing it re-derived addresses per element, 2x slower)
+    # load / store: a[i, c] as float32 and a[i, c] = x, where uint16 arrays hold
+    # bfloat16 bit patterns (stores round to nearest even). load1 / store1: the same
+    # for row views x = a[i], which let LLVM vectorise the row loops (with 2-D
+    # indexing it re-derived addresses per element, 2x slower).
+    @overload(load, inline="always")
+    def _load(a, i, c):
+        if a.dtype == types.uint16:
+            return lambda a, i, c: _from_bf16(a[i, c])
+        return lambda a, i, c: np.float32(a[i, c])
+
+    @overload(store, inline="always")
+    def _store(a, i, c, x):
+        if a.dtype == types.uint16:
+            def st(a, i, c, x):
+                a[i, c] = _to_bf16(x)
+            return st
+
+        def st32(a, i, c, x):
+            a[i, c] = x
+        return st32
+
     @overload(load1, inline="always")
     def _load1(a, c):
         if a.dtype == types.uint16:
-            return lambda a, c: _f32_of_bits(types.uint32(a[c]) << types.uint32(16))
+            return lambda a, c: _from_bf16(a[c])
         return lambda a, c: np.float32(a[c])
 
     @overload(store1, inline="always")
     def _store1(a, c, x):
         if a.dtype == types.uint16:
             def st(a, c, x):
-                b = _bits_of_f32(np.float32(x))
-                a[c] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+                a[c] = _to_bf16(x)
             return st
 
         def st32(a, c, x):

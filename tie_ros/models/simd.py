@@ -73,13 +73,18 @@ def _tile(builder, v, heads: int, pack: int):
     return builder.shuffle_vector(v, v, mask)
 
 
-def _fold(builder, v, heads: int, pack: int):
-    """Sum of the pack sub-vectors of H lanes."""
+def _fold(builder, v, heads: int, pack: int, maximum: bool = False):
+    """Sum (or lane-wise maximum) of the pack sub-vectors of H lanes."""
     out = None
     for k in range(pack):
         mask = ir.Constant(ir.VectorType(ir.IntType(32), heads), list(range(k * heads, (k + 1) * heads)))
         part = builder.shuffle_vector(v, v, mask) if pack > 1 else v
-        out = part if out is None else builder.fadd(out, part, flags=_FAST)
+        if out is None:
+            out = part
+        elif maximum:
+            out = _vcall(builder, "maxnum", heads, out, part)
+        else:
+            out = builder.fadd(out, part, flags=_FAST)
     return out
 
 
@@ -363,16 +368,6 @@ def _sender_rows(builder, base, senders, lo, e0, width: int, count: int):
     return parts[0]
 
 
-def _fold_max(builder, v, heads: int, pack: int):
-    """Lane-wise maximum of the pack sub-vectors of H lanes."""
-    out = None
-    for k in range(pack):
-        mask = ir.Constant(ir.VectorType(ir.IntType(32), heads), list(range(k * heads, (k + 1) * heads)))
-        part = builder.shuffle_vector(v, v, mask) if pack > 1 else v
-        out = part if out is None else _vcall(builder, "maxnum", heads, out, part)
-    return out
-
-
 @intrinsic
 def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale):
     """Logits of a receiver's n edges, in place, one vector of W heads per edge
@@ -444,8 +439,8 @@ def edge_logits(typingctx, lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv
                         loop(dot)
         best = builder.load(top[width])
         if pack > 1:
-            best = _vcall(builder, "maxnum", width, best, _fold_max(builder, builder.load(top[width * pack]), width,
-                                                                    pack))
+            best = _vcall(builder, "maxnum", width, best, _fold(builder, builder.load(top[width * pack]), width,
+                                                                pack, maximum=True))
         _store_vec(builder, rcp, ir.Constant(_I64, REC_MAX * width), best, width)
         return context.get_dummy_value()
     return types.void(lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, scale), codegen
