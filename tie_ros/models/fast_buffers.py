@@ -45,23 +45,14 @@ class ForwardBuffers:
         self.r = self.s = None
 
     def begin(self, used: int, kinematic: int) -> None:
-        """Start a forward of `used` real rows and `kinematic` kinematic sender rows."""
-        self.v[used:] = 0.0
+        """Start a forward of `used` real rows and `kinematic` kinematic sender rows
+        (kernels.input_rows then fills v, r, s and their GEMM copies, padding zeroed)."""
         self.pos[used:] = 0.0
         self.att[used:] = 0.0
         if self.rs is not None:
             rows = self.rows
             self.r, self.s = self.rs[:rows], self.rs[rows:2 * rows + kinematic]
-            self.rs[used:rows] = 0.0
-            self.rs[rows + used:2 * rows] = 0.0
             self.np["r"], self.np["s"] = self.r.numpy(), self.s.numpy()
-
-    def sync_gemm_operands(self) -> None:
-        """vg, rsg <- v, [r; s] in the GEMM dtype (no-op in float32: the same memory)."""
-        if self.vg is not self.v:
-            self.vg.copy_(self.v)
-        if self.rs is not None and self.rsg.data_ptr() != self.rs.data_ptr():
-            self.rsg.copy_(self.rs[:2 * self.rows])
 
 
 def buffers(rows: int, kinematic: int, width: int, ffn: int, dtype: torch.dtype, implicit: bool) -> ForwardBuffers:

@@ -116,20 +116,17 @@ if numba is not None:
         return st32
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _sender_stats(s, mean, sq, rows):
-        """Per token and head of s (M, d, H): mean and sum of squares over the channels."""
+    def _sender_stats(s, mean, sq, lanes, rows):
+        """Per token and head of s (M, d, H): mean and sum of squares over the channels
+        (simd.receiver_sums, one vector of heads per channel)."""
         n, d, H = s.shape
+        rec = np.zeros((8, H), np.float32)
+        inv_d = np.float32(1.0 / d)
         for j in range(rows[0], rows[1]):
+            simd.receiver_sums(lanes, s, s, j * d * H, d, rec, inv_d)
             for h in range(H):
-                mean[j, h] = 0.0
-                sq[j, h] = 0.0
-            for c in range(d):
-                for h in range(H):
-                    x = s[j, c, h]
-                    mean[j, h] += x
-                    sq[j, h] += x * x
-            for h in range(H):
-                mean[j, h] /= d
+                mean[j, h] = rec[simd.REC_MEAN, h]
+                sq[j, h] = rec[simd.REC_SQ, h]
 
     @njit(fastmath=True, inline="always", error_model="numpy")
     def _exp(x):
@@ -480,6 +477,39 @@ if numba is not None:
             _layernorm_row(vi, gamma, beta, eps, v_next[i])
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
+    def input_rows(y, bias, v, vg, rs, rsg, used, rows):
+        """The blocks' inputs from one GEMM y = [x, p] W_in^T of the `used` real rows
+        (columns: v0 pre-activation, then r0, s0 when rs has rows): v = ReLU(y + bias),
+        r = y[:, D:2D], s = y[:, 2D:], each also in the GEMM dtype (vg; rsg = [r; s]);
+        padding rows are zeroed."""
+        P, D = v.shape
+        for i in range(rows[0], rows[1]):
+            vi, gi = v[i], vg[i]
+            if i < used:
+                yi = y[i]
+                for c in range(D):
+                    x = max(yi[c] + bias[c], np.float32(0.0))
+                    vi[c] = x
+                    store1(gi, c, x)
+            else:
+                for c in range(D):
+                    vi[c] = 0.0
+                    store1(gi, c, 0.0)
+            if rs.shape[0]:
+                for k in range(2):
+                    ri, rg = rs[k * P + i], rsg[k * P + i]
+                    if i < used:
+                        yi = y[i]
+                        for c in range(D):
+                            x = yi[(k + 1) * D + c]
+                            ri[c] = x
+                            store1(rg, c, x)
+                    else:
+                        for c in range(D):
+                            ri[c] = 0.0
+                            store1(rg, c, 0.0)
+
+    @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def bias_relu(h, bias, rows):
         """h = max(h + bias, 0) in place."""
         M, F = h.shape
@@ -582,7 +612,7 @@ def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray,
         return
     M, _, H = y.shape
     ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
-    run_rows(_sender_stats, g.sender_slices, y, ms, ss)
+    run_rows(_sender_stats, g.sender_slices, y, ms, ss, lanes)
     run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
              np.float32(eps), out, lanes)
 
@@ -621,7 +651,7 @@ class _Attention(torch.autograd.Function):
         else:
             M, _, H = y.shape
             ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
-            _sender_stats(y, ms, ss, np.array([0, M], np.int64))
+            _sender_stats(y, ms, ss, lanes, np.array([0, M], np.int64))
             _implicit_csr_backward(q, x, y, ms, ss, g.indptr, g.senders, ctx.kind == "tie", np.float32(ctx.eps),
                                    up, dq, dx, dy, lanes)
         back = lambda t: torch.from_numpy(t).transpose(1, 2).contiguous()  # noqa: E731 - to (M, H, d)

@@ -28,6 +28,9 @@ from .config import ModelConfig
 from .shared_kinematics import SharedKinematics
 
 
+_NO_ROWS = np.zeros((0, 1), np.float32)   # kernels.input_rows without r, s
+
+
 def padded_rows(n: int) -> int:
     """n rounded up to a multiple of 2^(floor(log2 n) - 4) (at least 32): <= 1/16 waste,
     sixteen shapes per octave."""
@@ -224,15 +227,26 @@ class TIE(nn.Module):
         return kernels.available() and recv.device.type == "cpu"
 
     def _input_fast(self) -> dict:
-        """[W_r0; W_s0] and W_p with output channels in the kernels' head order, cached."""
-        prm = [self.w_r0.weight, self.w_s0.weight] + ([self.w_p.weight] if self.cfg.translation_invariant else [])
+        """The input stage as one float32 GEMM of [x, p], cached: w_in^T with output
+        columns [v0 | r0 | s0] (r0, s0 in the kernels' head order, +W_p p and -W_p p
+        folded in; only v0 for the transformer), v0's bias, and W_p (head order) for
+        kinematic_terms."""
+        prm = [self.v0.weight, self.v0.bias]
+        if self.implicit:
+            prm += [self.w_r0.weight, self.w_s0.weight] + ([self.w_p.weight] if self.cfg.translation_invariant else [])
         key = tuple(_version(p) for p in prm)
         cache = getattr(self, "_input_cache", None)
         if cache is None or cache[0] != key:
             perm = kernels.head_interleave(self.cfg.heads, self.cfg.hidden)
             with torch.no_grad():
-                cache = (key, dict(w_rs0=torch.cat([prm[0][perm], prm[1][perm]]),
-                                   w_p=prm[2][perm] if len(prm) > 2 else None))
+                no_p = torch.zeros(self.cfg.hidden, 3)     # v0 (and r0, s0 without W_p) see no position
+                w_p = prm[4][perm] if len(prm) > 4 else None
+                rows = [torch.cat([prm[0], no_p], 1)]
+                if self.implicit:
+                    rows += [torch.cat([prm[2][perm], no_p if w_p is None else w_p], 1),
+                             torch.cat([prm[3][perm], no_p if w_p is None else -w_p], 1)]
+                cache = (key, dict(w_in_t=torch.cat(rows).t().contiguous(), w_p=w_p,
+                                   b_v0=prm[1].detach().numpy().copy()))
             object.__setattr__(self, "_input_cache", cache)
         return cache[1]
 
@@ -255,34 +269,29 @@ class TIE(nn.Module):
             pos, indptr, send, nodes = shared.place(Mp, pos, recv, send)
             graph = kernels.CsrGraph(None, send, nodes, rows=Mp, indptr=indptr)
             out_rows = shared.output_rows(batch.dynamic)
-        v = self._blocks_fast(x, pos, graph, M, Mp, shared)
-        return self.head(v[out_rows]).float()
+        buf = self._blocks_fast(x, pos, graph, M, Mp, shared)
+        return self.head(buf.v[:M][out_rows]).float()
 
-    def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared) -> torch.Tensor:
-        """-> v of the M real rows: a view into this thread's reused buffers, valid until
-        its next forward."""
+    def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared):
+        """-> this thread's reused forward buffers (fast_buffers) after the blocks, v and
+        vg of the M real rows first; valid until its next forward."""
         dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
         D = self.cfg.hidden
         K = 0 if shared is None else shared.num_kinematic
         buf = fast_buffers.buffers(Mp, K, D, self.cfg.ffn, dt, self.implicit)
         buf.begin(M, K)
-        buf.v[:M] = F.relu(self.v0(x))
         buf.pos[:M] = pos
-        if self.implicit:       # the transformer has no r, s
-            W = self._input_fast()
-            rs0 = F.linear(x, W["w_rs0"])
-            buf.r[:M], buf.s[:M] = rs0[:, :D], rs0[:, D:]
-            if W["w_p"] is not None:
-                wp = F.linear(pos, W["w_p"])
-                buf.r[:M] += wp
-                buf.s[:M] -= wp
-        buf.sync_gemm_operands()
+        W = self._input_fast()
+        y = torch.mm(torch.cat([x, pos], 1), W["w_in_t"])
+        a = buf.np
+        rs, rsg = (a["rs"], a["rsg"]) if self.implicit else (_NO_ROWS, a["vg"][:0])
+        kernels.input_rows(y.numpy(), W["b_v0"], a["v"], a["vg"], rs, rsg, M, np.array([0, Mp], np.int64))
         # shared kinematic rows exist only with implicit edges (TIE._forward_fast)
         kin_b = self.kinematic_terms(dt == torch.bfloat16) if shared is not None and self.implicit else \
             [None] * len(self.blocks)
         for blk, b in zip(self.blocks, kin_b):
             blk.forward_fast(buf, graph, shared, b)
-        return buf.v[:M]
+        return buf
 
     def kinematic_terms(self, bf16: bool) -> list[np.ndarray]:
         """Per block k, the position term B_k (D, 3) of a kinematic token's sender row
