@@ -27,14 +27,26 @@ GRID_CELLS_PER_POINT = 8
 
 def _grid_shape(send: np.ndarray, radius: float):
     """(origin, cells per axis) of the grid over `send`, or None when a grid does not fit."""
-    lo, hi = send.min(0), send.max(0)
-    shape = np.floor((hi - lo) * (2.0 / radius)).astype(np.int64) + 1
-    if int(np.prod(shape.astype(np.float64))) > GRID_CELLS_PER_POINT * len(send) + 4096:
+    lo, shape, cells = _bounds(send, 2.0 / radius)
+    if not cells <= GRID_CELLS_PER_POINT * len(send) + 4096:
         return None
-    return lo, shape
+    return lo, shape.astype(np.int64)
 
 
 if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _bounds(points, inv_cell):
+        """(lowest corner, cells per axis, their product) of a grid of cells of side
+        1 / inv_cell over points (n >= 1, finite), in floats: a huge extent must not
+        overflow an integer before the caller rejects it."""
+        lo, hi = points[0].copy(), points[0].copy()
+        for j in range(1, len(points)):
+            for c in range(3):
+                lo[c] = min(lo[c], points[j, c])
+                hi[c] = max(hi[c], points[j, c])
+        shape = np.floor((hi - lo) * inv_cell) + 1.0
+        return lo, shape, shape[0] * shape[1] * shape[2]
+
     @njit(cache=True, nogil=True)
     def _grid_csr(recv, send, radius, lo, shape, skip_self):
         """CSR (indptr, senders) of senders within `radius` of each receiver; each row sorted.

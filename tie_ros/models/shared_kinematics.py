@@ -89,11 +89,15 @@ class SharedKinematics:
         indptr, send = kernels.remap_csr(receivers.numpy(), senders.numpy(), new, nodes)
         return torch.from_numpy(pos_c), indptr, send, nodes
 
-    def output_rows(self, token_mask: torch.Tensor) -> torch.Tensor:
-        """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch order."""
+    def output_rows(self, token_mask: torch.Tensor):
+        """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch
+        order: a slice when they are the first rows (one scene's particles), else indices."""
         rank = np.full(len(token_mask), -1, np.int64)
         rank[self.other] = np.arange(self.n_other)
-        return torch.from_numpy(rank[token_mask.numpy()])
+        rows = rank[token_mask.numpy()]
+        if len(rows) and rows[0] == 0 and rows[-1] == len(rows) - 1:   # increasing: then contiguous
+            return slice(0, len(rows))
+        return torch.from_numpy(rows)
 
     def _rows_of(self, compact: np.ndarray) -> np.ndarray:
         return compact[self.n_other + self.group]
