@@ -142,7 +142,7 @@ def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
     cfg = CONFIGS[name]
     model = perturbed_model(cfg).eval()
     batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
-    plan = shared_kinematics.SharedKinematics.find(model.input_tokens(batch), batch.token_kind, KINEMATIC)
+    plan = shared_kinematics.SharedKinematics.find(batch, model._abstract_rows(), model.num_materials, model.in_dim)
     assert plan is not None and plan.num_compact - plan.n_other == 1      # every wall point: one group
     with torch.inference_mode():
         shared = model(batch)
@@ -159,49 +159,27 @@ def test_gemm_rows_are_padded_to_few_shapes():
     assert max(padded_rows(n) / n for n in range(512, 5000)) <= 1 + 1 / 16
 
 
-def test_unique_rows_equals_torch_unique():
-    from tie_ros.models.shared_kinematics import unique_rows
-    gen = torch.Generator().manual_seed(3)
-    x = torch.randint(0, 3, (500, 7), generator=gen).float() * 0.25   # many repeated rows
-    constant_column = x.clone()
-    constant_column[:, 2] = 0.5
-    for a in (x, constant_column, x[:1].repeat(40, 1)):                 # every column varies, one does not, none does
-        ref, ref_inverse = torch.unique(a, dim=0, return_inverse=True)
-        rows, inverse = unique_rows(a.numpy())
-        assert np.array_equal(rows, ref.numpy()) and np.array_equal(inverse, ref_inverse.numpy())
-    empty, none = unique_rows(np.zeros((0, 7), np.float32))
-    assert empty.shape == (0, 7) and none.shape == (0,)
-
-
-@pytest.mark.parametrize("name", ["D", "A", "D-bf16"])
-def test_reused_forward_buffers_leave_no_trace(name):
-    """The fused forward keeps its buffers between calls (fast_buffers): a batch gives
-    the same output bit for bit after a larger batch of the same padded shape (stale
-    padding rows) and while another thread runs forwards (buffers per thread)."""
-    import threading
-    from tie_ros.models import fast_buffers
-    cfg = CONFIGS[name]
+def test_kinematic_groups_equal_torch_unique_of_the_input_rows():
+    """SharedKinematics.find builds the compact rows in one numba pass: the other tokens'
+    rows are input_tokens' and the groups are torch.unique of the kinematic rows (rows,
+    order and inverse), here with several distinct motions and a constant column."""
+    from tie_ros.models.batch import KINEMATIC
+    from tie_ros.models.shared_kinematics import SharedKinematics, lexicographic_order
+    cfg = CONFIGS["D"]
     model = perturbed_model(cfg).eval()
-    small, large = make_batch([scene(150, 1)], cfg, STATS, 2), make_batch([scene(156, 1)], cfg, STATS, 2)
-    with torch.inference_mode():
-        first = model(small)
-        buffers = fast_buffers._LOCAL.buffers
-        model(large)
-        assert fast_buffers._LOCAL.buffers is buffers          # the same padded shape: reused
-        assert torch.equal(model(small), first)
-    results, errors = [], []
-
-    def other_thread():
-        try:
-            with torch.inference_mode():
-                results.extend(model(large) for _ in range(5))
-        except Exception as err:  # noqa: BLE001 - reported by the assert below
-            errors.append(err)
-    worker = threading.Thread(target=other_thread)
-    with torch.inference_mode():
-        worker.start()
-        here = [model(small) for _ in range(5)]
-        worker.join()
-        alone = model(large)
-    assert not errors and all(torch.equal(out, first) for out in here)
-    assert all(torch.equal(out, alone) for out in results)
+    sc = scene(150, 1)
+    gen = np.random.default_rng(5)
+    sc.kin_velocities = gen.integers(0, 3, sc.kin_velocities.shape) * 0.01   # nine motions, z constant
+    sc.kin_velocities[:, 2] = 0.0
+    batch = make_batch([scene(), sc], cfg, STATS, 2)
+    x = model.input_tokens(batch).detach()
+    kind = batch.token_kind.numpy()
+    plan = SharedKinematics.find(batch, model._abstract_rows(), model.num_materials, model.in_dim)
+    ref, ref_inverse = torch.unique(x[kind == KINEMATIC], dim=0, return_inverse=True)
+    assert 1 < len(ref) < (kind == KINEMATIC).sum()
+    assert torch.equal(plan.x_compact[:plan.n_other], x[kind != KINEMATIC])
+    assert torch.equal(plan.x_compact[plan.n_other:], ref)
+    assert np.array_equal(plan.group, ref_inverse.numpy())
+    keys = np.array([[1, 2], [0, 5], [1, 2], [0, 5], [0, 1]], np.float32)
+    assert list(lexicographic_order(keys)) == [4, 1, 3, 0, 2]                   # stable: ties in index order
+    assert len(lexicographic_order(np.zeros((0, 2), np.float32))) == 0

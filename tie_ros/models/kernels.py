@@ -428,19 +428,6 @@ if numba is not None:
                 for c in range(D):
                     store(rs_next, M + i, c, s[i, c])
 
-    @njit(cache=_CACHE, nogil=True)
-    def remap_csr(receivers, senders, new, num_nodes):
-        """(indptr over num_nodes, senders) of an edge list sorted by receiver whose node
-        indices are renumbered by `new`, a map that keeps the receivers' order."""
-        indptr = np.zeros(num_nodes + 1, np.int64)
-        out = np.empty(len(senders), np.int64)
-        for e in range(len(receivers)):
-            indptr[new[receivers[e]] + 1] += 1
-            out[e] = new[senders[e]]
-        for i in range(num_nodes):
-            indptr[i + 1] += indptr[i]
-        return indptr, out
-
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def kinematic_senders(s, rows, n_other, group, pos, b):
         """s[rows + t] = s[n_other + group[t]] + b @ pos[t]: a kinematic token's sender row

@@ -20,81 +20,63 @@ import numpy as np
 import torch
 
 from . import kernels
+from .batch import ABSTRACT, KINEMATIC
+
+try:
+    from numba import njit
+except ImportError:   # the fused path (which needs numba) is then off altogether
+    njit = None
 
 MIN_SHARED = 16   # below this many kinematic tokens sharing rows, grouping does not pay
 
 
-def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(distinct rows in lexicographic order, index of each row's distinct row): what
-    torch.unique(dim=0, return_inverse=True) gives, at a twentieth of its time here.
-    Columns equal in every row (a kinematic token's type one-hot) are left out of the
-    sort: they cannot change the order."""
-    if len(a) == 0:
-        return a[:0], np.zeros(0, np.int64)
-    keys = a[:, np.flatnonzero((a != a[0]).any(axis=0))]
-    if keys.shape[1] == 0:
-        return a[:1].copy(), np.zeros(len(a), np.int64)
-    order = np.lexsort(keys.T[::-1])
-    ranked = keys[order]
-    first = np.empty(len(a), bool)
-    first[0] = True
-    np.any(ranked[1:] != ranked[:-1], axis=1, out=first[1:])
-    inverse = np.empty(len(a), np.int64)
-    inverse[order] = np.cumsum(first) - 1
-    return a[order[first]], inverse
-
-
 class SharedKinematics:
-    def __init__(self, x: torch.Tensor, kind: np.ndarray, kinematic_kind: int):
-        is_kin = kind == kinematic_kind
-        self.kinematic, self.other = np.flatnonzero(is_kin), np.flatnonzero(~is_kin)   # token indices
-        self.n_other = len(self.other)
-        xn = x.detach().numpy()
-        unique, self.group = unique_rows(xn[self.kinematic])
-        self.x_compact = torch.from_numpy(np.concatenate([xn[self.other], unique]))
-        self.rows = 0          # set by place()
-        self.pos_kin = None    # (K, 3) float32 positions of the kinematic tokens, set by place()
+    """The compact token rows of one batch and how the kinematic tokens map onto them
+    (built by find, from the batch, in one numba pass: the input rows of TIE.input_tokens
+    for the other tokens and one per distinct kinematic row)."""
+
+    def __init__(self, x_compact: np.ndarray, pos_compact: np.ndarray, pos_kin: np.ndarray, group: np.ndarray,
+                 new_index: np.ndarray, n_other: int):
+        self.x_compact = torch.from_numpy(x_compact)
+        self._pos_compact = pos_compact
+        self.pos_kin = pos_kin        # (K, 3) float32 positions of the kinematic tokens
+        self.group = group            # (K,) each kinematic token's group, in lexicographic order of the rows
+        self._new = new_index         # token -> compact row, or -(t + 1) for kinematic token t
+        self.n_other = n_other
+        self.rows = 0                 # set by place()
 
     @classmethod
-    def find(cls, x, kind, kinematic_kind: int):
-        """The grouping, or None when it would save fewer than MIN_SHARED rows."""
-        kind = kind.numpy() if isinstance(kind, torch.Tensor) else np.asarray(kind)
-        k = int(np.count_nonzero(kind == kinematic_kind))
-        if k < MIN_SHARED:
+    def find(cls, batch, abstract_rows: np.ndarray, num_materials: int, in_dim: int):
+        """The grouping of a translation-invariant model's tokens (abstract_rows: each
+        material's abstract token input, (materials, in_dim)), or None when it would save
+        fewer than MIN_SHARED rows."""
+        if njit is None:
             return None
-        plan = cls(x, kind, kinematic_kind)
-        return plan if k - len(plan.x_compact) + plan.n_other >= MIN_SHARED else None
+        out = _compact_tokens(batch.velocity_history.numpy(), batch.token_type.numpy(), batch.token_kind.numpy(),
+                              batch.rel_positions.numpy(), abstract_rows, num_materials, in_dim, MIN_SHARED)
+        return None if out is None else cls(*out)
 
     @property
     def num_kinematic(self) -> int:
-        return len(self.kinematic)
+        return len(self.group)
 
     @property
     def num_compact(self) -> int:
-        return len(self.x_compact)
+        return len(self._pos_compact)
 
-    def place(self, rows: int, pos: torch.Tensor, receivers, senders):
+    def place(self, rows: int, receivers, senders):
         """Fix the padded compact row count; -> (compact positions, CSR row pointers and
         senders re-indexed into the buffer layout, node count). Receivers are never
         kinematic, and the other tokens keep their order, so the receivers stay sorted."""
         self.rows = rows
-        pos = pos.numpy()
-        self.pos_kin = pos[self.kinematic]            # a gather: contiguous
-        new = np.empty(len(pos), np.int64)
-        new[self.other] = np.arange(self.n_other)
-        new[self.kinematic] = rows + np.arange(len(self.kinematic))
-        pos_c = np.zeros((self.num_compact, 3), np.float32)
-        pos_c[:self.n_other] = pos[self.other]
-        nodes = rows + len(self.kinematic)
-        indptr, send = kernels.remap_csr(receivers.numpy(), senders.numpy(), new, nodes)
-        return torch.from_numpy(pos_c), indptr, send, nodes
+        nodes = rows + self.num_kinematic
+        indptr, send = _remap_edges(receivers.numpy(), senders.numpy(), self._new, rows, nodes)
+        return torch.from_numpy(self._pos_compact), indptr, send, nodes
 
     def output_rows(self, token_mask: torch.Tensor):
         """Compact rows of the tokens in `token_mask` (never kinematic ones), in batch
         order: a slice when they are the first rows (one scene's particles), else indices."""
-        rank = np.full(len(token_mask), -1, np.int64)
-        rank[self.other] = np.arange(self.n_other)
-        rows = rank[token_mask.numpy()]
+        rows = self._new[token_mask.numpy()]
         if len(rows) and rows[0] == 0 and rows[-1] == len(rows) - 1:   # increasing: then contiguous
             return slice(0, len(rows))
         return torch.from_numpy(rows)
@@ -117,8 +99,113 @@ class SharedKinematics:
         pkv = (torch.from_numpy(self.pos_kin) @ w_pkv.T).numpy()
         outs = []
         for a, shift in ((k, pkv[:, :D]), (v, pkv[:, D:])):
-            out = np.empty((self.rows + len(self.kinematic), D), np.float32)
+            out = np.empty((self.rows + self.num_kinematic, D), np.float32)
             out[:self.rows] = a
             out[self.rows:] = self._rows_of(a) - shift
             outs.append(out)
         return outs
+
+
+if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _row_less(keys, a, b):
+        for c in range(keys.shape[1]):
+            if keys[a, c] != keys[b, c]:
+                return keys[a, c] < keys[b, c]
+        return False
+
+    @njit(cache=True, nogil=True)
+    def lexicographic_order(keys):
+        """Row indices of keys (n, c) in lexicographic order of the rows, ties in index
+        order (a stable bottom-up merge sort)."""
+        n = len(keys)
+        order, spare = np.arange(n), np.empty(n, np.int64)
+        width = 1
+        while width < n:
+            for lo in range(0, n, 2 * width):
+                mid, hi = min(lo + width, n), min(lo + 2 * width, n)
+                i, j = lo, mid
+                for k in range(lo, hi):
+                    if j < hi and (i >= mid or _row_less(keys, order[j], order[i])):
+                        spare[k] = order[j]
+                        j += 1
+                    else:
+                        spare[k] = order[i]
+                        i += 1
+            order, spare = spare, order
+            width *= 2
+        return order
+
+    @njit(cache=True, nogil=True)
+    def _compact_tokens(vel, ttype, tkind, rel, abstract_rows, num_materials, in_dim, min_shared):
+        """TIE.input_tokens of a translation-invariant model for the non-kinematic tokens,
+        one row per distinct kinematic row (their one-hot is the same: the history decides),
+        positions, and the token -> compact row map; None when fewer than min_shared rows
+        would be saved."""
+        H, M = vel.shape[0], vel.shape[1]
+        K = 0
+        for i in range(M):
+            K += tkind[i] == KINEMATIC
+        if K < min_shared:
+            return None
+        kin = np.empty(K, np.int64)
+        keys = np.empty((K, 3 * H), np.float32)
+        t = 0
+        for i in range(M):
+            if tkind[i] == KINEMATIC:
+                kin[t] = i
+                for h in range(H):
+                    for c in range(3):
+                        keys[t, 3 * h + c] = vel[h, i, c]
+                t += 1
+        order = lexicographic_order(keys)
+        group, first = np.empty(K, np.int64), np.empty(K, np.int64)
+        G = 0
+        for a in range(K):
+            if a == 0 or _row_less(keys, order[a - 1], order[a]):
+                first[G] = order[a]
+                G += 1
+            group[order[a]] = G - 1
+        if K - G < min_shared:
+            return None
+        n_other = M - K
+        types = num_materials + 1
+        x = np.zeros((n_other + G, in_dim), np.float32)
+        pos = np.zeros((n_other + G, 3), np.float32)
+        pos_kin = np.empty((K, 3), np.float32)
+        new = np.empty(M, np.int64)
+        r = 0
+        for i in range(M):
+            if tkind[i] == KINEMATIC:
+                continue
+            if tkind[i] == ABSTRACT:
+                x[r] = abstract_rows[ttype[i]]
+            else:
+                x[r, min(ttype[i], num_materials)] = 1.0
+                for h in range(H):
+                    for c in range(3):
+                        x[r, types + 3 * h + c] = vel[h, i, c]
+            pos[r] = rel[i]
+            new[i] = r
+            r += 1
+        for t in range(K):
+            new[kin[t]] = -(t + 1)
+            pos_kin[t] = rel[kin[t]]
+        for g in range(G):
+            x[n_other + g, num_materials] = 1.0
+            x[n_other + g, types:types + 3 * H] = keys[first[g]]
+        return x, pos, pos_kin, group, new, n_other
+
+    @njit(cache=True, nogil=True)
+    def _remap_edges(receivers, senders, new, rows, num_nodes):
+        """(indptr over num_nodes, senders) of a receiver-sorted edge list renumbered into
+        the buffer layout: token i -> new[i], kinematic token t (new = -(t + 1)) -> rows + t."""
+        indptr = np.zeros(num_nodes + 1, np.int64)
+        out = np.empty(len(senders), np.int64)
+        for e in range(len(receivers)):
+            indptr[new[receivers[e]] + 1] += 1
+            j = new[senders[e]]
+            out[e] = j if j >= 0 else rows - j - 1
+        for i in range(num_nodes):
+            indptr[i + 1] += indptr[i]
+        return indptr, out

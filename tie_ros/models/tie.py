@@ -252,11 +252,11 @@ class TIE(nn.Module):
 
     def _forward_fast(self, batch: StepBatch) -> torch.Tensor:
         """Inference through the fused blocks (CPU kernels); -> head output (num_dynamic, 3)."""
-        x, pos = self.input_tokens(batch), batch.rel_positions
         recv, send = batch.receivers, batch.senders
-        shared = (SharedKinematics.find(x, batch.token_kind, KINEMATIC)
+        shared = (SharedKinematics.find(batch, self._abstract_rows(), self.num_materials, self.in_dim)
                   if self.cfg.translation_invariant and not self.cfg.rs_layernorm else None)
         if shared is None:
+            x, pos = self.input_tokens(batch), batch.rel_positions
             M = x.shape[0]
             # GEMM rows padded to a few bucket sizes: oneDNN builds a bf16 GEMM per new
             # shape (~1 ms each), and the token count changes every step
@@ -266,11 +266,24 @@ class TIE(nn.Module):
         else:   # kinematic tokens with one input row run once (shared_kinematics)
             x, M = shared.x_compact, shared.num_compact
             Mp = padded_rows(M)
-            pos, indptr, send, nodes = shared.place(Mp, pos, recv, send)
+            pos, indptr, send, nodes = shared.place(Mp, recv, send)
             graph = kernels.CsrGraph(None, send, nodes, rows=Mp, indptr=indptr)
             out_rows = shared.output_rows(batch.dynamic)
         buf = self._blocks_fast(x, pos, graph, M, Mp, shared)
         return self.head(buf.v[:M][out_rows]).float()
+
+    def _abstract_rows(self) -> np.ndarray:
+        """Each material's abstract token input row (materials, in_dim), float32, cached;
+        no rows without abstract particles."""
+        if not self.cfg.abstract_particles:
+            return np.zeros((0, self.in_dim), np.float32)
+        params = [self.abstract[material_key(m)] for m in self.materials]
+        key = tuple(_version(p) for p in params)
+        cache = getattr(self, "_abstract_cache", None)
+        if cache is None or cache[0] != key:
+            cache = (key, torch.stack(params).detach().float().numpy().copy())
+            object.__setattr__(self, "_abstract_cache", cache)
+        return cache[1]
 
     def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared):
         """-> this thread's reused forward buffers (fast_buffers) after the blocks, v and
