@@ -135,19 +135,30 @@ def test_abstract_and_kinematic_connectivity():
     assert b.dynamic.sum() == N and torch.all(b.dynamic[:N])
 
 
-def test_edge_list_sorted_and_merge_equals_numpy_sort(monkeypatch):
-    """make_batch's numba merge of the sorted edge groups lists exactly the edges, in
-    exactly the order, of concatenating the groups and sorting them by (receiver, sender)."""
+def test_scene_tokens_in_numba_equal_the_numpy_reference(monkeypatch):
+    """make_batch's one-pass numba assembly of a scene (tokens, z-scoring, centroids, the
+    merge of the sorted edge groups) gives exactly what the numpy reference does (edge
+    groups concatenated and sorted by (receiver, sender)), field by field; kinematic
+    points no particle reaches are dropped, with and without abstract tokens."""
     import tie_ros.models.batch as batch_module
-    cfg = ModelConfig(**SMALL)
-    scenes = [scene(n=5, seed=1), scene(n=3, seed=2, kin=False), scene(n=4, seed=3, materials=(1, 1))]
-    merged = make_batch(scenes, cfg, STATS, len(MATERIALS))
-    key = merged.receivers * merged.num_tokens + merged.senders
-    assert torch.all(key[1:] > key[:-1])           # sorted by receiver, then sender; no duplicates
-    monkeypatch.setattr(batch_module, "_merge_scene_edges", None)
-    sorted_ = make_batch(scenes, cfg, STATS, len(MATERIALS))
-    assert torch.equal(merged.receivers, sorted_.receivers) and torch.equal(merged.senders, sorted_.senders)
-    assert torch.equal(merged.positions, sorted_.positions)
+    far = scene(n=5, seed=1)
+    far.kin_positions = np.concatenate([far.kin_positions, [[5.0, 5.0, 5.0]], far.kin_positions[:3] - [0, 0, 1.0]])
+    far.kin_velocities = np.concatenate([far.kin_velocities, np.ones((4, 3))])
+    scenes = [far, scene(n=3, seed=2, kin=False), scene(n=4, seed=3, materials=(1, 1))]
+    for cfg in (ModelConfig(**SMALL), ModelConfig(**SMALL, abstract_particles=False)):
+        fast = make_batch(scenes, cfg, STATS, len(MATERIALS))
+        key = fast.receivers * fast.num_tokens + fast.senders
+        assert torch.all(key[1:] > key[:-1])           # sorted by receiver, then sender; no duplicates
+        given = sum(len(sc.kin_positions) for sc in scenes if sc.kin_positions is not None)
+        assert 0 < (fast.token_kind == KINEMATIC).sum() <= given - 4      # the far points are dropped
+        with monkeypatch.context() as m:
+            m.setattr(batch_module, "scene_tokens", batch_module._scene_tokens_numpy)
+            ref = make_batch(scenes, cfg, STATS, len(MATERIALS))
+        for name, value in vars(ref).items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(getattr(fast, name), value), name
+        one = make_batch(scenes[:1], cfg, STATS, len(MATERIALS))     # one scene: no concatenation
+        assert torch.equal(one.receivers, fast.receivers[:len(one.receivers)])
 
 
 def test_batched_scenes_do_not_interact():

@@ -122,6 +122,121 @@ else:
     _merge_scene_edges = None
 
 
+def _scene_tokens_numpy(p, vh, mat, kp, kv, r_dd, s_dd, r_dk, s_dk, num_materials: int, abstract: bool,
+                        vm, inv_vs, R: float):
+    """One scene's token arrays (positions, (p - centroid) / R, z-scored velocity
+    history, type, kind) and its sorted edge list: kinematic points are kept only where
+    an edge uses them; abstract tokens, one per material present, sit at its centroid."""
+    N, H = len(p), len(vh)
+    used = np.zeros(len(kp), bool)
+    used[s_dk] = True
+    used = np.flatnonzero(used)
+    remap = np.full(len(kp), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    kp, kv = kp[used], kv[used]
+    K = len(kp)
+    tpos = [p, kp]
+    ttype = [mat, np.full(K, num_materials, dtype=np.int64)]
+    tkind = [np.zeros(N, np.int64), np.ones(K, np.int64)]
+    A, slot = 0, np.zeros(N, np.int64)
+    if abstract and N:
+        counts = np.bincount(mat, minlength=num_materials)
+        present = np.flatnonzero(counts)
+        A = len(present)
+        slot = np.searchsorted(present, mat)       # abstract slot of each particle
+        cent = np.stack([np.bincount(slot, weights=p[:, c], minlength=A) for c in range(3)], 1)
+        tpos.append(cent / counts[present, None])
+        ttype.append(present.astype(np.int64))
+        tkind.append(np.full(A, ABSTRACT, np.int64))
+    r, s = _scene_edges_sorted(r_dd, s_dd, r_dk, N + remap[s_dk], slot, N, A, N + K)
+    tpos = np.concatenate(tpos)
+    M = len(tpos)
+    centre = p.sum(0) / N if N else np.zeros(3)
+    vel = np.empty((H, M, 3))
+    vel[:, :N] = vh
+    vel[:, N:N + K] = kv[None]
+    vel[:, N + K:] = 0.0
+    vel[:, :N + K] = (vel[:, :N + K] - vm) * inv_vs
+    return tpos, (tpos - centre) / R, vel, np.concatenate(ttype), np.concatenate(tkind), r, s
+
+
+if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _scene_tokens(p, vh, mat, kp, kv, r_dd, s_dd, r_dk, s_dk, num_materials, abstract, vm, inv_vs, R):
+        """_scene_tokens_numpy in one pass (the same arithmetic, in the same order)."""
+        N, H, K0 = len(p), vh.shape[0], len(kp)
+        remap = np.full(K0, -1, np.int64)
+        for e in range(len(s_dk)):
+            remap[s_dk[e]] = 0
+        K = 0
+        for j in range(K0):
+            if remap[j] == 0:
+                remap[j] = K
+                K += 1
+        slot = np.zeros(N, np.int64)
+        A = 0
+        present = np.empty(num_materials, np.int64)
+        counts = np.zeros(num_materials, np.int64)
+        if abstract and N:
+            for i in range(N):
+                counts[mat[i]] += 1
+            index = np.full(num_materials, -1, np.int64)
+            for m in range(num_materials):
+                if counts[m]:
+                    index[m] = A
+                    present[A] = m
+                    A += 1
+            for i in range(N):
+                slot[i] = index[mat[i]]
+        M = N + K + A
+        tpos = np.zeros((M, 3))
+        ttype = np.empty(M, np.int64)
+        tkind = np.empty(M, np.int64)
+        centre = np.zeros(3)
+        for i in range(N):
+            for c in range(3):
+                tpos[i, c] = p[i, c]
+                centre[c] += p[i, c]
+            ttype[i], tkind[i] = mat[i], DYNAMIC
+        if N:
+            centre /= N
+        for j in range(K0):
+            if remap[j] >= 0:
+                t = N + remap[j]
+                tpos[t] = kp[j]
+                ttype[t], tkind[t] = num_materials, KINEMATIC
+        for i in range(N):
+            if A:
+                for c in range(3):
+                    tpos[N + K + slot[i], c] += p[i, c]
+        for a in range(A):
+            for c in range(3):
+                tpos[N + K + a, c] /= counts[present[a]]
+            ttype[N + K + a], tkind[N + K + a] = present[a], ABSTRACT
+        rel = np.empty((M, 3))
+        for i in range(M):
+            for c in range(3):
+                rel[i, c] = (tpos[i, c] - centre[c]) / R
+        vel = np.zeros((H, M, 3))
+        for h in range(H):
+            for i in range(N):
+                for c in range(3):
+                    vel[h, i, c] = (vh[h, i, c] - vm[c]) * inv_vs[c]
+            for j in range(K0):
+                if remap[j] >= 0:
+                    for c in range(3):
+                        vel[h, N + remap[j], c] = (kv[j, c] - vm[c]) * inv_vs[c]
+        s_kin = np.empty(len(s_dk), np.int64)
+        for e in range(len(s_dk)):
+            s_kin[e] = N + remap[s_dk[e]]
+        r, s = _merge_scene_edges(r_dd, s_dd, r_dk, s_kin, slot, N, A, N + K)
+        return tpos, rel, vel, ttype, tkind, r, s
+
+    scene_tokens = _scene_tokens
+else:
+    scene_tokens = _scene_tokens_numpy
+
+
 def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
                num_materials: int) -> StepBatch:
     """Normalise, build the radius graph and abstract tokens for a list of scenes."""
@@ -151,68 +266,38 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
             r_dk, s_dk = (np.asarray(a, dtype=np.int64) for a in sc.kin_edges[1:])
         else:
             r_dk, s_dk = (t.numpy() for t in radius_graph_bipartite(p, kp, R, cfg.max_neighbours))
-        used = np.zeros(len(kp), bool)
-        used[s_dk] = True
-        used = np.flatnonzero(used)
-        remap = np.full(len(kp), -1, dtype=np.int64)
-        remap[used] = np.arange(len(used))
-        kp, kv = kp[used], kv[used]
-        K = len(kp)
-        tpos = [p, kp]
-        ttype = [mat, np.full(K, num_materials, dtype=np.int64)]
-        tkind = [np.zeros(N, np.int64), np.ones(K, np.int64)]
-        # abstract tokens: one per material present, at its particles' centroid
-        A, slot = 0, np.zeros(N, np.int64)
-        if cfg.uses_abstract and N:
-            counts = np.bincount(mat, minlength=num_materials)
-            present = np.flatnonzero(counts)
-            A = len(present)
-            slot = np.searchsorted(present, mat)       # abstract slot of each particle
-            cent = np.stack([np.bincount(slot, weights=p[:, c], minlength=A) for c in range(3)], 1)
-            tpos.append(cent / counts[present, None])
-            ttype.append(present.astype(np.int64))
-            tkind.append(np.full(A, ABSTRACT, np.int64))
-        merge = _merge_scene_edges if _merge_scene_edges is not None else _scene_edges_sorted
-        r, s = merge(r_dd.numpy(), s_dd.numpy(), r_dk, N + remap[s_dk], slot, N, A, N + K)
-        tpos = np.concatenate(tpos)
+        tpos, rel, vel, ttype, tkind, r, s = scene_tokens(p, vh, mat, kp, kv, r_dd.numpy(), s_dd.numpy(), r_dk, s_dk,
+                                                          num_materials, cfg.uses_abstract, vm, 1.0 / vs, R)
         M = len(tpos)
-        centre = p.mean(0) if N else np.zeros(3)
-        vel = np.empty((H, M, 3))
-        vel[:, :N] = vh
-        vel[:, N:N + K] = kv[None]
-        vel[:, N + K:] = 0.0
-        # z-scored through flat rows (numpy broadcasts over a last axis of 3 slowly)
-        flat = vel.reshape(H, -1)[:, :3 * (N + K)]
-        flat -= np.tile(vm, N + K)
-        flat *= np.tile(1.0 / vs, N + K)
         pos_l.append(tpos)
-        rel_l.append((tpos - centre) / R)
+        rel_l.append(rel)
         vh_l.append(vel)
-        type_l += ttype
-        kind_l += tkind
+        type_l.append(ttype)
+        kind_l.append(tkind)
         scene_l.append(np.full(M, b, np.int64))
-        recv_l.append(r + offset)    # scenes follow each other: the whole list stays sorted
-        send_l.append(s + offset)
+        recv_l.append(r + offset if offset else r)    # scenes follow each other: the whole list stays sorted
+        send_l.append(s + offset if offset else s)
         cur_l.append(vh[-1])
         offset += M
     recv = recv_l[0] if len(recv_l) == 1 else np.concatenate(recv_l)
     send = send_l[0] if len(send_l) == 1 else np.concatenate(send_l)
-    kind = np.concatenate(kind_l)
-    pos = np.concatenate(pos_l)
+    one = (lambda parts, axis=0: parts[0]) if len(scenes) == 1 else np.concatenate  # noqa: E731
+    kind = one(kind_l)
+    pos = one(pos_l)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
     i64 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64))
     return StepBatch(
         positions=f32(pos),
-        rel_positions=f32(np.concatenate(rel_l)),
+        rel_positions=f32(one(rel_l)),
         positions_z=f32((pos - pm) / ps),
-        velocity_history=f32(np.concatenate(vh_l, axis=1)),
-        token_type=i64(np.concatenate(type_l)),
+        velocity_history=f32(one(vh_l, axis=1)),
+        token_type=i64(one(type_l)),
         token_kind=i64(kind),
-        scene=i64(np.concatenate(scene_l)),
+        scene=i64(one(scene_l)),
         dynamic=torch.from_numpy(kind == DYNAMIC),
         receivers=i64(recv),
         senders=i64(send),
-        current_velocity=f32(np.concatenate(cur_l)),
+        current_velocity=f32(one(cur_l)),
         num_scenes=len(scenes),
     )
 
