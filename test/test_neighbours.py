@@ -112,6 +112,9 @@ def test_kinematic_near_edges_equal_the_bipartite_search():
     ref_r, ref_s = radius_graph_bipartite(positions, kin_pos, 0.04)
     assert np.array_equal(edges[1], ref_r.numpy()) and np.array_equal(edges[2], ref_s.numpy())
     assert np.array_equal(np.unique(edges[2]), np.arange(len(kin_pos)))   # every kept token has an edge
+    now, nxt = geometry.points(identity, gripper), geometry.points(identity, moved)
+    near = (((now[:, None] - positions[None]) ** 2).sum(2) <= 0.04 ** 2).any(1)   # brute force
+    assert np.array_equal(kin_pos, now[near]) and np.array_equal(kin_vel, (nxt[near] - now[near]) / 0.01)
     cfg = ModelConfig(radius=0.04, hidden=32, heads=4, ffn=32, history=2)
     stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
     stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})

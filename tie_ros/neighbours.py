@@ -142,11 +142,36 @@ def grid_neighbours(recv: np.ndarray, send: np.ndarray, radius: float, skip_self
     return _grid_csr(recv, send, float(radius), grid[0], grid[1], skip_self)
 
 
-def transposed_edges(indptr: np.ndarray, senders: np.ndarray, num_senders: int):
-    """The edges of a grid_neighbours CSR (so numba is there) reversed: (receivers,
-    senders) with the old senders as receivers and the old rows' ranks among the rows
-    with entries as senders, sorted, as radius_graph_bipartite lists them."""
-    return _from_csr(*_transpose_csr(indptr, senders, num_senders, np.diff(indptr) > 0))
+def near_points(indptr: np.ndarray, senders: np.ndarray, now: np.ndarray, nxt: np.ndarray, dt: float,
+                num_senders: int):
+    """From a grid_neighbours CSR of point -> particles (so numba is there): the points
+    with a particle within reach, their velocity (nxt - now) / dt, and the edges
+    reversed, (particle receivers, sender points numbered among the near ones), sorted
+    as radius_graph_bipartite lists them."""
+    return _near_points(indptr, senders, now, nxt, float(dt), num_senders)
+
+
+if njit is not None:
+    @njit(cache=True, nogil=True)
+    def _near_points(indptr, senders, now, nxt, dt, num_senders):
+        keep = np.empty(len(indptr) - 1, np.bool_)
+        K = 0
+        for i in range(len(indptr) - 1):
+            keep[i] = indptr[i + 1] > indptr[i]
+            K += keep[i]
+        pos, vel = np.empty((K, 3)), np.empty((K, 3))
+        k = 0
+        for i in range(len(keep)):
+            if keep[i]:
+                for c in range(3):
+                    pos[k, c] = now[i, c]
+                    vel[k, c] = (nxt[i, c] - now[i, c]) / dt
+                k += 1
+        out_ptr, cols = _transpose_csr(indptr, senders, num_senders, keep)
+        rows = np.empty(len(cols), np.int64)
+        for r in range(num_senders):
+            rows[out_ptr[r]:out_ptr[r + 1]] = r
+        return pos, vel, rows, cols
 
 
 def _from_csr(indptr: np.ndarray, senders: np.ndarray):

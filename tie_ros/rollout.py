@@ -17,7 +17,7 @@ import torch
 from tie_ros.episode import BoxShape, Episode
 from tie_ros.kinematics import compose, sample_box_surface, transform_points
 from tie_ros.models import SceneInput, denormalise, make_batch
-from tie_ros.neighbours import grid_neighbours, transposed_edges
+from tie_ros.neighbours import grid_neighbours, near_points
 from tie_ros.rigid import project_rigid
 
 
@@ -94,15 +94,13 @@ def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next
     nxt = geometry.points(container_next, grippers_next)
     particles = np.ascontiguousarray(state.positions, dtype=np.float64)
     csr = grid_neighbours(now, particles, radius)
-    edges = None
     if csr is not None:
-        near = np.diff(csr[0]) > 0
-        edges = (float(radius),) + tuple(t.numpy() for t in transposed_edges(*csr, len(particles)))
-    else:
-        from scipy.spatial import cKDTree
-        distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
-        near = np.isfinite(distance)
-    return now[near], (nxt[near] - now[near]) / dt, edges
+        kin_pos, kin_vel, receivers, senders = near_points(*csr, now, nxt, dt, len(particles))
+        return kin_pos, kin_vel, (float(radius), receivers, senders)
+    from scipy.spatial import cKDTree
+    distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
+    near = np.isfinite(distance)
+    return now[near], (nxt[near] - now[near]) / dt, None
 
 
 @dataclass
