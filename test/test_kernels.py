@@ -159,6 +159,40 @@ def test_gemm_rows_are_padded_to_few_shapes():
     assert max(padded_rows(n) / n for n in range(512, 5000)) <= 1 + 1 / 16
 
 
+@pytest.mark.parametrize("name", ["D", "A", "D-bf16"])
+def test_reused_forward_buffers_leave_no_trace(name):
+    """The fused forward keeps its buffers between calls (fast_buffers): a batch gives
+    the same output bit for bit after a larger batch of the same padded shape (stale
+    padding rows) and while another thread runs forwards (buffers per thread)."""
+    import threading
+    from tie_ros.models import fast_buffers
+    cfg = CONFIGS[name]
+    model = perturbed_model(cfg).eval()
+    small, large = make_batch([scene(150, 1)], cfg, STATS, 2), make_batch([scene(156, 1)], cfg, STATS, 2)
+    with torch.inference_mode():
+        first = model(small)
+        buffers = fast_buffers._LOCAL.buffers
+        model(large)
+        assert fast_buffers._LOCAL.buffers is buffers          # the same padded shape: reused
+        assert torch.equal(model(small), first)
+    results, errors = [], []
+
+    def other_thread():
+        try:
+            with torch.inference_mode():
+                results.extend(model(large) for _ in range(5))
+        except Exception as err:  # noqa: BLE001 - reported by the assert below
+            errors.append(err)
+    worker = threading.Thread(target=other_thread)
+    with torch.inference_mode():
+        worker.start()
+        here = [model(small) for _ in range(5)]
+        worker.join()
+        alone = model(large)
+    assert not errors and all(torch.equal(out, first) for out in here)
+    assert all(torch.equal(out, alone) for out in results)
+
+
 def test_kinematic_groups_equal_torch_unique_of_the_input_rows():
     """SharedKinematics.find builds the compact rows in one numba pass: the other tokens'
     rows are input_tokens' and the groups are torch.unique of the kinematic rows (rows,
