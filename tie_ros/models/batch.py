@@ -118,8 +118,6 @@ if njit is not None:
                 recv[j], send[j] = first_abstract + slot[i], i
                 start[slot[i]] += 1
         return recv, send
-else:
-    _merge_scene_edges = None
 
 
 def _scene_tokens_numpy(p, vh, mat, kp, kv, r_dd, s_dd, r_dk, s_dk, num_materials: int, abstract: bool,
@@ -205,8 +203,8 @@ if njit is not None:
                 t = N + remap[j]
                 tpos[t] = kp[j]
                 ttype[t], tkind[t] = num_materials, KINEMATIC
-        for i in range(N):
-            if A:
+        if A:
+            for i in range(N):
                 for c in range(3):
                     tpos[N + K + slot[i], c] += p[i, c]
         for a in range(A):
