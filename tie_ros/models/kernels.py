@@ -606,17 +606,22 @@ def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray,
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel signature the models use:
-    each attention kind, float32 and bfloat16 GEMM operands."""
+    each attention kind, float32 and bfloat16 GEMM operands, with and without a resting
+    wall whose points share rows (shared_kinematics)."""
     from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
     rng = np.random.default_rng(0)
     scene = SceneInput(rng.uniform(0, 0.1, (20, 3)), rng.normal(0, 0.1, (3, 20, 3)), np.zeros(20, np.int64))
+    wall = np.stack(np.meshgrid(np.linspace(0, 0.1, 6), np.linspace(0, 0.1, 6), [-0.01]), -1).reshape(-1, 3)
+    walled = SceneInput(scene.positions, scene.velocity_history, scene.material, wall, np.zeros_like(wall))
     stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
     stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
     for attention in ("tie", "implicit", "transformer"):
         for bf16 in (False, True):
             cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention, bf16=bf16)
+            model = build_model(cfg, ["m"]).eval()
             with torch.inference_mode():
-                build_model(cfg, ["m"]).eval()(make_batch([scene], cfg, stats, 1))
+                for sc in (scene, walled):
+                    model(make_batch([sc], cfg, stats, 1))
 
 
 class _Attention(torch.autograd.Function):
