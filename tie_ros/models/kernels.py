@@ -168,8 +168,8 @@ if numba is not None:
         return np.float32(1.0) / den
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
-    def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, lanes, rows):
-        """Per receiver: every edge's q.s_j and r.s_j for all heads (simd.head_dots), the
+    def _implicit_csr(q, r, s, ms, ss, indptr, senders, normalise, eps, out, lanes, pack, units, rows):
+        """Per receiver: every edge's q.s_j and r.s_j for all heads (simd.edge_dots), the
         logits with the normalisation and the softmax one vector of heads per edge
         (simd.edge_logits, edge_softmax), then the weighted sum of the senders' rows.
         q, r, s (M, d, H) heads channel-major; ms, ss (M, H) sender means / sums of
@@ -191,8 +191,7 @@ if numba is not None:
                 continue
             io = i * d * H
             simd.receiver_sums(lanes, q, r, io, d, rec, mean_scale)
-            for e in range(n):
-                simd.head_dots(lanes, q, io, r, io, s, senders[lo + e] * d * H, d, qs, rs, e * H, 1)
+            simd.edge_dots(lanes, pack, units, q, r, io, s, senders, lo, n, qs, rs)
             simd.edge_logits(lanes, qs, rs, ms, ss, senders, lo, n, rec, mode, inv_d, eps, np.float32(1.0 / math.sqrt(d)))
             simd.edge_softmax(lanes, qs, rs, ms, senders, lo, n, rec, normalise)
             simd.head_weighted_sum(lanes, qs, s, senders, lo, n, d, acc)
@@ -588,6 +587,14 @@ def _attend(kind: str, arrays, g: CsrGraph, eps: float) -> torch.Tensor:
     return torch.from_numpy(out).view(M, d, H).transpose(1, 2).contiguous()
 
 
+def edge_vectors(d: int, heads: int) -> tuple[tuple, tuple]:
+    """(pack, units) for simd.edge_dots: the channels per vector of the other passes
+    (simd.packing) when they divide d, else one; d / pack vectors per row."""
+    pack = simd.packing(heads)
+    pack = pack if d % pack == 0 else 1
+    return (0,) * pack, (0,) * (d // pack)
+
+
 def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray, extra=None) -> None:
     """numpy (M, d, H) float32 inputs (heads channel-major); writes (M, d*H) `out` in that
     channel order (float32, or uint16 = bfloat16). transformer: `extra` (M, d, H) is
@@ -601,7 +608,7 @@ def attention_into(kind: str, q, x, y, g: CsrGraph, eps: float, out: np.ndarray,
     ms, ss = np.empty((M, H), np.float32), np.empty((M, H), np.float32)
     run_rows(_sender_stats, g.sender_slices, y, ms, ss, lanes)
     run_rows(_implicit_csr, g.edge_slices, q, x, y, ms, ss, g.indptr, g.senders, kind == "tie",
-             np.float32(eps), out, lanes)
+             np.float32(eps), out, lanes, *edge_vectors(q.shape[1], H))
 
 
 def warm_up() -> None:

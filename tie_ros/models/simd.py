@@ -60,7 +60,7 @@ def _vcall(builder, name: str, width: int, *args):
     return builder.call(fn, list(args), fastmath=_FAST)
 
 
-def _packing(heads: int) -> int:
+def packing(heads: int) -> int:
     """Channels per vector: 8 lanes where the head count divides 8."""
     return 8 // heads if heads < 8 and 8 % heads == 0 else 1
 
@@ -113,7 +113,7 @@ def _dots_codegen(width: int, queries: int):
         x, xo, d = _data(context, builder, tys[p], args[p]), args[p + 1], args[p + 2]
         outs = [_data(context, builder, tys[p + 3 + k], args[p + 3 + k]) for k in range(queries)]
         oo, ostride = args[p + 3 + queries], args[p + 4 + queries]
-        pack = _packing(width)
+        pack = packing(width)
         accs = {w: [cgutils.alloca_once_value(builder, _const(0.0, w)) for _ in range(queries)]
                 for w in {width, width * pack}}
 
@@ -151,6 +151,70 @@ def head_dots(typingctx, lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostrid
     return types.void(lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostride), _dots_codegen(lanes.count, 2)
 
 
+def _pair_fold(builder, x, y, heads: int, blocks: int):
+    """Two vectors of `blocks` blocks of H lanes -> one whose first half holds x's
+    neighbouring block pairs summed, the second half y's (one level of a transposed fold)."""
+    lanes = lambda vec, picks: [vec * blocks * heads + b * heads + h for b in picks for h in range(heads)]  # noqa: E731
+    even, odd = range(0, blocks, 2), range(1, blocks, 2)
+    mask = lambda picks: ir.Constant(ir.VectorType(ir.IntType(32), blocks * heads),  # noqa: E731
+                                     lanes(0, picks) + lanes(1, picks))
+    return builder.fadd(builder.shuffle_vector(x, y, mask(even)), builder.shuffle_vector(x, y, mask(odd)), flags=_FAST)
+
+
+@intrinsic
+def edge_dots(typingctx, lanes, pack, units, q, r, io, s, senders, lo, n, qs, rs):
+    """qs[e H + h] = q_i . s_j and rs[e H + h] = r_i . s_j per head h for the receiver's n
+    edges e (j = senders[lo + e]); q_i, r_i are the rows at offset io, d = P U channels
+    (P = len(pack) channels per vector, U = len(units) vectors per row). The receiver's
+    rows stay in registers, and P edges' sums are folded together into one vector of
+    their heads (log2 P shuffle levels instead of P - 1 per edge)."""
+    if not (isinstance(lanes, types.UniTuple) and isinstance(pack, types.UniTuple) and isinstance(units, types.UniTuple)
+            and _float32_arrays(q, r, s, qs, rs) and isinstance(senders, types.Array)
+            and senders.dtype == types.int64):
+        return None
+    H, P, U = lanes.count, pack.count, units.count
+    W = H * P
+    if P & (P - 1) or U == 0:
+        return None
+
+    def codegen(context, builder, sig, args):
+        tys = sig.args
+        qp, rp, io = _data(context, builder, tys[3], args[3]), _data(context, builder, tys[4], args[4]), args[5]
+        sp, snd, lo, n = _data(context, builder, tys[6], args[6]), _data(context, builder, tys[7], args[7]), args[8], args[9]
+        out_q, out_r = _data(context, builder, tys[10], args[10]), _data(context, builder, tys[11], args[11])
+        at = lambda k: builder.add(io, ir.Constant(_I64, k * W))  # noqa: E731
+        qv = [_load(builder, qp, at(u), W) for u in range(U)]
+        rv = [_load(builder, rp, at(u), W) for u in range(U)]
+        row = ir.Constant(_I64, U * W)
+
+        def sums(e):
+            """(q_i . s_j, r_i . s_j) partial vectors of edge e (W lanes)."""
+            base = builder.mul(builder.load(builder.gep(snd, [builder.add(lo, e)])), row)
+            aq = ar = None
+            for u in range(U):
+                sv = _load(builder, sp, builder.add(base, ir.Constant(_I64, u * W)), W)
+                pq, pr = builder.fmul(qv[u], sv, flags=_FAST), builder.fmul(rv[u], sv, flags=_FAST)
+                aq = pq if aq is None else builder.fadd(aq, pq, flags=_FAST)
+                ar = pr if ar is None else builder.fadd(ar, pr, flags=_FAST)
+            return aq, ar
+
+        groups = builder.udiv(n, ir.Constant(_I64, P))
+        with cgutils.for_range(builder, groups) as g:
+            e0 = builder.mul(g.index, ir.Constant(_I64, P))
+            parts = [sums(builder.add(e0, ir.Constant(_I64, k))) for k in range(P)]
+            for which, out in ((0, out_q), (1, out_r)):
+                level = [p[which] for p in parts]
+                while len(level) > 1:
+                    level = [_pair_fold(builder, level[k], level[k + 1], H, P) for k in range(0, len(level), 2)]
+                _store_vec(builder, out, builder.mul(e0, ir.Constant(_I64, H)), level[0], W)
+        with cgutils.for_range(builder, builder.sub(n, builder.mul(groups, ir.Constant(_I64, P)))) as rest:
+            e = builder.add(builder.mul(groups, ir.Constant(_I64, P)), rest.index)
+            for v, out in zip(sums(e), (out_q, out_r)):
+                _store_vec(builder, out, builder.mul(e, ir.Constant(_I64, H)), _fold(builder, v, H, P), H)
+        return context.get_dummy_value()
+    return types.void(lanes, pack, units, q, r, io, s, senders, lo, n, qs, rs), codegen
+
+
 @intrinsic
 def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
     """acc[c W + h] = sum_{e < n} w[e W + h] * x[j_e d W + c W + h], j_e = senders[lo + e]:
@@ -166,7 +230,7 @@ def head_weighted_sum(typingctx, lanes, w, x, senders, lo, n, d, acc):
         sp, lo, n, d = _data(context, builder, tys[3], args[3]), args[4], args[5], args[6]
         accp = _data(context, builder, tys[7], args[7])
         row = builder.mul(d, ir.Constant(_I64, width))
-        pack = _packing(width)
+        pack = packing(width)
         wide = width * pack
         totals = {w: [cgutils.alloca_once_value(builder, _const(0.0, w)) for _ in range(_BLOCK)]
                   for w in {width, wide}}
@@ -256,7 +320,7 @@ def head_scatter_add(typingctx, lanes, coef, senders, lo, n, d, dst, src, io):
         lo, n, d = args[3], args[4], args[5]
         dp, xp, io = _data(context, builder, tys[6], args[6]), _data(context, builder, tys[7], args[7]), args[8]
         row = builder.mul(d, ir.Constant(_I64, width))
-        pack = _packing(width)
+        pack = packing(width)
         with cgutils.for_range(builder, n) as edge:
             j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
             cv = _load(builder, cp, builder.mul(edge.index, ir.Constant(_I64, width)), width)
@@ -288,7 +352,7 @@ def implicit_sender_grads(typingctx, lanes, cw, cn, ct, cm, senders, lo, n, d, d
         dsp, gp, qp, rp, ssp = (_data(context, builder, tys[k], args[k]) for k in range(9, 14))
         io = args[14]
         row = builder.mul(d, ir.Constant(_I64, width))
-        pack = _packing(width)
+        pack = packing(width)
         with cgutils.for_range(builder, n) as edge:
             j = builder.load(builder.gep(sp, [builder.add(lo, edge.index)]))
             at = builder.mul(edge.index, ir.Constant(_I64, width))
