@@ -143,14 +143,6 @@ def head_dot(typingctx, lanes, a, ao, x, xo, d, out, oo, ostride):
     return types.void(lanes, a, ao, x, xo, d, out, oo, ostride), _dots_codegen(lanes.count, 1)
 
 
-@intrinsic
-def head_dots(typingctx, lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostride):
-    """head_dot for two queries a and b against the same x, in one pass over x."""
-    if not (isinstance(lanes, types.UniTuple) and _float32_arrays(a, b, x, out_a, out_b)):
-        return None
-    return types.void(lanes, a, ao, b, bo, x, xo, d, out_a, out_b, oo, ostride), _dots_codegen(lanes.count, 2)
-
-
 def _pair_fold(builder, x, y, heads: int, blocks: int):
     """Two vectors of `blocks` blocks of H lanes -> one whose first half holds x's
     neighbouring block pairs summed, the second half y's (one level of a transposed fold)."""
