@@ -277,9 +277,8 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         send_l.append(s + offset if offset else s)
         cur_l.append(vh[-1])
         offset += M
-    recv = recv_l[0] if len(recv_l) == 1 else np.concatenate(recv_l)
-    send = send_l[0] if len(send_l) == 1 else np.concatenate(send_l)
     one = (lambda parts, axis=0: parts[0]) if len(scenes) == 1 else np.concatenate  # noqa: E731
+    recv, send = one(recv_l), one(send_l)
     kind = one(kind_l)
     pos = one(pos_l)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))

@@ -462,6 +462,17 @@ if numba is not None:
                 vi[c] += load1(yi, c) + bias[c]
             _layernorm_row(vi, gamma, beta, eps, v_next[i])
 
+    @njit(fastmath=True, inline="always", error_model="numpy")
+    def _set_row(out, out_g, src, start, bias, relu):
+        """out = src[start : start + D] (+ bias, then ReLU, when relu) and out_g = the same
+        in its dtype (one row each)."""
+        for c in range(len(out)):
+            x = src[start + c]
+            if relu:
+                x = max(x + bias[c], np.float32(0.0))
+            out[c] = x
+            store1(out_g, c, x)
+
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def input_rows(y, bias, v, vg, rs, rsg, used, rows):
         """The blocks' inputs from one GEMM y = [x, p] W_in^T of the `used` real rows
@@ -470,30 +481,18 @@ if numba is not None:
         padding rows are zeroed."""
         P, D = v.shape
         for i in range(rows[0], rows[1]):
-            vi, gi = v[i], vg[i]
             if i < used:
-                yi = y[i]
-                for c in range(D):
-                    x = max(yi[c] + bias[c], np.float32(0.0))
-                    vi[c] = x
-                    store1(gi, c, x)
+                _set_row(v[i], vg[i], y[i], 0, bias, True)
             else:
-                for c in range(D):
-                    vi[c] = 0.0
-                    store1(gi, c, 0.0)
+                _zero_row(v, i, D)
+                _zero_row(vg, i, D)
             if rs.shape[0]:
                 for k in range(2):
-                    ri, rg = rs[k * P + i], rsg[k * P + i]
                     if i < used:
-                        yi = y[i]
-                        for c in range(D):
-                            x = yi[(k + 1) * D + c]
-                            ri[c] = x
-                            store1(rg, c, x)
+                        _set_row(rs[k * P + i], rsg[k * P + i], y[i], (k + 1) * D, bias, False)
                     else:
-                        for c in range(D):
-                            ri[c] = 0.0
-                            store1(rg, c, 0.0)
+                        _zero_row(rs, k * P + i, D)
+                        _zero_row(rsg, k * P + i, D)
 
     @njit(fastmath=True, cache=_CACHE, nogil=True, error_model="numpy")
     def bias_relu(h, bias, rows):
