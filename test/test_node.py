@@ -266,6 +266,24 @@ def test_parameter_validation(predictor, probe, scene_files):
     assert predictor.alive()
 
 
+def test_checkpoint_for_other_materials_is_refused(predictor, probe, scene_files, tmp_path):
+    import copy
+    from tie_ros.episode import Material
+    episode = scene_files[1]
+    other = copy.deepcopy(episode)
+    other.materials = [Material("dough", "plastic"), Material("honey", "fluid")]
+    ckpt = save_test_checkpoint(tmp_path / "honey.pt", other, radius=0.04)
+    before = int(wait_diag(probe, lambda v: True).get("rejected_parameter", 0))
+    (result,) = probe.set_parameters(checkpoint=str(ckpt))
+    assert not result.successful
+    assert "water" in result.reason, result.reason     # names the material the checkpoint lacks
+    values = wait_diag(probe, lambda v: int(v.get("rejected_parameter", 0)) > before)
+    assert "water" in values["last_rejection"]
+    assert values["model"] == "tiny"                     # the running twin is untouched
+    assert all(m.width == 100 for m in recent_clouds(probe, 5))
+    assert predictor.alive()
+
+
 # ---------------------------------------------------------------- bad input: never dies, never lies
 
 def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
@@ -311,6 +329,26 @@ def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
     assert all(m.width == 100 for m in clouds)
     log = predictor.output()
     assert log.count("rejected input (bad_cloud)") <= 1  # throttled: one line per reason per 5 s
+
+
+def test_non_finite_state_stops_publishing_and_reset_recovers(predictor, probe, scene_files):
+    episode = scene_files[1]
+    velocities = np.zeros_like(episode.positions[0])
+    velocities[0, 0] = 1e30                      # finite, so accepted; the model's next state is not
+    probe.initial_state.publish(cloud_msg(episode.positions[0], material=episode.particle_material,
+                                          velocities=velocities))
+    values = wait_diag(probe, lambda v: v.get("state_finite") == "False", timeout=10)
+    assert "non-finite" in values["halted"], values
+    count = len(probe.particles)
+    probe.spin_for(0.5)
+    assert len(probe.particles) == count                 # nothing published while halted
+    latest = probe.latest_diagnostics()
+    assert latest["level"] == 2 and "reset" in latest["message"]   # ERROR, and what to do
+    assert probe.reset().success
+    clouds = recent_clouds(probe, 5)
+    assert all(np.isfinite(unpack_cloud(m)[0]).all() for m in clouds)
+    assert wait_diag(probe, lambda v: v.get("state_finite") == "True")
+    assert predictor.alive()
 
 
 # ---------------------------------------------------------------- separate processes

@@ -266,16 +266,14 @@ class PredictorNode(Node):
                 continue
             reason = validate_value(param.name, param.value)
             if reason:
-                self.get_logger().warning(f"refused: {reason}")
-                return SetParametersResult(successful=False, reason=reason)
+                return self._refuse(reason)
             new[param.name] = param.value
         twin = self.twin
         if any(new[k] != self.p[k] for k in RELOAD) or new["max_particles"] < twin.num_particles:
             try:
                 twin = self._build(new)
             except ValueError as err:  # CheckpointError, SceneError (torch is imported lazily)
-                self.get_logger().warning(f"refused: {err}")
-                return SetParametersResult(successful=False, reason=str(err))
+                return self._refuse(str(err))
             self.get_logger().info(f"twin reloaded: model {twin.model_name}, scene {twin.scene_name}, "
                                    f"{twin.num_particles} particles")
         twin.input_timeout_s = float(new["input_timeout_s"])
@@ -292,6 +290,12 @@ class PredictorNode(Node):
                 old.close()
         self.twin, self.p = twin, new
         return SetParametersResult(successful=True)
+
+    def _refuse(self, reason: str) -> SetParametersResult:
+        """A refused parameter set: the caller gets the reason, the log a throttled line and
+        /diagnostics a rejected_parameter count; the running twin is untouched."""
+        self._rejected(InputRejected("parameter", reason))
+        return SetParametersResult(successful=False, reason=reason)
 
     # -------------------------------------------------------- helpers
     def _now(self) -> float:
