@@ -5,7 +5,7 @@ predictor:
   ros__parameters:
     checkpoint: rice_grip_tie_plus   # shipped checkpoint name, or a path to a .pt file
     scene: rice_grip                 # shipped bag name, a rosbag2 folder / .mcap, or a config/scenes name
-    rate_hz: 60.0                    # timer rate; the twin steps in the model's dt up to the clock
+    rate_hz: 60.0                    # timer rate; the twin steps in the model's dt up to the clock (on the wall clock also when a step falls due)
     frame_id: world                  # frame of published clouds (inputs in another frame are rejected)
     device: cpu                      # cpu | cuda
     precision: auto                  # auto (bf16 on AMX / AVX512-BF16 CPUs, else fp32) | fp32 | bf16

@@ -120,6 +120,20 @@ def test_tick_anchors_then_steps_at_dt_with_interpolated_poses(twin, scene):
     assert twin.steps == 2 and twin.step_time.last > 0
 
 
+def test_next_due_is_when_tick_takes_the_next_step(twin):
+    assert twin.next_due() is None                   # unanchored: the first tick anchors
+    twin.tick(1.0)
+    due = twin.next_due()
+    assert due == pytest.approx(1.0 + 0.5 * DT)
+    assert twin.tick(due - 1e-6) == []               # just before: nothing to do
+    assert len(twin.tick(due)) == 1                  # at it: one step, to 1 + dt
+    assert twin.next_due() == pytest.approx(1.0 + 1.5 * DT)
+    twin.halted = "test"
+    assert twin.next_due() is None                   # halted: no step ahead
+    twin.reset()
+    assert twin.next_due() is None
+
+
 def test_lag_resync(twin):
     twin.tick(1.0)
     twin.tick(1.0 + DT)

@@ -41,7 +41,8 @@ PARAMETERS = {
     "checkpoint": (DEFAULT_CHECKPOINT, "shipped checkpoint name or path to a .pt file", None),
     "scene": (DEFAULT_SCENE, "initial state and geometry: a rosbag2 folder or .mcap (frame 0), a shipped bag "
               "name, or a config/scenes name/file (simulated by the teacher: slow)", None),
-    "rate_hz": (60.0, "timer rate; each tick steps the twin (in steps of the model's dt) up to the clock",
+    "rate_hz": (60.0, "timer rate: each tick steps the twin (in steps of the model's dt) up to the clock; on the "
+                "wall clock it also steps as soon as a step falls due or a pose arrives",
                 (0.1, 1000.0)),
     "frame_id": ("world", "frame of published clouds; inputs with another non-empty frame_id are rejected", None),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
@@ -332,6 +333,8 @@ class PredictorNode(Node):
             self.twin.set_gripper_poses(stamp, poses, arrival=self._now())
         except InputRejected as err:
             self._rejected(err)
+            return
+        self._tick_due.set()   # a step that is due runs now, not at the next timer tick
 
     @guarded
     def _on_container(self, msg):
@@ -340,6 +343,8 @@ class PredictorNode(Node):
             self.twin.set_container_pose(stamp, pose, arrival=self._now())
         except InputRejected as err:
             self._rejected(err)
+            return
+        self._tick_due.set()   # a step that is due runs now, not at the next timer tick
 
     @guarded
     def _on_initial_state(self, msg):
@@ -379,14 +384,27 @@ class PredictorNode(Node):
 
     # -------------------------------------------------------- stepping
     def _step_loop(self):
-        """The stepping thread: one _on_tick per timer tick; ticks that come while a step
-        runs fold into the next (Twin.tick catches up with the clock)."""
+        """The stepping thread: one _on_tick per wake-up; wake-ups that come while a step
+        runs fold into the next (Twin.tick catches up with the clock). It wakes on each
+        timer tick, on each new pose and, on the wall clock, when the next step falls
+        due: a step waits for no timer phase (pose-to-cloud latency about one step)."""
         while True:
-            self._tick_due.wait()
+            self._tick_due.wait(self._until_due())
             self._tick_due.clear()
             if self._stopping:
                 return
             self._on_tick()
+
+    def _until_due(self) -> float | None:
+        """Seconds until the twin's next step is due on the wall clock. None (wait for a
+        tick) under use_sim_time, where /clock moves time, with no step ahead, or with one
+        already overdue: a twin that is behind, or whose step failed, goes at the
+        timer's pace, not in a busy loop."""
+        if self.get_clock().ros_time_is_active:
+            return None
+        due = self.twin.next_due()
+        wait = None if due is None else due - self._now()
+        return wait if wait is not None and wait > 0 else None
 
     @guarded
     def _on_tick(self):

@@ -445,6 +445,12 @@ class Twin:
             out.append(new)
         return out
 
+    def next_due(self) -> float | None:
+        """Clock time at which tick() will take the next step (None: unanchored or halted)."""
+        if self.halted or not self._anchored:
+            return None
+        return self.state.time + 0.5 * self.dt
+
     # ------------------------------------------------------------ preview
     def preview(self, points: list[PlanPoint], max_steps: int, on_state=None, worker=None) -> PreviewResult:
         """Roll a plan out from a copy of the current state; the twin is not touched.
