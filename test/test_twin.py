@@ -143,6 +143,27 @@ def test_lag_resync(twin):
     assert twin.events["lag_resync"] == 1
 
 
+def test_lag_resync_moves_kinematics_to_the_new_time(twin):
+    """After a resync the first step sees the grippers move over one dt (here 0.1 m/s),
+    not the whole skipped span at once."""
+    twin.tick(1.0)
+    twin.set_gripper_poses(1.0, grippers_at(0.0), arrival=1.0)
+    twin.tick(1.0 + DT)
+    seen = []
+    real_step = twin.sim.step
+    twin.sim.step = lambda state, c, g: seen.append((state.gripper_poses.copy(), g.copy())) or real_step(state, c, g)
+    try:
+        twin.set_gripper_poses(9.9, grippers_at(0.1 * 8.9), arrival=9.9)
+        twin.set_gripper_poses(10.0, grippers_at(0.1 * 9.0), arrival=10.0)
+        out = twin.tick(10.0)
+    finally:
+        twin.sim.step = real_step
+    assert twin.events["lag_resync"] == 1 and len(out) == 1
+    before, after = seen[0]
+    np.testing.assert_allclose(after[:, 0] - before[:, 0], 0.1 * DT, atol=1e-9)   # was 0.9 m in one step
+    np.testing.assert_allclose(after[:, 0], 0.1 * 9.0 + np.array([0.0, 0.05]), atol=1e-9)
+
+
 def test_reset_returns_to_initial_state(twin, scene):
     twin.tick(1.0)
     for k in range(1, 4):

@@ -13,7 +13,9 @@ tick advances the state in whole steps of the model's ``dt`` until it is within 
 step of ``now`` (at most ``max_steps_per_tick`` steps per tick).  A twin that falls
 more than ``max_lag_s`` behind the clock (a model slower than real time, a paused
 process) is re-synchronised: its time jumps to ``now`` (counted as ``lag_resync``);
-the particles keep their state, so the published stamps stay close to the clock.
+the particles keep their state and the kinematic objects take their poses at the new
+time, so the published stamps stay close to the clock and the next step sees the
+objects' motion over one ``dt``.
 
 Kinematic inputs (gripper poses, container pose)
 ------------------------------------------------
@@ -435,7 +437,12 @@ class Twin:
             return [self.state]
         lag = now - self.state.time
         if abs(lag) > self.max_lag_s:
-            self.state.time = float(now) - self.dt
+            # the particles keep their state; the kinematic objects move to their poses at
+            # the new time, so the next step sees their motion over one dt, not the
+            # whole skipped span squeezed into one step (a velocity spike of lag / dt)
+            t = float(now) - self.dt
+            container, grippers = self.next_poses(t, now)
+            self.state = dataclasses.replace(self.state, time=t, container_pose=container, gripper_poses=grippers)
             self.events["lag_resync"] += 1
         out = []
         while now >= self.state.time + 0.5 * self.dt and len(out) < self.max_steps_per_tick:
