@@ -13,5 +13,6 @@ predictor:
     max_particles: 20000             # largest scene or observed cloud accepted
     publish_velocities: true         # vx vy vz fields in published clouds
     input_timeout_s: 0.5             # inputs older than this are held still (stale in diagnostics)
+    max_lag_s: 0.5                   # a twin further behind the clock (model slower than real time) jumps to it
     preview_max_steps: 600           # longest preview plan, in model steps
     preview_worker: true             # previews in a worker process (another core), else on a node thread

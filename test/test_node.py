@@ -246,7 +246,7 @@ def test_plans_roll_out_in_order_and_a_full_queue_refuses(predictor, probe):
 
 def test_parameter_validation(predictor, probe, scene_files):
     cases = {"rate_hz": -5.0, "device": "tpu", "preview_max_steps": 0, "checkpoint": "/no/such/file.pt",
-             "scene": "/no/such/bag", "input_timeout_s": "fast", "precision": "half"}
+             "scene": "/no/such/bag", "input_timeout_s": "fast", "precision": "half", "max_lag_s": 0.0}
     for name, value in cases.items():
         (result,) = probe.set_parameters(**{name: value})
         assert not result.successful, name
@@ -256,6 +256,11 @@ def test_parameter_validation(predictor, probe, scene_files):
     (result,) = probe.set_parameters(rate_hz=30.0)
     assert result.successful, result.reason
     (result,) = probe.set_parameters(rate_hz=60.0)
+    assert result.successful
+    (result,) = probe.set_parameters(max_lag_s=0.2)              # applied to the running twin
+    assert result.successful, result.reason
+    assert float(wait_diag(probe, lambda v: v.get("max_lag_s") == "0.2")["max_lag_s"]) == 0.2
+    (result,) = probe.set_parameters(max_lag_s=0.5)
     assert result.successful
     (result,) = probe.set_parameters(precision="fp32")          # reloads the model, float32 GEMMs
     assert result.successful, result.reason

@@ -53,6 +53,8 @@ PARAMETERS = {
     "max_particles": (20000, "largest scene / observed cloud accepted", (1, 10_000_000)),
     "publish_velocities": (True, "add vx vy vz fields to published clouds", None),
     "input_timeout_s": (0.5, "inputs older than this are held still (reported as stale)", (0.001, 3600.0)),
+    "max_lag_s": (0.5, "a twin further behind the clock than this (a model slower than real time) jumps to the "
+                  "clock: lower = fresher clouds, more jumps", (0.05, 3600.0)),
     "preview_max_steps": (600, "longest preview plan accepted, in model steps", (1, 100_000)),
     "preview_worker": (True, "roll previews out in a worker process (another core; the live twin keeps its pace); "
                        "false, or until the worker is up: on a node thread", None),
@@ -222,7 +224,8 @@ class PredictorNode(Node):
 
     def _build(self, p: dict):
         return build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
-                          input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"])
+                          input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"],
+                          max_lag_s=p["max_lag_s"])
 
     def _start_worker(self, p: dict):
         if not p["preview_worker"]:
@@ -278,6 +281,7 @@ class PredictorNode(Node):
             self.get_logger().info(f"twin reloaded: model {twin.model_name}, scene {twin.scene_name}, "
                                    f"{twin.num_particles} particles")
         twin.input_timeout_s = float(new["input_timeout_s"])
+        twin.max_lag_s = float(new["max_lag_s"])
         twin.max_particles = int(new["max_particles"])
         if new["torch_threads"] != self.p["torch_threads"]:
             self._apply_torch_threads(new["torch_threads"])

@@ -539,6 +539,7 @@ class Twin:
             "step_time_ms_median": round(1000 * self.step_time.median, 3),
             "achieved_rate_hz": round(self.achieved_rate(), 2),
             "lag_s": round(now - self.state.time, 4) if self._anchored else 0.0,
+            "max_lag_s": self.max_lag_s,
             "gripper_input_age_s": age(self.grippers),
             "container_input_age_s": age(self.container),
             "stale_inputs": ",".join(stale) or "none",
