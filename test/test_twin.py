@@ -75,6 +75,32 @@ def test_timeout_holds_still_and_restarts_track():
     assert len(track.samples) == 1
 
 
+def test_first_sample_and_resume_place_the_object_without_a_jump(twin):
+    """A gripper first seen (or seen again after a timeout) far from where the twin held
+    it appears there: the step does not turn the unobserved jump into a velocity."""
+    seen = []
+    real_step = twin.sim.step
+    twin.sim.step = lambda state, c, g: seen.append((state.gripper_poses.copy(), g.copy())) or real_step(state, c, g)
+    try:
+        twin.tick(1.0)
+        held = twin.state.gripper_poses.copy()
+        twin.set_gripper_poses(1.0, grippers_at(0.3), arrival=1.0)      # 0.3 m from the scene's pose
+        twin.tick(1.0 + DT)
+        twin.set_gripper_poses(1.0 + DT, grippers_at(0.3 + 0.1 * DT), arrival=1.0 + DT)
+        twin.tick(1.0 + 2 * DT)
+        twin.set_gripper_poses(5.0, grippers_at(0.6), arrival=5.0)      # resumes after a 4 s gap
+        twin.tick(5.0)
+    finally:
+        twin.sim.step = real_step
+    assert not np.allclose(held[:, 0], [0.3, 0.35])
+    (b0, a0), (b1, a1), (b2, a2) = seen[0], seen[1], seen[-1]
+    np.testing.assert_allclose(b0, a0)                                   # placed: no motion in that step
+    np.testing.assert_allclose(a0[:, 0], [0.3, 0.35], atol=1e-9)
+    np.testing.assert_allclose(a1[:, 0] - b1[:, 0], 0.2 * DT, atol=1e-9)  # then as the stamps say (to 1 + 2 dt)
+    np.testing.assert_allclose(b2, a2)
+    np.testing.assert_allclose(a2[:, 0], [0.6, 0.65], atol=1e-9)
+
+
 def test_input_validation(twin):
     good = grippers_at(0.0)
     twin.set_gripper_poses(1.0, good, arrival=1.0)
@@ -146,6 +172,7 @@ def test_lag_resync(twin):
 def test_lag_resync_moves_kinematics_to_the_new_time(twin):
     """After a resync the first step sees the grippers move over one dt (here 0.1 m/s),
     not the whole skipped span at once."""
+    twin.input_timeout_s = 100.0      # the poses kept coming; only the model fell behind
     twin.tick(1.0)
     twin.set_gripper_poses(1.0, grippers_at(0.0), arrival=1.0)
     twin.tick(1.0 + DT)

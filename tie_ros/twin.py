@@ -30,7 +30,9 @@ Input timeout policy: an input not received for ``input_timeout_s`` (node clock)
 *held still* at its latest pose (no extrapolation); the twin keeps stepping and
 :meth:`Twin.status` reports the input as stale.  When the input resumes, its track
 restarts from the new sample (no interpolation across the gap).  An input never
-received holds the scene's initial pose, which is not an error.
+received holds the scene's initial pose, which is not an error.  A track's first
+sample, and its first after a timeout, *places* the object: the next step starts with
+it at that pose, so an unobserved jump becomes no velocity instead of one step's worth.
 
 Rejections (each raises :class:`InputRejected` with a short ``reason`` key and is
 counted in ``Twin.rejected``): ``non_finite`` (NaN/inf), ``bad_quaternion`` (norm
@@ -138,6 +140,7 @@ class PoseTrack:
         self.name = name
         self.samples: list[_Sample] = []
         self.received = 0
+        self.restarted = False   # a first sample, or one after a timeout, not yet stepped with
 
     @property
     def latest(self) -> _Sample | None:
@@ -152,8 +155,9 @@ class PoseTrack:
             raise InputRejected("stamp_backwards", f"{self.name}: stamp {stamp:.6f} is before the previous "
                                 f"{last.stamp:.6f}")
         sample = _Sample(float(stamp), poses, float(arrival))
-        if last is not None and arrival - last.arrival > timeout:
-            self.samples = [sample]          # resumed after a timeout: no interpolation across the gap
+        if last is None or arrival - last.arrival > timeout:
+            self.samples = [sample]          # (re)started: no interpolation across the gap
+            self.restarted = True
         elif last is not None and stamp == last.stamp:
             self.samples[-1] = sample        # same instant again: the newer message wins
         else:
@@ -415,7 +419,7 @@ class Twin:
         t = self.state.time + self.dt
         container_next, grippers_next = self.next_poses(t, t if now is None else now)
         start = time.perf_counter()
-        new = self.sim.step(self.state, container_next, grippers_next)
+        new = self.sim.step(self._placed(self.state, t if now is None else now), container_next, grippers_next)
         self.step_time.add(time.perf_counter() - start)
         new.time = t
         if not new.is_finite():
@@ -426,6 +430,17 @@ class Twin:
         self.steps += 1
         self._step_clock.append(t if now is None else now)
         return new
+
+    def _placed(self, state, now: float):
+        """`state` with each object whose track (re)started since the last step put at the
+        track's pose at the state's time: the step then sees only the motion the samples
+        show, not the unobserved jump from where the object was held (one step's velocity)."""
+        placed = {}
+        for track, key in ((self.grippers, "gripper_poses"), (self.container, "container_pose")):
+            if track.restarted:
+                track.restarted = False
+                placed[key] = track.at(state.time, now, self.input_timeout_s, self.max_extrapolation_s)
+        return dataclasses.replace(state, **placed) if placed else state
 
     def tick(self, now: float) -> list:
         """Advance to the node clock `now`; returns the states to publish, oldest first."""
