@@ -158,7 +158,7 @@ class PoseTrack:
         if last is None or arrival - last.arrival > timeout:
             self.samples = [sample]          # (re)started: no interpolation across the gap
             self.restarted = True
-        elif last is not None and stamp == last.stamp:
+        elif stamp == last.stamp:
             self.samples[-1] = sample        # same instant again: the newer message wins
         else:
             self.samples = (self.samples + [sample])[-2:]
