@@ -7,7 +7,9 @@ checkpoint, gripper poses are published at 60 Hz for a few seconds, and we measu
     first cloud stamped >= t (the whole path: DDS in, twin step, packing, DDS out);
   - achieved rate: clouds received per second;
   - node step time (its diagnostics);
-  - preview: a 100-point plan round trip (publish plan -> ~/preview/done received).
+  - preview: a 100-point plan round trip (publish plan -> ~/preview/done received),
+    next to the same rollout in this process with no node running, timed just before
+    (this VM's speed drifts by a third within minutes: the pair shows what the node costs).
 """
 from __future__ import annotations
 
@@ -40,6 +42,28 @@ def block_episode(template, n: int):
                    meta={"benchmark": f"block of {len(block)} particles"})
 
 
+def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "auto", threads: int = 1) -> float:
+    """The preview's work with no node around: `steps` model steps of the bag's scene,
+    grippers held at their first poses, in this process (same checkpoint, precision and
+    torch threads as the node), after a warm-up."""
+    import torch
+    from tie_ros.twin import build_twin
+    before = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        twin = build_twin(checkpoint, str(bag), precision=precision)
+        sim, start = twin.sim, twin.state
+        with torch.no_grad():
+            for warm in (True, False):
+                state, began = start, time.perf_counter()
+                for _ in range(10 if warm else steps):
+                    state = sim.step(state, start.container_pose, start.gripper_poses)
+        return 1000 * (time.perf_counter() - began)
+    finally:
+        torch.set_num_threads(before)
+
+
 def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path,
             params: dict | None = None) -> dict:
     from diagnostic_msgs.msg import DiagnosticArray
@@ -54,6 +78,8 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
+    alone_ms = rollout_alone_ms(bag, checkpoint, preview_steps, (params or {}).get("precision", "auto"),
+                                int((params or {}).get("torch_threads", 1)))
     session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **(params or {})}, log, "tie_ros_bench")
     node = session.node
     clouds, done, diag = [], [], {}
@@ -121,6 +147,7 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "preview_steps": preview.get("steps"),
         "preview_ms": preview.get("elapsed_ms"),
         "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,
+        "rollout_alone_ms": alone_ms,
         "preview_ran_in": preview.get("ran_in"),
     }
 
@@ -146,4 +173,5 @@ def format_row(r: dict) -> str:
             f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_median'])} ms"
             f" median, {f(r['step_time_ms_mean'])} mean ({r.get('precision')})"
             f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
-            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms, {r.get('preview_ran_in')})")
+            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms, {r.get('preview_ran_in')};"
+            f" alone, no node: {f(r.get('rollout_alone_ms'), '.0f')} ms)")

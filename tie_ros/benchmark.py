@@ -8,7 +8,8 @@
     benchmark precision fp32 vs bf16 GEMMs for the shipped checkpoints: rollout error and ms/step
                         (options: benchmark precision --help; --out docs/precision.md)
     benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
-                        step time at 250/1000/4000 particles, and a 100-step preview
+                        step time at 250/1000/4000 particles, and a 100-step preview (beside
+                        the same rollout in the benchmark process with no node running)
 
 Timings depend on the machine and its load: compare numbers from one run only.
 """
