@@ -101,6 +101,16 @@ def test_first_sample_and_resume_place_the_object_without_a_jump(twin):
     np.testing.assert_allclose(a2[:, 0], [0.6, 0.65], atol=1e-9)
 
 
+def test_a_pose_before_the_first_clock_does_not_restart_the_track(twin):
+    """use_sim_time: a pose can arrive before /clock (node time 0); its stamp stands in
+    for its arrival, so the next pose continues the track instead of restarting it."""
+    twin.set_gripper_poses(5.0, grippers_at(0.0), arrival=0.0)
+    twin.grippers.restarted = False
+    twin.set_gripper_poses(5.0 + DT, grippers_at(0.01), arrival=5.0)
+    assert len(twin.grippers.samples) == 2 and not twin.grippers.restarted
+    assert not twin.grippers.stale(now=5.0, timeout=twin.input_timeout_s)
+
+
 def test_input_validation(twin):
     good = grippers_at(0.0)
     twin.set_gripper_poses(1.0, good, arrival=1.0)

@@ -87,7 +87,10 @@ class PredictorSession:
                 self.log.seek(0)
                 tail = self.log.read().strip().splitlines()[-1:] or ["(no output)"]
                 raise LiveError(f"predictor exited with code {self.process.returncode}: {tail[0]}")
-            self.executor.spin_once(timeout_sec=0.002)
+            # blocks until a message or the deadline (at most 50 ms between process checks):
+            # a 2 ms poll woke this process ~500 times a second and each wake-up preempted
+            # whatever ran on that core (the predictor's preview worker)
+            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
             if predicate is not None and predicate():
                 return True
         return False

@@ -133,6 +133,15 @@ class _Sample:
     arrival: float
 
 
+def _stamp_and_arrival(stamp: float, arrival: float) -> tuple[float, float]:
+    """A zero stamp means the arrival time; an arrival before the node has a clock (0:
+    use_sim_time before the first /clock) is taken to be the stamp, so that it does not
+    look like a long gap before the next message (a track restart)."""
+    if stamp <= 0:
+        return arrival, arrival
+    return stamp, arrival if arrival > 0 else stamp
+
+
 class PoseTrack:
     """The two latest stamped samples of one kinematic input, interpolated in time."""
 
@@ -388,7 +397,8 @@ class Twin:
         try:
             arr = check_poses(np.reshape(poses, (-1, 7)) if np.size(poses) % 7 == 0 else poses,
                               "gripper_poses", self.num_grippers)
-            self.grippers.push(stamp if stamp > 0 else arrival, arr, arrival, self.input_timeout_s)
+            stamp, arrival = _stamp_and_arrival(stamp, arrival)
+            self.grippers.push(stamp, arr, arrival, self.input_timeout_s)
         except InputRejected as err:
             self._reject(err)
             raise
@@ -398,7 +408,8 @@ class Twin:
             arr = check_poses(pose, "container_pose")
             if arr.shape != (7,):
                 raise InputRejected("bad_pose", "container_pose: need one pose")
-            self.container.push(stamp if stamp > 0 else arrival, arr, arrival, self.input_timeout_s)
+            stamp, arrival = _stamp_and_arrival(stamp, arrival)
+            self.container.push(stamp, arr, arrival, self.input_timeout_s)
         except InputRejected as err:
             self._reject(err)
             raise
