@@ -1,6 +1,7 @@
 """Twin: pure logic, no DDS.  A real (random-weight) TIE+ model through checkpoint.save/load."""
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -42,6 +43,17 @@ def grippers_at(x, angle=0.0):
     return np.array([[x, 0.0, 0.1, *quat_z(angle)], [x + 0.05, 0.0, 0.1, *quat_z(angle)]])
 
 
+@contextlib.contextmanager
+def recorded_steps(twin):
+    """Inside: the (start-state gripper poses, next gripper poses) of each model step."""
+    seen, real_step = [], twin.sim.step
+    twin.sim.step = lambda state, c, g: seen.append((state.gripper_poses.copy(), g.copy())) or real_step(state, c, g)
+    try:
+        yield seen
+    finally:
+        twin.sim.step = real_step
+
+
 # ---------------------------------------------------------------- poses
 
 def test_slerp_halfway_and_extrapolation():
@@ -78,10 +90,7 @@ def test_timeout_holds_still_and_restarts_track():
 def test_first_sample_and_resume_place_the_object_without_a_jump(twin):
     """A gripper first seen (or seen again after a timeout) far from where the twin held
     it appears there: the step does not turn the unobserved jump into a velocity."""
-    seen = []
-    real_step = twin.sim.step
-    twin.sim.step = lambda state, c, g: seen.append((state.gripper_poses.copy(), g.copy())) or real_step(state, c, g)
-    try:
+    with recorded_steps(twin) as seen:
         twin.tick(1.0)
         held = twin.state.gripper_poses.copy()
         twin.set_gripper_poses(1.0, grippers_at(0.3), arrival=1.0)      # 0.3 m from the scene's pose
@@ -90,8 +99,6 @@ def test_first_sample_and_resume_place_the_object_without_a_jump(twin):
         twin.tick(1.0 + 2 * DT)
         twin.set_gripper_poses(5.0, grippers_at(0.6), arrival=5.0)      # resumes after a 4 s gap
         twin.tick(5.0)
-    finally:
-        twin.sim.step = real_step
     assert not np.allclose(held[:, 0], [0.3, 0.35])
     (b0, a0), (b1, a1), (b2, a2) = seen[0], seen[1], seen[-1]
     np.testing.assert_allclose(b0, a0)                                   # placed: no motion in that step
@@ -186,15 +193,10 @@ def test_lag_resync_moves_kinematics_to_the_new_time(twin):
     twin.tick(1.0)
     twin.set_gripper_poses(1.0, grippers_at(0.0), arrival=1.0)
     twin.tick(1.0 + DT)
-    seen = []
-    real_step = twin.sim.step
-    twin.sim.step = lambda state, c, g: seen.append((state.gripper_poses.copy(), g.copy())) or real_step(state, c, g)
-    try:
+    with recorded_steps(twin) as seen:
         twin.set_gripper_poses(9.9, grippers_at(0.1 * 8.9), arrival=9.9)
         twin.set_gripper_poses(10.0, grippers_at(0.1 * 9.0), arrival=10.0)
         out = twin.tick(10.0)
-    finally:
-        twin.sim.step = real_step
     assert twin.events["lag_resync"] == 1 and len(out) == 1
     before, after = seen[0]
     np.testing.assert_allclose(after[:, 0] - before[:, 0], 0.1 * DT, atol=1e-9)   # was 0.9 m in one step

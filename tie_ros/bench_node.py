@@ -54,12 +54,15 @@ def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "a
     try:
         twin = build_twin(checkpoint, str(bag), precision=precision)
         sim, start = twin.sim, twin.state
+        def roll(n):
+            state = start
+            for _ in range(n):
+                state = sim.step(state, start.container_pose, start.gripper_poses)
         with torch.no_grad():
-            for warm in (True, False):
-                state, began = start, time.perf_counter()
-                for _ in range(10 if warm else steps):
-                    state = sim.step(state, start.container_pose, start.gripper_poses)
-        return 1000 * (time.perf_counter() - began)
+            roll(10)                    # warm-up: buffers, GEMM shapes
+            began = time.perf_counter()
+            roll(steps)
+            return 1000 * (time.perf_counter() - began)
     finally:
         torch.set_num_threads(before)
 
