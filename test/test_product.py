@@ -51,3 +51,18 @@ def test_offline_and_live_replay_agree_on_a_shipped_bag():
     np.testing.assert_allclose(live_p, offline_p, atol=1e-4)  # float32 clouds vs float64 in-process
     assert abs(live["position_m3se"] - offline["position_m3se"]) <= 1e-3 * offline["position_m3se"] + 1e-9
     assert live["latency_ms_median"] > 0
+
+
+def test_node_benchmark_measures_every_preview_against_real_time():
+    # the benchmark's own path end to end (real predictor process over DDS), small and short
+    claim_domain_id()
+    from tie_ros import bench_node
+    rows = bench_node.run([64], seconds=1.0, preview_steps=20, previews=2)
+    (row,) = rows
+    assert row["achieved_rate_hz"] > 0 and row["latency_ms_median"] > 0
+    assert len(row["preview_ms"]) == 2 and all(ms > 0 for ms in row["preview_ms"])
+    assert row["preview_steps"] == 20 and row["preview_ran_in"]
+    assert abs(row["real_time_ms"] - 20 * 1000 / 60) < 1e-6
+    assert len(row["rollout_alone_ms"]) == 4         # before and after the node
+    line = bench_node.format_row(row)
+    assert "2 previews of 20 steps" in line and "x real time" in line

@@ -7,9 +7,12 @@ checkpoint, gripper poses are published at 60 Hz for a few seconds, and we measu
     first cloud stamped >= t (the whole path: DDS in, twin step, packing, DDS out);
   - achieved rate: clouds received per second;
   - node step time (its diagnostics);
-  - preview: a 100-point plan round trip (publish plan -> ~/preview/done received),
-    next to the same rollout in this process with no node running, timed just before
-    (this VM's speed drifts by a third within minutes: the pair shows what the node costs).
+  - preview: `previews` 100-point plans, one after the other (publish plan ->
+    ~/preview/done received), against real time (steps x dt), next to the same rollout
+    as often in this process with no node running, timed just before and just after
+    (this VM's speed drifts by a third within minutes: the pair shows what the node
+    costs). The first plan is the worker's first: a planner's first preview counts too.
+    The plans are sent after the pose stream, while the live twin goes on stepping.
 """
 from __future__ import annotations
 
@@ -42,10 +45,11 @@ def block_episode(template, n: int):
                    meta={"benchmark": f"block of {len(block)} particles"})
 
 
-def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "auto", threads: int = 1) -> float:
-    """The preview's work with no node around: `steps` model steps of the bag's scene,
-    grippers held at their first poses, in this process (same checkpoint, precision and
-    torch threads as the node), after a warm-up."""
+def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "auto", threads: int = 1,
+                     repeats: int = 1) -> list[float]:
+    """The preview's work with no node around, `repeats` times: `steps` model steps of
+    the bag's scene, grippers held at their first poses, in this process (same
+    checkpoint, precision and torch threads as the node), after a warm-up."""
     import torch
     from tie_ros.twin import build_twin
     before = torch.get_num_threads()
@@ -60,15 +64,18 @@ def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "a
                 state = sim.step(state, start.container_pose, start.gripper_poses)
         with torch.no_grad():
             roll(10)                    # warm-up: buffers, GEMM shapes
-            began = time.perf_counter()
-            roll(steps)
-            return 1000 * (time.perf_counter() - began)
+            times = []
+            for _ in range(repeats):
+                began = time.perf_counter()
+                roll(steps)
+                times.append(1000 * (time.perf_counter() - began))
+            return times
     finally:
         torch.set_num_threads(before)
 
 
 def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path,
-            params: dict | None = None) -> dict:
+            params: dict | None = None, previews: int = 3) -> dict:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import Pose, PoseArray, Transform
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -81,8 +88,10 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
-    alone_ms = rollout_alone_ms(bag, checkpoint, preview_steps, (params or {}).get("precision", "auto"),
-                                int((params or {}).get("torch_threads", 1)))
+    def alone():
+        return rollout_alone_ms(bag, checkpoint, preview_steps, (params or {}).get("precision", "auto"),
+                                int((params or {}).get("torch_threads", 1)), previews)
+    alone_ms = alone()
     session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **(params or {})}, log, "tie_ros_bench")
     node = session.node
     clouds, done, diag = [], [], {}
@@ -131,14 +140,20 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
             for tf, pose in zip(point.transforms, base):
                 tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3])
                 tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in pose[3:])
-        sent_plan = time.perf_counter()
-        plan_pub.publish(MultiDOFJointTrajectory(header=Header(frame_id="world"), points=points))
-        spin(300, lambda: bool(done))
-        preview = json.loads(done[0][1]) if done else {}
-        preview_round_trip = done[0][0] - sent_plan if done else None
+        results, round_trips = [], []
+        for _ in range(previews):
+            done.clear()
+            sent_plan = time.perf_counter()
+            plan_pub.publish(MultiDOFJointTrajectory(header=Header(frame_id="world"), points=points))
+            spin(300, lambda: bool(done))
+            if not done:
+                break
+            results.append(json.loads(done[0][1]))
+            round_trips.append(1000 * (done[0][0] - sent_plan))
         spin(1.5)
     finally:
         session.close()
+    alone_ms += alone()     # before and after the node: the VM's drift shows in the spread
     return {
         "particles": episode.num_particles,
         "latency_ms_median": 1000 * statistics.median(latency) if latency else None,
@@ -147,16 +162,18 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
         "step_time_ms_median": float(diag["step_time_ms_median"]) if "step_time_ms_median" in diag else None,
         "precision": diag.get("precision"),
-        "preview_steps": preview.get("steps"),
-        "preview_ms": preview.get("elapsed_ms"),
-        "preview_round_trip_ms": 1000 * preview_round_trip if preview_round_trip else None,
+        "preview_steps": results[0].get("steps") if results else None,
+        "preview_ms": [r.get("elapsed_ms") for r in results],
+        "preview_round_trip_ms": round_trips,
+        "real_time_ms": 1000 * preview_steps * episode.dt,
         "rollout_alone_ms": alone_ms,
-        "preview_ran_in": preview.get("ran_in"),
+        "preview_ran_in": sorted({r.get("ran_in") for r in results}),
     }
 
 
 def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", template_bag: str = "rice_grip",
-        seconds: float = 4.0, preview_steps: int = 100, params: dict | None = None) -> list[dict]:
+        seconds: float = 4.0, preview_steps: int = 100, params: dict | None = None,
+        previews: int = 3) -> list[dict]:
     from tie_ros.bags import write_episode_bag
     from tie_ros.twin import episode_for_scene
     template, _ = episode_for_scene(template_bag)
@@ -164,17 +181,28 @@ def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", templat
     rows = []
     for n in sizes:
         bag = write_episode_bag(block_episode(template, n), folder / f"block_{n}")
-        rows.append(measure(Path(bag), checkpoint, seconds, preview_steps, folder / f"predictor_{n}.log", params))
+        rows.append(measure(Path(bag), checkpoint, seconds, preview_steps, folder / f"predictor_{n}.log", params,
+                            previews))
         print(format_row(rows[-1]), flush=True)
     return rows
+
+
+def _spread(values: list, real_ms: float) -> str:
+    """'median ms (min-max), median/real-time x', or n/a."""
+    values = [v for v in values if v is not None]
+    if not values:
+        return "n/a"
+    med = statistics.median(values)
+    return f"{med:.0f} ms ({min(values):.0f}-{max(values):.0f}), {med / real_ms:.2f}x real time"
 
 
 def format_row(r: dict) -> str:
     def f(v, spec=".1f"):
         return "n/a" if v is None else format(v, spec)
+    real = r["real_time_ms"]
     return (f"{r['particles']:>6} particles | latency {f(r['latency_ms_median'])} ms median, "
             f"{f(r['latency_ms_p95'])} p95 | {f(r['achieved_rate_hz'])} clouds/s | step {f(r['step_time_ms_median'])} ms"
             f" median, {f(r['step_time_ms_mean'])} mean ({r.get('precision')})"
-            f" | preview {r['preview_steps']} steps {f(r['preview_ms'], '.0f')} ms "
-            f"(round trip {f(r['preview_round_trip_ms'], '.0f')} ms, {r.get('preview_ran_in')};"
-            f" alone, no node: {f(r.get('rollout_alone_ms'), '.0f')} ms)")
+            f" | {len(r['preview_ms'])} previews of {r['preview_steps']} steps ({real:.0f} ms of real time;"
+            f" first {f(r['preview_ms'][0] if r['preview_ms'] else None, '.0f')} ms): {_spread(r['preview_ms'], real)}"
+            f" in {'/'.join(map(str, r['preview_ran_in']))}; alone, no node: {_spread(r['rollout_alone_ms'], real)}")

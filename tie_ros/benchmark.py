@@ -47,6 +47,7 @@ def main(argv=None) -> int:
     node.add_argument("--sizes", default="250,1000,4000", help="particle counts, comma-separated")
     node.add_argument("--seconds", type=float, default=4.0, help="real-time streaming per size")
     node.add_argument("--preview-steps", type=int, default=100)
+    node.add_argument("--previews", type=int, default=3, help="plans per size, one after the other")
     node.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     node.add_argument("--threads", type=int, default=1, help="the node's torch_threads")
     node.add_argument("--keep-awake", action="store_true",
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
         print("keep-awake: a SCHED_IDLE busy loop runs during the measurement")
     try:
         bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
-                       preview_steps=args.preview_steps,
+                       preview_steps=args.preview_steps, previews=max(1, args.previews),
                        params={"precision": args.precision, "torch_threads": args.threads})
     finally:
         if spinner is not None:
