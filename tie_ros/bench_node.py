@@ -45,25 +45,30 @@ def block_episode(template, n: int):
                    meta={"benchmark": f"block of {len(block)} particles"})
 
 
-def rollout_alone_ms(bag: Path, checkpoint: str, steps: int, precision: str = "auto", threads: int = 1,
-                     repeats: int = 1) -> list[float]:
-    """The preview's work with no node around, `repeats` times: `steps` model steps of
-    the bag's scene, grippers held at their first poses, in this process (same
-    checkpoint, precision and torch threads as the node), after a warm-up."""
-    import torch
+def alone_rollout(bag: Path, checkpoint: str, precision: str = "auto"):
+    """(simulator, start state) of the bag's scene, built in this process as the node
+    builds its own: what rollout_alone_ms times."""
     from tie_ros.twin import build_twin
+    twin = build_twin(checkpoint, str(bag), precision=precision)
+    return twin.sim, twin.state
+
+
+def rollout_alone_ms(sim, start, steps: int, threads: int = 1, repeats: int = 1) -> list[float]:
+    """The preview's work with no node around, `repeats` times: `steps` model steps from
+    `start`, grippers held at their first poses, in this process (the node's torch
+    threads), after a warm-up."""
+    import torch
     before = torch.get_num_threads()
     if threads > 0:
         torch.set_num_threads(threads)
+
+    def roll(n):
+        state = start
+        for _ in range(n):
+            state = sim.step(state, start.container_pose, start.gripper_poses)
     try:
-        twin = build_twin(checkpoint, str(bag), precision=precision)
-        sim, start = twin.sim, twin.state
-        def roll(n):
-            state = start
-            for _ in range(n):
-                state = sim.step(state, start.container_pose, start.gripper_poses)
         with torch.no_grad():
-            roll(10)                    # warm-up: buffers, GEMM shapes
+            roll(10)                    # warm-up: buffers, GEMM shapes, caches after the node ran
             times = []
             for _ in range(repeats):
                 began = time.perf_counter()
@@ -88,10 +93,9 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
     from tie_ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
-    def alone():
-        return rollout_alone_ms(bag, checkpoint, preview_steps, (params or {}).get("precision", "auto"),
-                                int((params or {}).get("torch_threads", 1)), previews)
-    alone_ms = alone()
+    sim, start_state = alone_rollout(bag, checkpoint, (params or {}).get("precision", "auto"))
+    threads = int((params or {}).get("torch_threads", 1))
+    alone_ms = rollout_alone_ms(sim, start_state, preview_steps, threads, previews)
     session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **(params or {})}, log, "tie_ros_bench")
     node = session.node
     clouds, done, diag = [], [], {}
@@ -153,7 +157,8 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
         spin(1.5)
     finally:
         session.close()
-    alone_ms += alone()     # before and after the node: the VM's drift shows in the spread
+    # before and after the node: the VM's drift shows in the spread
+    alone_ms += rollout_alone_ms(sim, start_state, preview_steps, threads, previews)
     return {
         "particles": episode.num_particles,
         "latency_ms_median": 1000 * statistics.median(latency) if latency else None,

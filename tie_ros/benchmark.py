@@ -65,6 +65,8 @@ def main(argv=None) -> int:
         return bench_precision.main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
+    if args.previews < 1:
+        parser.error(f"--previews must be at least 1 (got {args.previews})")
     from tie_ros import bench_node
     print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size, "
           f"precision {args.precision}, {args.threads} torch thread(s):")
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
         print("keep-awake: a SCHED_IDLE busy loop runs during the measurement")
     try:
         bench_node.run([int(s) for s in args.sizes.split(",")], args.checkpoint, seconds=args.seconds,
-                       preview_steps=args.preview_steps, previews=max(1, args.previews),
+                       preview_steps=args.preview_steps, previews=args.previews,
                        params={"precision": args.precision, "torch_threads": args.threads})
     finally:
         if spinner is not None:
