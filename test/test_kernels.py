@@ -57,7 +57,9 @@ def scene(n=200, seed=0):
     rng = np.random.default_rng(seed)
     p = rng.uniform(0, 0.2, (n, 3))
     wall = np.stack(np.meshgrid(np.linspace(0, 0.2, 8), np.linspace(0, 0.2, 8), [-0.01]), -1).reshape(-1, 3)
-    return SceneInput(p, rng.normal(0, 0.3, (3, n, 3)), rng.integers(0, 2, n), wall, np.zeros_like(wall))
+    boundary = rng.uniform(-1, 1, (n, 4)) * (rng.random((n, 1)) < 0.3)   # used by boundary_features models
+    return SceneInput(p, rng.normal(0, 0.3, (3, n, 3)), rng.integers(0, 2, n), wall, np.zeros_like(wall),
+                      boundary=boundary)
 
 
 CONFIGS = {
@@ -70,6 +72,10 @@ CONFIGS = {
     "A-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer", bf16=True),
     "paper": ModelConfig.paper(radius=0.05, hidden=64, heads=4, ffn=96),
     "D-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, bf16=True),
+    "D-boundary": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, boundary_features=True),
+    "A-boundary": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer",
+                              boundary_features=True),
+    "paper-boundary": ModelConfig.paper(radius=0.05, hidden=64, heads=4, ffn=96, boundary_features=True),
 }
 
 
@@ -115,7 +121,7 @@ def test_attention_backward_equals_autograd_of_torch_ops(kind, heads):
         assert torch.allclose(got, want, atol=1e-5 * want.abs().max(), rtol=0)
 
 
-@pytest.mark.parametrize("name", ["D", "A", "paper"])
+@pytest.mark.parametrize("name", ["D", "A", "paper", "D-boundary"])
 def test_training_gradients_equal_torch_path(name, monkeypatch):
     cfg = CONFIGS[name]
     model = perturbed_model(cfg)

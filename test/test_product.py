@@ -45,8 +45,8 @@ def test_offline_and_live_replay_agree_on_a_shipped_bag():
     payload = checkpoint.load("rice_grip_tie_plus")
     episode, _ = read_episode(SHIPPED_BAG)
     source = EpisodeSource("rice_grip", episode, str(SHIPPED_BAG))
-    offline, offline_p = evaluate_offline(payload, source, steps=8)
-    live, live_p = evaluate_live(payload, source, steps=8)
+    offline, offline_p, _ = evaluate_offline(payload, source, steps=8)
+    live, live_p, _ = evaluate_live(payload, source, steps=8)
     assert live_p.shape == offline_p.shape == (9, episode.num_particles, 3)
     np.testing.assert_allclose(live_p, offline_p, atol=1e-4)  # float32 clouds vs float64 in-process
     assert abs(live["position_m3se"] - offline["position_m3se"]) <= 1e-3 * offline["position_m3se"] + 1e-9

@@ -140,6 +140,9 @@ class _Exploding:
     def set_rest_shapes(self, state):
         pass
 
+    from tie_ros.rollout import Simulator
+    unroll = Simulator.unroll   # the real rollout loop around this step
+
     def step(self, state, container_next, grippers_next):
         self.k += 1
         v = state.velocities * 2.0 + 0.01

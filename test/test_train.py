@@ -121,7 +121,7 @@ def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
     with torch.no_grad():   # off the zero init, so the model's steps differ from the truth
         for prm in model.parameters():
             prm.add_(torch.randn_like(prm) * 0.3)
-    push = train.Pusher(model, sampler, stats, model_config, data.materials, 0.05, "cpu")
+    push = train.Pusher(model, sampler, stats, model_config, data.materials, train.PhysicsConfig(), "cpu")
     k = next(k for k, (i, t) in enumerate(sampler.index) if t >= 2)
     i, t = sampler.index[k]
     episode = sampler.episodes[i]

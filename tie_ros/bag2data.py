@@ -65,6 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing dataset at OUT")
     p.add_argument("--split", nargs=3, type=float, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VALID", "TEST"),
                    help="split fractions by episode (default 0.8 0.1 0.1)")
+    p.add_argument("--split-by-folder", action="store_true",
+                   help="keep the splits the bags' folders give: a bag in (or one level below) a folder named "
+                        "train/, valid/ or test/ goes to that split; --split is then ignored and "
+                        "a bag under none of them is an error")
     p.add_argument("--seed", type=int, default=0, help="seed of the split shuffle (default 0)")
     p.add_argument("--gt-topic", default=t.gt, help=f"ground-truth PointCloud2 topic (default {t.gt})")
     p.add_argument("--gripper-topic", default=t.grippers, help=f"gripper PoseArray topic (default {t.grippers})")
@@ -101,6 +105,15 @@ def episode_name(bag: Path, taken: set[str]) -> str:
         name, k = f"{base}_{k}", k + 1
     taken.add(name)
     return name
+
+
+def split_folder(bag: Path) -> str | None:
+    """The split named by the bag's folder or the one above it (train, valid or test);
+    not higher, so a checkout that happens to sit under a folder named test is no split."""
+    for parent in Path(bag).resolve().parents[:2]:
+        if parent.name in ("train", "valid", "test"):
+            return parent.name
+    return None
 
 
 def _line(bag, err) -> str:
@@ -149,6 +162,10 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
             elif abs(episode.dt - dt) > 1e-9 * dt:
                 raise BagError(f"{bag}: dt {episode.dt} differs from the dataset's {dt}; "
                                f"convert these bags into separate datasets")
+            folder_split = split_folder(bag) if args.split_by_folder else None
+            if args.split_by_folder and folder_split is None:
+                raise BagError(f"{bag}: --split-by-folder: no train/, valid/ or test/ folder above this bag; "
+                               f"move it into one or drop --split-by-folder")
             name = episode_name(bag, taken)
             file = f"episodes/{name}.npz"
             save_episode(episode, work / file)
@@ -157,7 +174,7 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
                 "particles": episode.num_particles, "grippers": int(episode.gripper_poses.shape[1]),
                 "spacing": episode.spacing, "radius": episode.meta.get("radius"),
                 "source": str(bag), "source_sha256": sha256_of_bag(bag),
-                "report": report.summary(), "clean": report.clean,
+                "report": report.summary(), "clean": report.clean, "split": folder_split,
             }
             frames_total += episode.num_frames
             del episode
@@ -175,7 +192,10 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
 
     # splits and train statistics (a second pass over the written episodes)
     from tie_ros.dataset import load_episode
-    splits_of = assign_splits(list(entries), args.split, args.seed)
+    if args.split_by_folder:
+        splits_of = {name: entry["split"] for name, entry in entries.items()}
+    else:
+        splits_of = assign_splits(list(entries), args.split, args.seed)
     splits = {s: sorted(n for n, v in splits_of.items() if v == s) for s in ("train", "valid", "test")}
     stats = EpisodeStats()
     for name in splits["train"]:
@@ -196,7 +216,8 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
         "topics": {"gt": topics.gt, "grippers": topics.grippers, "container": topics.container,
                    "clock": topics.clock, "scene_info": topics.scene_info},
         "seed": args.seed,
-        "split_fractions": list(args.split),
+        "split_fractions": None if args.split_by_folder else list(args.split),
+        "split_by_folder": bool(args.split_by_folder),
         "splits": splits,
         "episodes": entries,
         "stats": stats.result(),
@@ -207,7 +228,7 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
     summary = [f"bag2data: converted {len(entries)} of {len(entries) + len(bad)} input(s): {frames_total} frames "
           f"in {seconds:.2f} s ({rate:.0f} frames/s)",
                f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/{len(splits['test'])} "
-          f"episodes (seed {args.seed}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s"]
+          f"episodes ({'by folder' if args.split_by_folder else f'seed {args.seed}'}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s"]
     summary += [f"bag2data: note: {e['source']}: {e['report']}" for e in entries.values() if not e["clean"]]
     return len(entries), bad, summary
 

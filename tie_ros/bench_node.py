@@ -63,9 +63,8 @@ def rollout_alone_ms(sim, start, steps: int, threads: int = 1, repeats: int = 1)
         torch.set_num_threads(threads)
 
     def roll(n):
-        state = start
-        for _ in range(n):
-            state = sim.step(state, start.container_pose, start.gripper_poses)
+        for _ in sim.unroll(start, [start.container_pose] * n, [start.gripper_poses] * n):
+            pass
     try:
         with torch.no_grad():
             roll(10)                    # warm-up: buffers, GEMM shapes, caches after the node ran

@@ -53,7 +53,8 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
 
 
 def save(path: str | os.PathLike, *, model, model_config, materials, domain: str, dt: float, radius: float,
-         spacing: float, stats: dict, train_config=None, data_summary=None, metrics=None, extra=None) -> Path:
+         spacing: float, stats: dict, physics=None, train_config=None, data_summary=None, metrics=None,
+         extra=None) -> Path:
     """Write atomically (temporary file, then rename) so a crash never leaves half a checkpoint."""
     path = Path(path)
     payload = {
@@ -61,6 +62,7 @@ def save(path: str | os.PathLike, *, model, model_config, materials, domain: str
         "format_version": FORMAT_VERSION,
         "tie_ros_version": __version__,
         "model_config": dataclasses.asdict(model_config),
+        "physics": dataclasses.asdict(physics) if physics is not None else None,
         "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "materials": [dataclasses.asdict(m) for m in materials],
@@ -141,15 +143,27 @@ def build(payload: dict, device: str = "cpu", precision: str = "fp32"):
     return model.to(device).eval(), model_config
 
 
-def simulator(payload: dict, walls, grippers, device: str = "cpu", precision: str = "fp32"):
+def physics(payload: dict, constraints: str | None = None):
+    """The checkpoint's PhysicsConfig (checkpoints from before it existed: the defaults),
+    with `constraints` ("none" | "project") overriding the stored choice when given."""
+    from tie_ros.rollout import PhysicsConfig
+    try:
+        config = from_dict(PhysicsConfig, payload.get("physics") or {})
+        return config if constraints is None else dataclasses.replace(config, constraints=constraints)
+    except (ConfigError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {payload.get('path')}: {err}") from None
+
+
+def simulator(payload: dict, walls, grippers, device: str = "cpu", precision: str = "fp32",
+              constraints: str | None = None):
     """A rollout.Simulator for a scene with these kinematic shapes (episode.BoxShape lists)."""
-    from tie_ros.rollout import KinematicGeometry, Simulator
+    from tie_ros.rollout import Simulator
     model, model_config = build(payload, device, precision)
-    geometry = KinematicGeometry.from_shapes(walls, grippers, payload["spacing"])
-    return Simulator(model=model, model_config=model_config, stats=payload["stats"],
-                     material_names=[m["name"] for m in payload["materials"]],
-                     material_kinds=[m["kind"] for m in payload["materials"]],
-                     geometry=geometry, dt=payload["dt"], radius=payload["radius"], device=device)
+    if model_config.radius is None:   # written by a tie_ros that left it to the payload
+        model_config = dataclasses.replace(model_config, radius=float(payload["radius"]))
+    return Simulator.create(model, model_config, payload["stats"], payload["materials"], walls, grippers,
+                            dt=payload["dt"], spacing=payload["spacing"], physics=physics(payload, constraints),
+                            device=device)
 
 
 TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds")

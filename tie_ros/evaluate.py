@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tie_ros import charts, checkpoint, metrics
+from tie_ros.constraints import SceneConstraints
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
 from tie_ros.rollout import timed_rollout
@@ -74,6 +75,49 @@ def check_compatible(payload: dict, episode: Episode, where: str) -> None:
         raise EvaluationError(f"{where}: checkpoint dt {payload['dt']} != episode dt {episode.dt}")
 
 
+def leaks(positions: np.ndarray, episode: Episode) -> dict:
+    """Per frame, the particles outside the container, inside a wall, inside a gripper
+    (the scene's boxes as they are; a non-finite particle counts as outside), and the
+    maximum of each over the rollout."""
+    solids = SceneConstraints(episode.container_walls, episode.gripper_shapes, margin=0.0)
+    counts = [solids.violations(frame, episode.container_poses[t], episode.gripper_poses[t])
+              for t, frame in enumerate(positions)]
+    out = {}
+    for key in ("outside_container", "inside_wall", "inside_gripper"):
+        series = [c[key] for c in counts]
+        out[f"{key}_per_frame"] = series
+        out[f"{key}_max"] = int(max(series))
+    out["leak_frames"] = int(sum(any(c.values()) for c in counts))
+    return out
+
+
+FRONT_FRAMES = (25, 50, 150)
+
+
+def fluid_shape(pred_p: np.ndarray, true_p: np.ndarray, episode: Episode) -> dict:
+    """For scenes with a fluid and a rigid body (BoxBath): the fluid's front (largest x,
+    from the container's -x inside face) and mean height above the floor, per frame for
+    prediction and truth, and the front's ratio to the truth's at FRONT_FRAMES. Container
+    rotation is ignored (BoxBath's box does not move)."""
+    kinds = [m.kind for m in episode.materials]
+    fluid = [k for k, kind in enumerate(kinds) if kind == "fluid" and (episode.particle_material == k).any()]
+    if not fluid or "rigid" not in kinds:
+        return {}
+    members = episode.particle_material == fluid[0]
+    # distances from the container's -x inside face (where BoxBath's dam stands) and floor
+    back = SceneConstraints(episode.container_walls, [], 0.0).inside_lower
+    origin = episode.container_poses[: len(pred_p), None, :3] + np.where(np.isfinite(back), back, 0.0)
+    pred, true = pred_p[:, members] - origin, true_p[:, members] - origin
+    out = {"fluid_front_pred": pred[..., 0].max(1).tolist(), "fluid_front_true": true[..., 0].max(1).tolist(),
+           "fluid_height_pred": pred[..., 2].mean(1).tolist(), "fluid_height_true": true[..., 2].mean(1).tolist()}
+    for t in FRONT_FRAMES:
+        t = min(t, len(pred_p) - 1)
+        out[f"fluid_front_ratio_f{t}"] = float(out["fluid_front_pred"][t] / max(out["fluid_front_true"][t], 1e-9))
+    out["fluid_height_error"] = float(np.mean(np.abs(np.subtract(out["fluid_height_pred"][1:],
+                                                                 out["fluid_height_true"][1:]))))
+    return out
+
+
 def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: float) -> dict:
     true_p = episode.positions[: len(pred_p)].astype(np.float64)
     true_v = episode.velocities[: len(pred_v)].astype(np.float64)
@@ -83,6 +127,9 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
     lower, upper = true_p.min(axis=(0, 1)), true_p.max(axis=(0, 1))
     threshold = (10 * spacing) ** 2   # mean particle off by 10 spacings: the twin is no longer useful
     fail_step, fail_why = metrics.failure_step(pred_p, true_p, material, (lower, upper), spacing, threshold)
+    # a projection keeps particles in the box but not right: this one fires inside the box too
+    strict_step, strict_why = metrics.failure_step(pred_p, true_p, material, (lower, upper), spacing,
+                                                   (STRICT_SPACINGS * spacing) ** 2)
     last_finite = bool(np.isfinite(pred_p[-1]).all())
     out = {
         "frames": len(pred_p),
@@ -98,6 +145,8 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
         "finite": bool(np.isfinite(pred_p).all()),
         "failure_step": fail_step,
         "failure_reason": fail_why,
+        "strict_failure_step": strict_step,
+        "strict_failure_reason": strict_why,
         "ms_per_step_median": 1000 * float(np.median(step_seconds)) if step_seconds else None,
         "ms_per_step_p95": 1000 * float(np.percentile(step_seconds, 95)) if step_seconds else None,
         "particle_steps_per_s": episode.num_particles / float(np.mean(step_seconds)) if step_seconds else None,
@@ -110,25 +159,44 @@ def score(pred_p, pred_v, episode: Episode, step_seconds: list[float], spacing: 
                                     if ok.any() else None)
         out["rigid_centre_error"] = float(np.mean(np.linalg.norm(
             pred_p[1:, members].mean(1) - true_p[1:, members].mean(1), axis=-1)))
+    out.update(leaks(pred_p, episode))
+    out.update(fluid_shape(pred_p, true_p, episode))
     out["per_step_m3se"] = per_step.tolist()
     return out
 
 
+def save_rollout(folder: Path, name: str, pred_p, pred_v, episode: Episode) -> Path:
+    """folder/<name>.npz: positions, velocities, truth (frames x particles x 3, float32,
+    frame 0 first, the bag's frame) and materials (int32 per particle)."""
+    path = folder / f"{name}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, positions=np.asarray(pred_p, np.float32), velocities=np.asarray(pred_v, np.float32),
+                        truth=episode.positions[: len(pred_p)].astype(np.float32),
+                        materials=episode.particle_material.astype(np.int32))
+    return path
+
+
 def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
-                     precision: str = "fp32") -> dict:
+                     precision: str = "fp32", constraints: str | None = None):
+    """-> (scores, predicted positions, predicted velocities)"""
     episode = source.episode
     check_compatible(payload, episode, source.name)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision)
+    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision,
+                               constraints)
     pred_p, pred_v, stamps = timed_rollout(sim, episode, steps)
-    return score(pred_p, pred_v, episode, stamps, payload["spacing"]), pred_p
+    out = score(pred_p, pred_v, episode, stamps, payload["spacing"])
+    out["constraints"] = sim.physics.constraints
+    return out, pred_p, pred_v
 
 
 def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
-                  precision: str = "fp32") -> dict:
+                  precision: str = "fp32", constraints: str | None = None):
     """Replay the bag into a running predictor node over ROS 2 topics and score what it published."""
     from tie_ros.live import replay
     if source.bag is None:
         raise EvaluationError(f"{source.name}: live mode replays bags, not dataset episodes")
+    if constraints is not None:
+        raise EvaluationError("--constraints applies to in-process rollouts; the node uses the checkpoint's")
     check_compatible(payload, source.episode, source.name)
     result = replay(source.bag, payload["path"], steps=steps, extra_params={"device": device, "precision": precision})
     out = score(result.positions, result.velocities, source.episode, [], payload["spacing"])
@@ -141,11 +209,13 @@ def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, devic
     step_ms = result.diagnostics.get("step_time_ms_median") or result.diagnostics.get("step_time_ms_mean")
     if step_ms is not None:
         out["ms_per_step_median"] = float(step_ms)
-    return out, result.positions
+    return out, result.positions, result.velocities
 
 
+STRICT_SPACINGS = 5   # strict failure: a frame's M3SE above (5 spacings)^2
 SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10", "position_full",
-                "chamfer_last", "emd_last", "kinetic_energy_error", "failure_step", "ms_per_step_median"]
+                "chamfer_last", "emd_last", "kinetic_energy_error", "failure_step", "strict_failure_step",
+                "outside_container_max", "inside_gripper_max", "ms_per_step_median"]
 
 
 def model_names(paths: list[str]) -> list[str]:
@@ -177,7 +247,7 @@ def write_outputs(out: Path, rows: list[dict]) -> None:
         cells = []
         for key in SUMMARY_KEYS:
             values = [r[key] for r in group if r.get(key) is not None]
-            if key == "failure_step":
+            if key in ("failure_step", "strict_failure_step"):
                 cells.append(f"{sum(v is not None for v in (r[key] for r in group))}/{len(group)} failed")
             else:
                 cells.append(f"{np.mean(values):.4g}" if values else "n/a")
@@ -227,7 +297,21 @@ def main(argv=None) -> int:
                         help="snapshot figures (truth vs prediction) for this many model/episode pairs (default 1)")
     parser.add_argument("--live", action="store_true",
                         help="replay bags over ROS 2 topics into a running predictor node instead of in-process")
+    parser.add_argument("--constraints", choices=["none", "project"], default=None,
+                        help="override the checkpoint's hard wall/gripper constraints for in-process rollouts "
+                             "(default: the checkpoint's, project for checkpoints that predate the setting)")
+    parser.add_argument("--save-rollouts", type=Path, default=None, metavar="DIR",
+                        help="write DIR/<episode>.npz per evaluated episode (positions, velocities, truth: "
+                             "float32 frames x particles x 3, frame 0 first; materials); with several "
+                             "checkpoints DIR/<model>/<episode>.npz")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: fast on a busy machine; 0 = torch's default)")
     args = parser.parse_args(argv)
+    if args.threads < 0:
+        parser.error("--threads must be >= 0")
+    import torch
+    if args.threads:
+        torch.set_num_threads(args.threads)
     from tqdm import tqdm
     try:
         payloads = [checkpoint.load(c) for c in args.checkpoint]
@@ -246,10 +330,14 @@ def main(argv=None) -> int:
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
                 run = evaluate_live if args.live else evaluate_offline
-                result, pred_p = run(payload, source, args.steps, args.device, args.precision)
+                result, pred_p, pred_v = run(payload, source, args.steps, args.device, args.precision,
+                                             args.constraints)
             except (EvaluationError, LiveError) as err:
                 print(f"evaluate: {err}", file=sys.stderr)
                 return 2
+            if args.save_rollouts is not None:
+                folder = args.save_rollouts / model_name if len(payloads) > 1 else args.save_rollouts
+                save_rollout(folder, source.name, pred_p, pred_v, source.episode)
             rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
             if len(pictures) < args.pictures and (model_name, source.name) not in pictures:
                 pictures[(model_name, source.name)] = pred_p
@@ -262,7 +350,8 @@ def main(argv=None) -> int:
     write_outputs(args.output, rows)
     print((args.output / "summary.md").read_text(), end="")
     print(f"wrote {args.output}/: metrics.json, metrics.csv, summary.md, error_vs_step.png"
-          + (", snapshots_*.png" if pictures else ""))
+          + (", snapshots_*.png" if pictures else "")
+          + (f"; rollouts in {args.save_rollouts}/" if args.save_rollouts is not None else ""))
     return 0
 
 

@@ -171,16 +171,14 @@ def _serve(conn: Connection, checkpoint: str, scene: str, device: str, precision
         sim.rigid_rest = rigid_rest
         began, k = time.perf_counter(), 0
         try:
-            for k in range(len(containers)):
-                state = sim.step(state, containers[k], grippers[k])
+            for state in sim.unroll(state, containers, grippers, stop_on_non_finite=True):
                 conn.send(("step", state))
-                if not state.is_finite():
-                    break
+                k += 1
             conn.send(("done", time.perf_counter() - began))
         except (EOFError, OSError):
             return
         except Exception as err:  # noqa: BLE001 - one failed plan, the worker stays
-            conn.send(("failed", k + 1, f"{type(err).__name__}: {err}"))
+            conn.send(("failed", k + 1, f"{type(err).__name__}: {err}"))   # k steps went through
 
 
 def main(argv: list[str]) -> int:

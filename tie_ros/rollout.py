@@ -1,11 +1,18 @@
 """Stepping a learned simulator through a scene: kinematic objects from poses, one
-model step, rigid projection, integration. Shared by the trainer (targets and
-validation rollouts), the evaluator and the predictor node, so all three step the
-twin the same way.
+model step, rigid projection, the scene's hard constraints, integration.
+Simulator.step is the one step function: the trainer (pushforward, validation
+rollouts), evaluate, the stability suite, the report, the twin and the preview
+worker all step through it (Simulator.unroll is the one loop over a pose sequence),
+so a change to the physics happens here and nowhere else.
 
 A step maps the state at frame t and the kinematic poses at t and t+1 to the
 state at t+1: v_{t+1} from the model, p_{t+1} = p_t + v_{t+1} dt (the teacher
-records backward-difference velocities, so this integration is exact on truth).
+records backward-difference velocities, so this integration is exact on truth);
+then rigid bodies are fitted, and with PhysicsConfig.constraints == "project" every
+particle that ended inside a wall or gripper, or outside the container, is moved to
+the nearest allowed point (tie_ros.constraints) and its velocity set to the one that
+the corrected position implies: the normal velocity into a wall goes, the
+tangential one stays (the teacher's walls are frictionless for water).
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from tie_ros.constraints import SceneConstraints
 from tie_ros.episode import BoxShape, Episode
 from tie_ros.kinematics import compose, sample_box_surface, transform_points
 from tie_ros.models import SceneInput, denormalise, make_batch
@@ -21,21 +29,43 @@ from tie_ros.neighbours import grid_neighbours, near_points
 from tie_ros.rigid import project_rigid
 
 
+CONSTRAINTS = ("none", "project")
+
+
+@dataclass
+class PhysicsConfig:
+    """What the step does around the model (stored in every checkpoint)."""
+
+    constraints: str = "project"      # "project": hard wall/floor/gripper constraints after each step; "none"
+    margin_spacings: float = 0.5      # allowed distance of a particle centre from a surface, in spacings
+                                      # (the teacher's collider margin)
+
+    def __post_init__(self):
+        if self.constraints not in CONSTRAINTS:
+            raise ValueError(f"constraints must be one of {', '.join(CONSTRAINTS)}, got {self.constraints!r}")
+        if not 0.0 <= self.margin_spacings <= 2.0:
+            raise ValueError(f"margin_spacings must be in [0, 2], got {self.margin_spacings}")
+
+
 @dataclass
 class KinematicGeometry:
-    """Surface samples of the container walls and grippers, in their local frames."""
+    """Surface samples of the container walls and grippers, in their local frames, and
+    the solid boxes themselves (constraints, leak counts, boundary features)."""
 
     wall_points: list[np.ndarray]
     wall_offsets: list[list[float]]
     gripper_points: list[np.ndarray]
     gripper_offsets: list[list[float]]
+    solids: SceneConstraints | None = None
 
     @classmethod
-    def from_shapes(cls, walls: list[BoxShape], grippers: list[BoxShape], spacing: float) -> "KinematicGeometry":
+    def from_shapes(cls, walls: list[BoxShape], grippers: list[BoxShape], spacing: float,
+                    margin_spacings: float = 0.5) -> "KinematicGeometry":
         def sample(shape):
             return sample_box_surface(np.asarray(shape.half_extents, dtype=np.float64), spacing)
         return cls([sample(w) for w in walls], [list(w.offset) for w in walls],
-                   [sample(g) for g in grippers], [list(g.offset) for g in grippers])
+                   [sample(g) for g in grippers], [list(g.offset) for g in grippers],
+                   SceneConstraints(walls, grippers, margin_spacings * spacing))
 
     @property
     def num_grippers(self) -> int:
@@ -103,6 +133,17 @@ def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next
     return now[near], (nxt[near] - now[near]) / dt, None
 
 
+def scene_input(geometry: KinematicGeometry, state: TwinState, container_next, grippers_next, dt: float,
+                radius: float, boundary: bool) -> SceneInput:
+    """The model's input for one step of `state` (the trainer and Simulator both build it here)."""
+    kin_pos, kin_vel, kin_edges = kinematic_near(geometry, state, container_next, grippers_next, dt, radius)
+    features = (geometry.solids.boundary_features(state.positions, state.container_pose, state.gripper_poses,
+                                                  radius) if boundary else None)
+    return SceneInput(positions=state.positions, velocity_history=state.velocity_history,
+                      material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel,
+                      kin_edges=kin_edges, boundary=features)
+
+
 @dataclass
 class Simulator:
     """A trained model bound to one scene's materials, geometry and time step."""
@@ -117,6 +158,20 @@ class Simulator:
     radius: float
     device: str = "cpu"
     rigid_rest: dict = field(default_factory=dict)  # material index -> rest shape (n_k, 3)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    @classmethod
+    def create(cls, model, model_config, stats: dict, materials: list, walls: list, grippers: list, *, dt: float,
+               spacing: float, physics: PhysicsConfig | None = None, device: str = "cpu") -> "Simulator":
+        """The one way to bind a model to a scene (materials: dicts or episode.Material;
+        walls, grippers: episode.BoxShape lists). The radius is the model config's."""
+        physics = physics or PhysicsConfig()
+        names = [m["name"] if isinstance(m, dict) else m.name for m in materials]
+        kinds = [m["kind"] if isinstance(m, dict) else m.kind for m in materials]
+        geometry = KinematicGeometry.from_shapes(walls, grippers, spacing, physics.margin_spacings)
+        return cls(model=model, model_config=model_config, stats=stats, material_names=names, material_kinds=kinds,
+                   geometry=geometry, dt=float(dt), radius=float(model_config.radius), device=device,
+                   physics=physics)
 
     def set_rest_shapes(self, state: TwinState) -> None:
         """Rigid bodies keep the shape they have in this state (one body per rigid material)."""
@@ -126,11 +181,8 @@ class Simulator:
 
     @torch.no_grad()
     def predict_velocities(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> np.ndarray:
-        kin_pos, kin_vel, kin_edges = kinematic_near(self.geometry, state, container_next, grippers_next, self.dt,
-                                                     self.radius)
-        scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
-                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel,
-                           kin_edges=kin_edges)
+        scene = scene_input(self.geometry, state, container_next, grippers_next, self.dt, self.radius,
+                            bool(getattr(self.model_config, "boundary_features", False)))
         batch = make_batch([scene], self.model_config, self.stats, num_materials=len(self.material_names))
         batch = batch.to(self.device)
         pred = self.model(batch)
@@ -144,9 +196,27 @@ class Simulator:
             members = state.material == k
             positions[members] = project_rigid(rest, positions[members])
             velocity[members] = (positions[members] - state.positions[members]) / self.dt
+        if self.physics.constraints == "project" and np.isfinite(positions).all():
+            positions, moved = self.geometry.solids.project(positions, state.material, list(self.rigid_rest),
+                                                            container_next, grippers_next)
+            velocity[moved] = (positions[moved] - state.positions[moved]) / self.dt
         history = np.concatenate([state.velocity_history[1:], velocity[None]], axis=0)
         return TwinState(positions, history, state.material, np.asarray(container_next, dtype=np.float64),
                          np.asarray(grippers_next, dtype=np.float64), state.time + self.dt)
+
+
+    def unroll(self, state: TwinState, containers, grippers, stop_on_non_finite: bool = False):
+        """The states after each step of a pose sequence (containers (T, 7), grippers
+        (T, G, 7)): the one rollout loop; optionally stop after a non-finite state."""
+        for container, gripper in zip(containers, grippers):
+            state = self.step(state, container, gripper)
+            yield state
+            if stop_on_non_finite and not state.is_finite():
+                return
+
+    def violations(self, state: TwinState) -> dict:
+        """Particles of `state` outside the container or inside a wall or gripper."""
+        return self.geometry.solids.violations(state.positions, state.container_pose, state.gripper_poses)
 
 
 def history_length(model_config) -> int:
@@ -174,12 +244,12 @@ def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None 
     state = state_from_episode(episode, start, history_length(sim.model_config))
     sim.set_rest_shapes(state)
     positions, velocities = [state.positions], [state.velocities]
-    for t in range(start, last):
-        state = sim.step(state, episode.container_poses[t + 1], episode.gripper_poses[t + 1])
+    poses = episode.container_poses[start + 1:last + 1], episode.gripper_poses[start + 1:last + 1]
+    for k, state in enumerate(sim.unroll(state, *poses), start=1):
         positions.append(state.positions)
         velocities.append(state.velocities)
         if on_step is not None:
-            on_step(t + 1 - start)
+            on_step(k)
     return np.stack(positions), np.stack(velocities)
 
 

@@ -286,23 +286,25 @@ def safe_rollout(sim, episode: Episode, steps: int | None = None, on_step=None):
     state = state_from_episode(episode, 0, history_length(sim.model_config))
     sim.set_rest_shapes(state)
     positions, velocities = [state.positions], [state.velocities]
-    stopped = ""
-    for t in range(last):
+    stopped, t = "", 0
+    states = sim.unroll(state, episode.container_poses[1:last + 1], episode.gripper_poses[1:last + 1])
+    while t < last:
         try:
             with np.errstate(all="ignore"):
-                state = sim.step(state, episode.container_poses[t + 1], episode.gripper_poses[t + 1])
+                state = next(states)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError, RuntimeError) as err:
             stopped = f"step {t + 1} raised {type(err).__name__}"
             break
+        t += 1
         positions.append(state.positions)
         velocities.append(state.velocities)
         if on_step is not None:
-            on_step(t + 1)
+            on_step(t)
         if not state.is_finite():
-            stopped = f"non-finite at step {t + 1}"
+            stopped = f"non-finite at step {t}"
             break
         if np.abs(state.positions).max() > BLOWUP_M:
-            stopped = f"diverged beyond {BLOWUP_M:g} m at step {t + 1}"
+            stopped = f"diverged beyond {BLOWUP_M:g} m at step {t}"
             break
     n = last + 1
     p, v = np.stack(positions), np.stack(velocities)

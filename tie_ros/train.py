@@ -27,7 +27,7 @@ from tie_ros import checkpoint
 from tie_ros.configs import ConfigError, from_dict, parse_overrides, read_mapping
 from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch, normalise_target
 from tie_ros.metrics import m3se
-from tie_ros.rollout import (KinematicGeometry, Simulator, history_length, kinematic_near, rollout,
+from tie_ros.rollout import (KinematicGeometry, PhysicsConfig, Simulator, history_length, rollout, scene_input,
                              state_from_episode)
 
 
@@ -36,6 +36,7 @@ class TrainConfig:
     data: str = ""                    # dataset folder written by bag2data
     out: str = "runs/train"           # best.pt, last.pt and train_log.csv go here
     model: ModelConfig = field(default_factory=ModelConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)   # pushforward and validation rollouts step with it
     epochs: int = 5
     max_steps: int = 0                # stop after this many optimiser steps (0: no limit)
     max_minutes: float = 0.0          # stop after this wall time (0: no limit); same budget for every method
@@ -48,7 +49,8 @@ class TrainConfig:
     steps_per_epoch: int = 0          # 0: one pass over the training frames
     seed: int = 0
     device: str = "cpu"
-    threads: int = 0                  # torch CPU threads (0: torch's default)
+    threads: int = 1                  # torch CPU threads (0: torch's default = all cores; 1 stays fast when
+                                      # other work keeps a core busy)
     resume: str = ""                  # path to a last.pt to continue from
     log_every: int = 20
     valid_rollouts: int = 2           # validation episodes rolled out each epoch (0: off)
@@ -69,6 +71,7 @@ class FrameSampler:
         self.episodes = [dataset.episode(n) for n in names]
         self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
                          for e in self.episodes]
+        self.boundary = bool(model_config.boundary_features)
         self.index = [(i, t) for i, e in enumerate(self.episodes) for t in range(e.num_frames - 1)]
         self.model_config = model_config
         self.history = history_length(model_config)
@@ -100,12 +103,9 @@ class FrameSampler:
             walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
             state.velocity_history = state.velocity_history + walk
             state.positions = state.positions + walk.sum(axis=0) * episode.dt
-        kin_pos, kin_vel, kin_edges = kinematic_near(self.geometry[i], state, episode.container_poses[t + 1],
-                                                     episode.gripper_poses[t + 1], episode.dt, self.radius)
+        scene = scene_input(self.geometry[i], state, episode.container_poses[t + 1], episode.gripper_poses[t + 1],
+                            episode.dt, self.radius, self.boundary)
         next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
-        scene = SceneInput(positions=state.positions, velocity_history=state.velocity_history,
-                           material=state.material, kin_positions=kin_pos, kin_velocities=kin_vel,
-                           kin_edges=kin_edges)
         return scene, next_velocity
 
 
@@ -123,20 +123,24 @@ class Pusher:
     """push(i, state, frame, steps): the model steps episode i's state from `frame` on,
     without gradient (the fast inference path), with the episode's true poses."""
 
-    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, radius, device):
-        self.sims = [Simulator(model=model, model_config=model_config, stats=stats,
-                               material_names=[m.name for m in materials], material_kinds=[m.kind for m in materials],
-                               geometry=g, dt=e.dt, radius=radius, device=device)
-                     for e, g in zip(sampler.episodes, sampler.geometry)]
+    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, physics, device):
+        self.sims = [episode_simulator(model, model_config, stats, materials, e, physics, device)
+                     for e in sampler.episodes]
         self.sampler = sampler
 
     def __call__(self, i: int, state, frame: int, steps: int):
         sim, episode = self.sims[i], self.sampler.episodes[i]
         sim.set_rest_shapes(state)
+        span = slice(frame + 1, frame + steps + 1)
         with torch.no_grad():
-            for k in range(frame + 1, frame + steps + 1):
-                state = sim.step(state, episode.container_poses[k], episode.gripper_poses[k])
+            for state in sim.unroll(state, episode.container_poses[span], episode.gripper_poses[span]):
+                pass
         return state
+
+
+def episode_simulator(model, model_config, stats, materials, episode, physics, device) -> Simulator:
+    return Simulator.create(model, model_config, stats, materials, episode.container_walls, episode.gripper_shapes,
+                            dt=episode.dt, spacing=episode.spacing, physics=physics, device=device)
 
 
 def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng, push=None):
@@ -149,14 +153,13 @@ def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_m
     return torch.mean((prediction - target) ** 2)
 
 
-def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, radius, steps, count) -> float:
+def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, physics, steps, count) -> float:
     """Mean position M3SE of rollouts from frame 0 of the first `count` episodes: one-step
     loss alone picks models that drift, so checkpoints are also ranked by this."""
     errors = []
-    for episode, geometry in list(zip(sampler.episodes, sampler.geometry))[:count]:
-        sim = Simulator(model=model, model_config=model_config, stats=stats,
-                        material_names=[m.name for m in materials], material_kinds=[m.kind for m in materials],
-                        geometry=geometry, dt=episode.dt, radius=radius, device=str(next(model.parameters()).device))
+    device = str(next(model.parameters()).device)
+    for episode in sampler.episodes[:count]:
+        sim = episode_simulator(model, model_config, stats, materials, episode, physics, device)
         positions, _ = rollout(sim, episode, steps=steps)
         true = episode.positions[: len(positions)]
         errors.append(m3se(np.nan_to_num(positions[1:], nan=1e3), true[1:], episode.particle_material))
@@ -244,6 +247,8 @@ def train(cfg: TrainConfig) -> dict:
 
     dataset = load_dataset(cfg.data)
     info = dataset.info
+    # the dataset's radius unless the config sets one on purpose (data_summary says which)
+    radius_source = "config" if cfg.model.radius is not None else "dataset" if info.get("radius") else "1.8 spacings"
     radius = float(cfg.model.radius or info.get("radius") or 1.8 * info["spacing"])
     model_config = dataclasses.replace(cfg.model, radius=radius)
     stats = model_stats(dataset.stats, info["dt"])
@@ -259,7 +264,8 @@ def train(cfg: TrainConfig) -> dict:
 
     model = build_model(model_config, [m.name for m in materials]).to(device)
     ddp_model = dist.wrap(model)
-    push = Pusher(model, train_set, stats, model_config, materials, radius, device) if cfg.pushforward_steps else None
+    push = Pusher(model, train_set, stats, model_config, materials, cfg.physics, device) if cfg.pushforward_steps \
+        else None
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
@@ -281,7 +287,7 @@ def train(cfg: TrainConfig) -> dict:
     summary = {
         "dataset": str(cfg.data),
         "train_episodes": len(train_set.episodes), "valid_episodes": len(valid_set.episodes),
-        "train_frames": len(train_set),
+        "train_frames": len(train_set), "radius": radius, "radius_source": radius_source,
         "particles": [min(e.num_particles for e in train_set.episodes), max(e.num_particles for e in train_set.episodes)],
     }
     started = time.perf_counter() - elapsed_before
@@ -290,7 +296,7 @@ def train(cfg: TrainConfig) -> dict:
     def save(name: str, valid_loss: float, train_loss: float, valid_rollout: float):
         checkpoint.save(out / name, model=model, model_config=model_config, materials=materials,
                         domain=info.get("domain", ""), dt=info["dt"], radius=radius, spacing=info["spacing"],
-                        stats=stats, train_config=cfg, data_summary=summary,
+                        stats=stats, physics=cfg.physics, train_config=cfg, data_summary=summary,
                         metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
                                  "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
                         extra={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
@@ -326,7 +332,7 @@ def train(cfg: TrainConfig) -> dict:
             valid_losses = [float(batch_loss(model, valid_set, valid_indices[j:j + cfg.batch_size], stats,
                                              model_config, len(materials), device, None).item())
                             for j in range(0, len(valid_indices), cfg.batch_size)]
-            valid_rollout = (rollout_error(model, valid_set, stats, model_config, materials, radius,
+            valid_rollout = (rollout_error(model, valid_set, stats, model_config, materials, cfg.physics,
                                            cfg.valid_rollout_steps, cfg.valid_rollouts)
                              if cfg.valid_rollouts and dist.main else math.nan)
         valid_loss = dist.mean(float(np.mean(valid_losses)))

@@ -527,9 +527,7 @@ class Twin:
             except WorkerError:
                 self.events["preview_worker_lost"] += 1
                 state = done[-1] if done else state
-        for k in range(len(done), len(containers)):
-            state = self.sim.step(state, containers[k], grippers[k])
-            yield state
+        yield from self.sim.unroll(state, containers[len(done):], grippers[len(done):])
 
     # ------------------------------------------------------------ reporting
     def achieved_rate(self, window_s: float = 2.0) -> float:

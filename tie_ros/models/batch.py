@@ -15,6 +15,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from tie_ros.constraints import BOUNDARY_FEATURES
 from tie_ros.neighbours import radius_graph, radius_graph_bipartite
 from .config import ModelConfig
 
@@ -38,6 +39,9 @@ class SceneInput:
     # search already found them (rollout.kinematic_near); used only if radius is the
     # model's and the model has no max_neighbours cap
     kin_edges: tuple[float, np.ndarray, np.ndarray] | None = None
+    # (N, 4) constraints.boundary_features of the particles; needed when the model has
+    # boundary_features on, ignored otherwise
+    boundary: np.ndarray | None = None
 
 
 @dataclass
@@ -55,6 +59,7 @@ class StepBatch:
     senders: torch.Tensor           # (E,)
     current_velocity: torch.Tensor  # (num_dynamic, 3) m/s, unnormalised v_t
     num_scenes: int = 1
+    boundary: torch.Tensor | None = None   # (M, 4) boundary features (zero for non-particle tokens)
 
     @property
     def num_tokens(self) -> int:
@@ -238,11 +243,14 @@ else:
 def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
                num_materials: int) -> StepBatch:
     """Normalise, build the radius graph and abstract tokens for a list of scenes."""
+    if cfg.radius is None:
+        raise ValueError("the model config has no interaction radius: set ModelConfig.radius "
+                         "(train takes the dataset's)")
     R = float(cfg.radius)
     H = cfg.history
     vm, vs = _stat(stats, "velocity_mean"), _stat(stats, "velocity_std")
     pm, ps = _stat(stats, "position_mean"), _stat(stats, "position_std")
-    pos_l, rel_l, vh_l, type_l, kind_l, scene_l, recv_l, send_l, cur_l = ([] for _ in range(9))
+    pos_l, rel_l, vh_l, type_l, kind_l, scene_l, recv_l, send_l, cur_l, bnd_l = ([] for _ in range(10))
     offset = 0
     for b, sc in enumerate(scenes):
         p = np.asarray(sc.positions, dtype=np.float64).reshape(-1, 3)
@@ -267,6 +275,13 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         tpos, rel, vel, ttype, tkind, r, s = scene_tokens(p, vh, mat, kp, kv, r_dd.numpy(), s_dd.numpy(), r_dk, s_dk,
                                                           num_materials, cfg.uses_abstract, vm, 1.0 / vs, R)
         M = len(tpos)
+        if cfg.boundary_features:
+            if sc.boundary is None or np.shape(sc.boundary) != (N, BOUNDARY_FEATURES):
+                raise ValueError(f"scene {b}: the model takes boundary features: SceneInput.boundary must be "
+                                 f"({N}, {BOUNDARY_FEATURES})")
+            features = np.zeros((M, BOUNDARY_FEATURES))
+            features[:N] = sc.boundary   # particles come first in a scene's tokens
+            bnd_l.append(features)
         pos_l.append(tpos)
         rel_l.append(rel)
         vh_l.append(vel)
@@ -296,6 +311,7 @@ def make_batch(scenes: list[SceneInput], cfg: ModelConfig, stats: dict,
         senders=i64(send),
         current_velocity=f32(one(cur_l)),
         num_scenes=len(scenes),
+        boundary=f32(one(bnd_l)) if cfg.boundary_features else None,
     )
 
 

@@ -30,7 +30,12 @@ class ModelConfig:
                                       # breaks translation invariance, so paper mode only
     input_noise: float = 3e-4         # std of random-walk noise on the velocity history
                                       # (used by the trainer, in velocity units m/s)
-    radius: float = 0.05              # interaction radius R in metres (set per scene)
+    # interaction radius R in metres; None: the dataset's (dataset.json radius, else 1.8
+    # spacings). A checkpoint always stores the radius it was trained with.
+    radius: float | None = None
+    # give each particle the vector from the nearest wall/gripper surface point and a
+    # closeness, zero beyond R (tie_ros.constraints.boundary_features)
+    boundary_features: bool = False
     max_neighbours: int | None = None
     eps: float = 1e-5                 # sigma^2 epsilon (authors: 1e-5)
     bf16: bool = False                # bfloat16 autocast of the linear layers (CPU AMX)
@@ -50,8 +55,8 @@ class ModelConfig:
             raise ValueError("hidden must be divisible by heads")
         if self.history < 1:
             raise ValueError("history must be >= 1")
-        if self.radius <= 0:
-            raise ValueError("radius must be > 0")
+        if self.radius is not None and not self.radius > 0:
+            raise ValueError("radius must be > 0 (or left out: the dataset's)")
         if self.translation_invariant and self.rs_layernorm:
             raise ValueError("rs_layernorm breaks translation invariance; "
                              "set translation_invariant=False (paper mode) to use it")

@@ -14,6 +14,8 @@ import contextlib
 import torch
 from torch import nn
 
+from tie_ros.constraints import BOUNDARY_FEATURES
+
 from .batch import StepBatch
 from .common import mlp
 
@@ -39,7 +41,8 @@ class GNS(nn.Module):
         self.num_materials = len(self.materials)
         L, n = cfg.gns_latent, cfg.gns_mlp_layers
         self.embed = nn.Embedding(self.num_materials + 1, cfg.gns_material_embedding)
-        node_in = 3 * cfg.history + cfg.gns_material_embedding + (0 if cfg.translation_invariant else 3)
+        node_in = 3 * cfg.history + cfg.gns_material_embedding + (0 if cfg.translation_invariant else 3) \
+            + (BOUNDARY_FEATURES if cfg.boundary_features else 0)
         self.node_enc = mlp([node_in] + [L] * (n + 1), layernorm=True)
         self.edge_enc = mlp([4] + [L] * (n + 1), layernorm=True)
         self.edge_mlps = nn.ModuleList(EdgeUpdate(L, n) for _ in range(cfg.gns_steps))
@@ -55,6 +58,8 @@ class GNS(nn.Module):
             parts = [vh.permute(1, 0, 2).reshape(M, -1), self.embed(batch.token_type.clamp_max(self.num_materials))]
             if not self.cfg.translation_invariant:
                 parts.append(batch.positions_z)
+            if self.cfg.boundary_features:
+                parts.append(batch.boundary)
             v = self.node_enc(torch.cat(parts, 1))
             disp = batch.rel_positions.index_select(0, recv) - batch.rel_positions.index_select(0, send)
             e = self.edge_enc(torch.cat([disp, disp.norm(dim=1, keepdim=True)], 1))

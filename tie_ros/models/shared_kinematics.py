@@ -56,6 +56,17 @@ class SharedKinematics:
                               batch.rel_positions.numpy(), abstract_rows, num_materials, in_dim, MIN_SHARED)
         return None if out is None else cls(*out)
 
+    def append_columns(self, batch, abstract_extra: np.ndarray) -> None:
+        """Widen the compact rows by the boundary-feature columns: each particle's own values,
+        each abstract token its material's learned ones, zero for the kinematic groups."""
+        extra = np.zeros((self.x_compact.shape[0], batch.boundary.shape[1]), np.float32)
+        own = self._new >= 0
+        extra[self._new[own]] = batch.boundary.numpy()[own]
+        abstract = np.flatnonzero(batch.token_kind.numpy() == ABSTRACT)
+        if len(abstract):
+            extra[self._new[abstract]] = abstract_extra[batch.token_type.numpy()[abstract]]
+        self.x_compact = torch.cat([self.x_compact, torch.from_numpy(extra)], 1)
+
     @property
     def num_kinematic(self) -> int:
         return len(self.group)

@@ -20,6 +20,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from tie_ros.constraints import BOUNDARY_FEATURES
+
 from . import fast_buffers, kernels
 from .batch import ABSTRACT, KINEMATIC, StepBatch
 from .common import (EllGraph, _version, dense_dot_attention, dense_implicit_attention,
@@ -204,7 +206,9 @@ class TIE(nn.Module):
         self.materials = list(materials)
         self.num_materials = len(self.materials)
         D = cfg.hidden
-        self.in_dim = self.num_materials + 1 + 3 * cfg.history + (0 if cfg.translation_invariant else 3)
+        # [one-hot type, velocity history (, z-scored position)] (, boundary features)
+        self.base_dim = self.num_materials + 1 + 3 * cfg.history + (0 if cfg.translation_invariant else 3)
+        self.in_dim = self.base_dim + (BOUNDARY_FEATURES if cfg.boundary_features else 0)
         self.implicit = cfg.attention != "transformer"
         if self.implicit:
             self.w_r0 = nn.Linear(self.in_dim, D, bias=False)
@@ -253,8 +257,11 @@ class TIE(nn.Module):
     def _forward_fast(self, batch: StepBatch) -> torch.Tensor:
         """Inference through the fused blocks (CPU kernels); -> head output (num_dynamic, 3)."""
         recv, send = batch.receivers, batch.senders
-        shared = (SharedKinematics.find(batch, self._abstract_rows(), self.num_materials, self.in_dim)
+        shared = (SharedKinematics.find(batch, self._abstract_rows()[:, :self.base_dim], self.num_materials,
+                                        self.base_dim)
                   if self.cfg.translation_invariant and not self.cfg.rs_layernorm else None)
+        if shared is not None and self.cfg.boundary_features:
+            shared.append_columns(batch, self._abstract_rows()[:, self.base_dim:])
         if shared is None:
             x, pos = self.input_tokens(batch), batch.rel_positions
             M = x.shape[0]
@@ -329,7 +336,9 @@ class TIE(nn.Module):
         x[torch.arange(M, device=vh.device), batch.token_type.clamp_max(self.num_materials)] = 1.0
         x[:, types:types + vh.shape[0] * 3] = vh.permute(1, 0, 2).reshape(M, -1)
         if not self.cfg.translation_invariant:
-            x[:, types + vh.shape[0] * 3:] = batch.positions_z
+            x[:, types + vh.shape[0] * 3:self.base_dim] = batch.positions_z
+        if self.cfg.boundary_features:
+            x[:, self.base_dim:] = batch.boundary
         if self.cfg.abstract_particles:
             a_idx = torch.nonzero(batch.token_kind == ABSTRACT).flatten()
             if len(a_idx):
