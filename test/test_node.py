@@ -407,6 +407,23 @@ def test_bad_checkpoint_is_one_line_error(scene_files, tmp_path, problem):
     proc = NodeProcess("predictor", tmp_path / "run", params_file=params)
     rc = proc.wait(timeout=60)
     err = proc.stderr().strip().splitlines()
-    assert rc != 0
+    assert rc == 1   # as the README says
     assert len(err) == 1 and err[0].startswith("predictor: error:") and "broken.pt" in err[0], err
     assert "Traceback" not in proc.output()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signals_end_the_node_cleanly_with_a_subscriber_connected(scene_files, probe, tmp_path, sig):
+    """What launch and process managers send: exit 0 and no traceback, three times over,
+    each while clouds are flowing to a subscriber."""
+    folder, episode, ckpt, bag = scene_files
+    params = write_params(tmp_path / "p.yaml", "predictor", base_params(ckpt, bag))
+    for attempt in range(3):
+        proc = NodeProcess("predictor", tmp_path / f"run{attempt}", params_file=params)
+        try:
+            seen = len(probe.particles)
+            assert probe.spin_until(lambda: len(probe.particles) > seen + 5, 30), proc.output()
+        finally:
+            rc = proc.stop(sig)
+        assert rc == 0, f"attempt {attempt}: exit code {rc}:\n{proc.output()}"
+        assert "Traceback" not in proc.output() and "RCLError" not in proc.output(), proc.output()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import queue
+import signal
 import sys
 import threading
 import time
@@ -19,6 +20,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -508,13 +510,24 @@ class PredictorNode(Node):
         self.diag_pub.publish(array)
 
 
+def _interrupt(signum, _frame):
+    signal.signal(signum, signal.SIG_IGN)   # a second signal while shutting down changes nothing
+    raise KeyboardInterrupt
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     user_args = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
     if "-h" in user_args or "--help" in user_args:
         print(USAGE)
         return 0
-    rclpy.init(args=["predictor"] + argv)
+    # SIGINT and SIGTERM (what launch and process managers send) end the spin below with
+    # KeyboardInterrupt, so the stepping and preview threads stop before the context goes;
+    # rclpy's own handlers shut the context down first, and a thread then still inside a
+    # publish ended in RCLError tracebacks
+    rclpy.init(args=["predictor"] + argv, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     node = None
     try:
         node = PredictorNode()

@@ -621,6 +621,13 @@ def warm_up() -> None:
     walled = SceneInput(scene.positions, scene.velocity_history, scene.material, wall, np.zeros_like(wall))
     stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
     stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    from tie_ros.constraints import SceneConstraints
+    from tie_ros.episode import BoxShape
+    box = SceneConstraints([BoxShape("floor", [0.1, 0.1, 0.01], [0, 0, -0.01, 0, 0, 0, 1.0])],
+                           [BoxShape("finger", [0.01, 0.01, 0.01])], 0.005)
+    pose, fingers = np.array([0, 0, 0, 0, 0, 0, 1.0]), np.array([[0, 0, 0.05, 0, 0, 0, 1.0]])
+    box.project(scene.positions, scene.material, [0], pose, fingers)
+    box.boundary_features(scene.positions, pose, fingers, 0.05)
     for attention in ("tie", "implicit", "transformer"):
         for bf16 in (False, True):
             cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention, bf16=bf16)
