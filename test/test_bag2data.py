@@ -159,9 +159,28 @@ def test_assign_splits():
     assert a == assign_splits(list(reversed(names)), (0.8, 0.1, 0.1), seed=0)  # order of inputs does not matter
     assert sorted(a.values()).count("train") == 16 and list(a.values()).count("test") == 2
     assert any(assign_splits(names, (0.8, 0.1, 0.1), seed=s) != a for s in range(1, 4))
-    assert list(assign_splits(["only"], (0.0, 0.5, 0.5)).values()) == ["train"]
+    assert list(assign_splits(["only"], (0.1, 0.5, 0.5)).values()) == ["train"]   # a train share: one at least
+    assert set(assign_splits(names[:4], (0.0, 1.0, 0.0)).values()) == {"valid"}    # no train share: none
+    assert list(assign_splits(names[:3], (0, 0, 1)).values()) == ["test"] * 3
     with pytest.raises(ValueError):
         assign_splits(names, (1, -1, 0))
+
+
+def test_split_by_folder_keeps_the_users_splits(tmp_path):
+    root = tmp_path / "mine"
+    for split, seeds in (("train", [0, 1]), ("valid", [2]), ("test", [3])):
+        (root / split).mkdir(parents=True)
+        for i in seeds:
+            write_episode_bag(make_episode(frames=5, particles=30, seed=i), root / split / f"ep{i}")
+    out = tmp_path / "ds"
+    assert bag2data.main([str(root), "-o", str(out), "--split-by-folder", "--no-progress"]) == 0
+    ds = load_dataset(out)
+    assert (ds.split("train"), ds.split("valid"), ds.split("test")) == (["ep0", "ep1"], ["ep2"], ["ep3"])
+    assert ds.meta["split_by_folder"] and ds.meta["stats_info"]["episodes"] == 2   # statistics from train only
+    write_episode_bag(make_episode(frames=5, particles=30, seed=4), root / "loose")
+    err = tmp_path / "err"
+    assert bag2data.main([str(root), "-o", str(err), "--split-by-folder", "--no-progress"]) == 2
+    assert load_dataset(err).meta["episodes"].keys() == {"ep0", "ep1", "ep2", "ep3"}
 
 
 def test_interrupted_run_leaves_nothing(tmp_path, bags, monkeypatch):

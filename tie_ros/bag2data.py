@@ -64,7 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT", help="dataset folder to create")
     p.add_argument("--force", action="store_true", help="replace an existing dataset at OUT")
     p.add_argument("--split", nargs=3, type=float, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VALID", "TEST"),
-                   help="split fractions by episode (default 0.8 0.1 0.1)")
+                   help="split fractions by episode (default 0.8 0.1 0.1): counts are the fractions of the "
+                        "episode count rounded by largest remainder, the episodes drawn by --seed from their "
+                        "sorted names; a positive train fraction always gets at least one episode, a zero "
+                        "fraction none (e.g. 0 0 1: everything to evaluate on)")
     p.add_argument("--split-by-folder", action="store_true",
                    help="keep the splits the bags' folders give: a bag in (or one level below) a folder named "
                         "train/, valid/ or test/ goes to that split; --split is then ignored and "

@@ -574,12 +574,27 @@ def _is_bag(path: Path) -> bool:
         (path.is_file() and path.suffix == ".mcap")
 
 
+def _bags_below(folder: Path, depth: int = 2) -> list[Path]:
+    """The bags in `folder` and, `depth` levels down, in its sub-folders that are not
+    bags themselves (e.g. train/ valid/ test/), sorted by path."""
+    found = []
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if _is_bag(p):
+            found.append(p)
+        elif p.is_dir() and depth > 1:
+            found += _bags_below(p, depth - 1)
+    return found
+
+
 def find_bags(inputs, problems: list[str] | None = None) -> list[Path]:
     """Resolve inputs to bag paths, in order, without duplicates.
 
     Each input is a bag (rosbag2 folder or .mcap file), a folder of bags (its
     sub-folders holding metadata.yaml or .mcap files, and its .mcap files, sorted by
-    name) or a glob pattern.  An input that yields no bag raises BagError, or, when
+    name; and those in its sub-folders that are no bags, such as train/ valid/ test/)
+    or a glob pattern.  An input that yields no bag raises BagError, or, when
     `problems` is a list, appends the error line there and goes on.
     """
     import glob as globlib
@@ -607,7 +622,7 @@ def find_bags(inputs, problems: list[str] | None = None) -> list[Path]:
             if path.is_file() or (path / "metadata.yaml").is_file():
                 paths = [path]  # read_episode says what is wrong with it
             else:
-                paths = sorted(p for p in path.iterdir() if not p.name.startswith(".") and _is_bag(p))
+                paths = _bags_below(path)
                 if not paths:
                     fail(f"{path}: folder holds no bag (no metadata.yaml, no .mcap, no bag sub-folders)")
         for p in paths:

@@ -25,13 +25,81 @@ def from_dict(cls, data: dict | None, where: str = ""):
     kwargs = {}
     for name, value in data.items():
         kind = hints[name]
-        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
+        if dataclasses.is_dataclass(kind):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {where + name!r} is a section; give its keys "
+                                  f"({where + name}.<key>=...), not {value!r}")
             value = from_dict(kind, value, f"{where}{name}.")
+        else:
+            value = coerce(value, kind, where + name)
         kwargs[name] = value
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as err:  # a dataclass's own validation (__post_init__)
         raise ConfigError(f"invalid {where.rstrip('.') or cls.__name__} config: {err}") from None
+
+
+def coerce(value, kind, key: str):
+    """`value` as the field's type (int, float, bool, str, or one of them or None), or a
+    ConfigError naming the key: YAML reads `2e-4` as a string, and a typo must not reach
+    the optimiser as one."""
+    options = [t for t in typing.get_args(kind) if t is not type(None)] if typing.get_origin(kind) in (
+        typing.Union, getattr(__import__("types"), "UnionType", None)) else [kind]
+    if value is None and len(options) < (len(typing.get_args(kind)) or 1):
+        return None
+    for option in options:
+        if option is bool:
+            if isinstance(value, bool):
+                return value
+            if isinstance(value, str) and value.lower() in ("true", "false"):
+                return value.lower() == "true"
+        elif option is int:
+            if isinstance(value, int) and not isinstance(value, bool):
+                return value
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            if isinstance(value, str):
+                try:
+                    return int(value)
+                except ValueError:
+                    pass
+        elif option is float:
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                return float(value)
+            if isinstance(value, str):
+                try:
+                    return float(value)
+                except ValueError:
+                    pass
+        elif option is str:
+            if isinstance(value, str):
+                return value
+        else:
+            return value   # other annotations (lists, dicts) are checked by the dataclass itself
+    wanted = " or ".join(getattr(t, "__name__", str(t)) for t in options)
+    raise ConfigError(f"config key {key!r} must be {wanted}, got {value!r}")
+
+
+def describe(cls, prefix: str = "") -> list[str]:
+    """One line per config key, `key = default  # comment`, nested sections flattened
+    (`model.hidden`): what `train --help` lists."""
+    import inspect
+    source = inspect.getsource(cls)
+    notes = {}
+    for line in source.splitlines():
+        text = line.strip()
+        if ":" in text and "#" in text and not text.startswith("#"):
+            notes[text.split(":", 1)[0].strip()] = text.split("#", 1)[1].strip()
+    hints = typing.get_type_hints(cls)
+    lines = []
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            lines += describe(kind, f"{prefix}{f.name}.")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        lines.append(f"  {prefix}{f.name} = {default!r}" + (f"   # {notes[f.name]}" if f.name in notes else ""))
+    return lines
 
 
 def read_mapping(path: str | Path) -> dict:

@@ -158,8 +158,9 @@ class EpisodeStats:
 def assign_splits(names: list[str], fractions=(0.8, 0.1, 0.1), seed: int = 0) -> dict[str, str]:
     """Episode name -> split.  Depends only on the set of names, the fractions and the
     seed (names are sorted before the seeded shuffle).  Counts are the fractions of
-    len(names) rounded by largest remainder (ties favour train, then valid); a
-    non-empty dataset always gets at least one train episode."""
+    len(names) rounded by largest remainder (ties favour train, then valid); with a
+    positive train fraction a non-empty dataset gets at least one train episode, with a
+    zero one none (a dataset only to evaluate on)."""
     frac = np.asarray(fractions, dtype=np.float64)
     if frac.shape != (3,) or (frac < 0).any() or frac.sum() <= 0:
         raise ValueError(f"split fractions must be 3 non-negative numbers with a positive sum, got {list(fractions)}")
@@ -169,7 +170,7 @@ def assign_splits(names: list[str], fractions=(0.8, 0.1, 0.1), seed: int = 0) ->
     rest = frac * n - counts
     for i in sorted(range(3), key=lambda j: (-rest[j], j))[: n - counts.sum()]:
         counts[i] += 1
-    if n and counts[0] == 0:
+    if n and counts[0] == 0 and frac[0] > 0:
         counts[int(np.argmax(counts))] -= 1
         counts[0] += 1
     order = np.random.default_rng(seed).permutation(n)

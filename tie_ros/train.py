@@ -37,30 +37,29 @@ class TrainConfig:
     out: str = "runs/train"           # best.pt, last.pt and train_log.csv go here
     model: ModelConfig = field(default_factory=ModelConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)   # pushforward and validation rollouts step with it
-    epochs: int = 5
+    epochs: int = 5                   # passes (or steps_per_epoch chunks) over the training frames
     max_steps: int = 0                # stop after this many optimiser steps (0: no limit)
     max_minutes: float = 0.0          # stop after this wall time (0: no limit); same budget for every method
     batch_size: int = 4               # scenes per step
     lr: float = 8e-4                  # Adam, as the paper
     lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
-    lr_patience: int = 3
-    grad_clip: float = 1.0
+    lr_patience: int = 3              # epochs without a better validation loss before the lr drops
+    grad_clip: float = 1.0            # gradient norm clip (0: off)
     valid_samples: int = 256          # validation frames per epoch (fixed subset)
     steps_per_epoch: int = 0          # 0: one pass over the training frames
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 1                  # torch CPU threads (0: torch's default = all cores; 1 stays fast when
-                                      # other work keeps a core busy)
+    seed: int = 0                     # weights, data order and noise
+    device: str = "cpu"               # "cpu" or "cuda[:N]"
+    threads: int = 1                  # torch CPU threads (0: all cores; 1 keeps its speed on a busy CPU)
     resume: str = ""                  # path to a last.pt to continue from
-    log_every: int = 20
+    log_every: int = 20               # progress-bar loss every this many steps
     valid_rollouts: int = 2           # validation episodes rolled out each epoch (0: off)
     valid_rollout_steps: int = 60     # steps per validation rollout; best_rollout.pt keeps the best
     # pushforward (Brandstetter et al. 2022, LagrangeBench): a share of the samples start
     # 1..pushforward_steps frames earlier and are stepped by the model itself (no
     # gradient) up to frame t, so the trained step sees the model's own drift and learns
     # to steer back to the true frame t+1. 0: off (input noise only).
-    pushforward_steps: int = 0
-    pushforward_share: float = 0.5
+    pushforward_steps: int = 0        # up to this many model steps before a sample (0: off)
+    pushforward_share: float = 0.5    # share of the samples that are pushed forward
 
 
 class FrameSampler:
@@ -360,10 +359,14 @@ def train(cfg: TrainConfig) -> dict:
 
 
 def main(argv=None) -> int:
+    from tie_ros.configs import describe
     parser = argparse.ArgumentParser(prog="train", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="Overrides: key=value for TrainConfig fields, model.key=value for "
-                                            "ModelConfig fields (see config/models/*.yaml).")
+                                     epilog="Overrides: key=value for the keys below (model.key=value, "
+                                            "physics.key=value for the sections), converted to the key's type "
+                                            "and checked; a --config YAML file sets the same keys "
+                                            "(config/models/*.yaml). Keys and defaults:\n"
+                                            + "\n".join(describe(TrainConfig)))
     parser.add_argument("--config", help="YAML file with TrainConfig fields (model: nested)")
     parser.add_argument("--data", help="dataset folder written by bag2data")
     parser.add_argument("overrides", nargs="*", help="key=value overrides")

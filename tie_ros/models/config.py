@@ -14,35 +14,35 @@ class ModelConfig:
     kind: str = "tie"                 # "tie" (all transformer variants) | "gns"
     # "transformer" = A (masked MHA), "implicit" = B (implicit edges, no norm),
     # "tie" = C (implicit edges + normalisation, eq. 15-17); C + abstract = D (TIE+)
-    attention: str = "tie"
+    attention: str = "tie"            # "transformer" (A) | "implicit" (B) | "tie" (C; D with abstract)
     abstract_particles: bool = True   # one learnable token per material (TIE+)
-    hidden: int = 128
-    heads: int = 8
-    blocks: int = 4
-    ffn: int = 256
+    hidden: int = 128                 # token width
+    heads: int = 8                    # attention heads (hidden must divide by it)
+    blocks: int = 4                   # transformer blocks
+    ffn: int = 256                    # feed-forward width in each block
     history: int = 3                  # past velocities fed (paper mode: 1)
     target: str = "acceleration"      # "velocity" (paper) | "acceleration" (GNS)
     # no absolute coordinates in tokens; W_p p_i enters r_i and -W_p p_j enters s_j,
     # so every implicit edge carries W_p (p_i - p_j). False = paper mode: z-scored
     # absolute positions in the input token.
-    translation_invariant: bool = True
-    rs_layernorm: bool = False        # LayerNorm on r and s each block (authors' code);
+    translation_invariant: bool = True  # no absolute coordinates in the tokens (see above)
+    rs_layernorm: bool = False        # LayerNorm on r and s each block (authors' code; paper mode only)
                                       # breaks translation invariance, so paper mode only
-    input_noise: float = 3e-4         # std of random-walk noise on the velocity history
+    input_noise: float = 3e-4         # std of the training input noise on the velocity history (m/s)
                                       # (used by the trainer, in velocity units m/s)
     # interaction radius R in metres; None: the dataset's (dataset.json radius, else 1.8
     # spacings). A checkpoint always stores the radius it was trained with.
-    radius: float | None = None
+    radius: float | None = None       # interaction radius in m (None: the dataset's)
     # give each particle the vector from the nearest wall/gripper surface point and a
     # closeness, zero beyond R (tie_ros.constraints.boundary_features)
-    boundary_features: bool = False
-    max_neighbours: int | None = None
+    boundary_features: bool = False   # nearest-wall vector and closeness as inputs
+    max_neighbours: int | None = None  # cap on neighbours per particle (None: all within R)
     eps: float = 1e-5                 # sigma^2 epsilon (authors: 1e-5)
     bf16: bool = False                # bfloat16 autocast of the linear layers (CPU AMX)
-    gns_steps: int = 4
-    gns_latent: int = 128
-    gns_mlp_layers: int = 2
-    gns_material_embedding: int = 16
+    gns_steps: int = 4                # GNS message-passing steps
+    gns_latent: int = 128             # GNS latent width
+    gns_mlp_layers: int = 2           # hidden layers per GNS MLP
+    gns_material_embedding: int = 16  # GNS material embedding width
 
     def __post_init__(self):
         if self.kind not in KINDS:
