@@ -141,7 +141,9 @@ class _Exploding:
         pass
 
     from tie_ros.rollout import Simulator
-    unroll = Simulator.unroll   # the real rollout loop around this step
+    material_names = ["dough", "water"]            # conftest's episode
+    unroll = Simulator.unroll                      # the real rollout loop around this step
+    initial_state, material_index = Simulator.initial_state, Simulator.material_index
 
     def step(self, state, container_next, grippers_next):
         self.k += 1

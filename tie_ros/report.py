@@ -246,13 +246,11 @@ def one_step_m3se(sim, episode, last_frame: int, frames: int = 20) -> float:
     """Mean position M3SE of single steps from the true state at t to t + 1, over up to
     `frames` evenly spaced t in [0, last_frame)."""
     from tie_ros import metrics
-    from tie_ros.rollout import history_length, state_from_episode
-    H = history_length(sim.model_config)
     ts = np.unique(np.linspace(0, last_frame - 1, min(frames, last_frame)).round().astype(int))
-    sim.set_rest_shapes(state_from_episode(episode, 0, H))
+    sim.set_rest_shapes(sim.initial_state(episode, 0))
     errors = []
     for t in ts:
-        state = state_from_episode(episode, int(t), H)
+        state = sim.initial_state(episode, int(t))
         with np.errstate(all="ignore"):
             nxt = sim.step(state, episode.container_poses[t + 1], episode.gripper_poses[t + 1])
         errors.append(metrics.m3se(nxt.positions, episode.positions[t + 1].astype(np.float64),

@@ -205,6 +205,22 @@ class Simulator:
                          np.asarray(grippers_next, dtype=np.float64), state.time + self.dt)
 
 
+    def material_index(self, episode: Episode) -> np.ndarray:
+        """The episode's particle materials as indices into this model's materials (matched
+        by name: a dataset may list them in another order); ValueError naming unknown ones."""
+        unknown = [m.name for m in episode.materials if m.name not in self.material_names]
+        if unknown:
+            raise ValueError(f"material(s) {', '.join(unknown)} unknown to the model "
+                             f"(it knows {', '.join(self.material_names)})")
+        remap = np.array([self.material_names.index(m.name) for m in episode.materials], dtype=np.int64)
+        return remap[episode.particle_material]
+
+    def initial_state(self, episode: Episode, frame: int = 0) -> TwinState:
+        """The episode's true state at `frame`, materials in this model's order."""
+        state = state_from_episode(episode, frame, history_length(self.model_config))
+        state.material = self.material_index(episode)
+        return state
+
     def unroll(self, state: TwinState, containers, grippers, stop_on_non_finite: bool = False):
         """The states after each step of a pose sequence (containers (T, 7), grippers
         (T, G, 7)): the one rollout loop; optionally stop after a non-finite state."""
@@ -241,7 +257,7 @@ def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None 
     """Roll the model out from the true state at `start`, driven by the episode's poses.
     Returns predicted positions and velocities (steps + 1, N, 3), frame `start` first."""
     last = episode.num_frames - 1 if steps is None else min(start + steps, episode.num_frames - 1)
-    state = state_from_episode(episode, start, history_length(sim.model_config))
+    state = sim.initial_state(episode, start)
     sim.set_rest_shapes(state)
     positions, velocities = [state.positions], [state.velocities]
     poses = episode.container_poses[start + 1:last + 1], episode.gripper_poses[start + 1:last + 1]

@@ -281,9 +281,8 @@ def safe_rollout(sim, episode: Episode, steps: int | None = None, on_step=None):
     stops at the first non-finite state (the rest of the frames are NaN) or once a
     particle is more than BLOWUP_M from the origin (the rest repeat that frame).
     Returns positions, velocities (steps + 1, N, 3) and why stepping stopped ("" if it ran)."""
-    from tie_ros.rollout import history_length, state_from_episode
     last = episode.num_frames - 1 if steps is None else min(steps, episode.num_frames - 1)
-    state = state_from_episode(episode, 0, history_length(sim.model_config))
+    state = sim.initial_state(episode, 0)
     sim.set_rest_shapes(state)
     positions, velocities = [state.positions], [state.velocities]
     stopped, t = "", 0

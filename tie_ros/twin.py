@@ -632,7 +632,6 @@ def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str 
 def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
                       precision: str = "auto", **twin_options) -> Twin:
     from tie_ros import checkpoint as ckpt
-    from tie_ros.rollout import history_length, state_from_episode
     known = [m["name"] for m in payload["materials"]]
     missing = [m.name for m in episode.materials if m.name not in known]
     if missing:
@@ -645,9 +644,7 @@ def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: s
         raise SceneError(f"scene {scene_name} has no particles")
     sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, device=device,
                          precision=precision)
-    state = state_from_episode(episode, 0, history_length(sim.model_config))
-    remap = np.array([known.index(m.name) for m in episode.materials], dtype=np.int64)
-    state.material = remap[state.material]
+    state = sim.initial_state(episode, 0)
     names = [g.name for g in episode.gripper_shapes]
     # one throw-away step: compiles (or loads) the inference kernels and sizes the
     # GEMMs now, not on the first live step
