@@ -144,6 +144,8 @@ def test_input_validation(twin):
     np.testing.assert_allclose(np.linalg.norm(twin.grippers.latest.poses[:, 3:], axis=1), 1.0)
     status = twin.status(1.3)
     assert status["rejected_total"] == 5 and status["rejected_stamp_backwards"] == 1
+    assert status["constraints"] == "project"
+    assert status["particles_inside_gripper"] == twin.sim.violations(twin.state)["inside_gripper"]
 
 
 # ---------------------------------------------------------------- stepping

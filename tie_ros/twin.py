@@ -554,6 +554,8 @@ class Twin:
             "materials": ",".join(f"{i}={m}" for i, m in enumerate(self.material_names)),
             "grippers": ",".join(self.gripper_names),
             "dt_s": self.dt,
+            "constraints": self.sim.physics.constraints,
+            **{f"particles_{k}": v for k, v in self.sim.violations(self.state).items()},
             "state_time_s": round(self.state.time, 6),
             "state_finite": not self.halted,
             "halted": self.halted,

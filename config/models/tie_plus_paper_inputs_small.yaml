@@ -1,4 +1,4 @@
-# The paper's TIE+ formulation (absolute z-scored position and velocity in the token,
+# TIE+ with the paper's inputs and target (absolute z-scored position and velocity in the token,
 # one velocity, velocity target, r/s LayerNorms, no input noise) at the size of
 # tie_plus_small: the ablation of our input/target/noise choices at equal size.
 epochs: 20
