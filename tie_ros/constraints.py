@@ -250,8 +250,8 @@ class SceneConstraints:
         corrected = self.corrected(positions, container_pose, gripper_poses)
         for k in rigid_materials:
             members = material == k
-            if not members.any():
-                continue
+            if not (corrected[members] != positions[members]).any():
+                continue   # no particle of the body needs moving
             body = positions[members]
             for _ in range(3):   # a translation out of one wall may push into another
                 shift = self.corrected(body, container_pose, gripper_poses) - body
