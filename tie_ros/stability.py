@@ -382,7 +382,9 @@ def main(argv=None) -> int:
             row["model"] = Path(payload["path"]).parent.name
             rows.append(row)
             print(f"{row['model']:32s} {case.label:34s} M3SE {row['position_m3se']:.3g}  "
-                  f"failure {row['failure_step']} {row['failure_reason']}  finite {row['finite']}")
+                  f"failure {row['failure_step']} {row['failure_reason']}  strict {row['strict_failure_step']}  "
+                  f"outside {row['outside_container_max']}  in gripper {row['inside_gripper_max']}  "
+                  f"finite {row['finite']}")
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "stability.json").write_text(json.dumps(rows, indent=1, default=float))
     print(f"wrote {args.output / 'stability.json'}")
