@@ -19,7 +19,7 @@ STEPS=${STEPS:-2400}
 DOMAINS=${DOMAINS:-fluid_shake box_bath}
 VARIANTS=${VARIANTS:-both projection features none}
 RUNS=${RUNS:-runs_physics}
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 mkdir -p "$RUNS"
 declare -A PUSH=([fluid_shake]=3 [box_bath]=0 [rice_grip]=0 [fluid_fall]=0)   # as the shipped runs
 
