@@ -19,5 +19,7 @@ print(f"  pose -> cloud latency {row['latency_ms_median']:.1f} ms median, {row['
 print(f"  replay rate achieved  {row['replay_rate_hz']:.1f} frames/s (lock-step with the node)")
 print(f"  position M3SE         {row['position_m3se']:.3g} m^2 over the rollout, "
       f"{row['position_h1']:.3g} after 1 step, {row['position_h10']:.3g} after 10")
+print(f"  leaks                 {row['outside_container_max']} particle(s) outside the container, "
+      f"{row['inside_gripper_max']} inside a gripper (most at any frame)")
 print(f"  picture               {sys.argv[1]}/snapshots_rice_grip_tie_plus_rice_grip.png")
 PY
