@@ -1,4 +1,5 @@
 """The trainer end to end on a small real dataset (real bags -> bag2data -> train)."""
+import math
 import os
 import subprocess
 import sys
@@ -34,29 +35,73 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     for key in ("model_config", "train_config", "state_dict", "stats", "materials", "domain", "dt",
                 "radius", "spacing", "data_summary", "metrics", "tie_ros_version"):
         assert key in payload, key
-    assert [m["name"] for m in payload["materials"]] == ["water", "dough"] or len(payload["materials"]) == 2
+    assert [m["name"] for m in payload["materials"]] == ["dough", "water"]   # the dataset's order
     model, cfg = checkpoint.build(payload)  # rebuilt from the file alone
     assert cfg.hidden == 16
-    assert any(k.startswith("abstract") or "abstract" in k for k in payload["state_dict"])
+    assert any("abstract" in k for k in payload["state_dict"])
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("epoch,") and len(log) == 3
-    assert log[0].endswith("valid_rollout_m3se") and float(log[1].split(",")[-1]) >= 0
+    assert log[0].endswith("valid_rollout_m3se")
+    rollout_errors = [float(row.split(",")[-1]) for row in log[1:]]
+    assert all(0 < e < math.inf for e in rollout_errors), rollout_errors   # a random model drifts: never 0
     ranked = checkpoint.load(tmp_path / "run" / "best_rollout.pt")  # checkpoints ranked by validation rollouts too
-    assert ranked["metrics"]["valid_rollout_m3se"] >= 0
+    assert ranked["metrics"]["valid_rollout_m3se"] == pytest.approx(min(rollout_errors), rel=1e-5)
+
+
+def assert_equal_weights(path_a, path_b):
+    a, b = (checkpoint.load(p)["state_dict"] for p in (path_a, path_b))
+    assert a and sorted(a) == sorted(b)
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
 
 
 def test_same_seed_same_weights(dataset, tmp_path):
     run_train(dataset, tmp_path / "a", "epochs=1")
     run_train(dataset, tmp_path / "b", "epochs=1")
-    a = checkpoint.load(tmp_path / "a" / "last.pt")["state_dict"]
-    b = checkpoint.load(tmp_path / "b" / "last.pt")["state_dict"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert_equal_weights(tmp_path / "a" / "last.pt", tmp_path / "b" / "last.pt")
 
 
-def test_resume_continues_from_last(dataset, tmp_path):
-    run_train(dataset, tmp_path / "run", "epochs=1")
-    _, result = run_train(dataset, tmp_path / "run", "epochs=2", f"resume={tmp_path / 'run' / 'last.pt'}")
+def assert_same_tensors(a, b, what):
+    """Equal nested dicts/lists of tensors and numbers (float tolerance on tensors)."""
+    if isinstance(a, dict):
+        assert sorted(a) == sorted(b), what
+        for key in a:
+            assert_same_tensors(a[key], b[key], f"{what}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), what
+        for k, (x, y) in enumerate(zip(a, b)):
+            assert_same_tensors(x, y, f"{what}[{k}]")
+    elif isinstance(a, torch.Tensor):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9, msg=lambda m: f"{what}: {m}")
+    else:
+        assert a == b or (a != a and b != b), f"{what}: {a} != {b}"   # NaN equals NaN here
+
+
+def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
+    """Two epochs in one go, or one epoch and then a resume from last.pt for the second:
+    the same weights, optimiser and scheduler state, and the same best.pt."""
+    extra = ("pushforward_steps=2",)       # the noise and pushforward draws must resume too
+    run_train(dataset, tmp_path / "whole", "epochs=2", *extra)
+    run_train(dataset, tmp_path / "split", "epochs=1", *extra)
+    _, result = run_train(dataset, tmp_path / "split", "epochs=2", *extra,
+                          f"resume={tmp_path / 'split' / 'last.pt'}")
     assert result["epochs"] == 2 and result["steps"] == 6
+    for name in ("last.pt", "best.pt"):
+        whole, split = (checkpoint.load(tmp_path / run / name) for run in ("whole", "split"))
+        assert whole["epoch"] == split["epoch"] and whole["step"] == split["step"], name
+        for key in ("state_dict", "optimizer", "scheduler", "best_valid", "best_rollout"):
+            assert_same_tensors(whole[key], split[key], f"{name}:{key}")
+    log = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
+    assert [row.split(",")[1] for row in log[1:]] == ["3", "6"]   # one log, both epochs
+    # the bests carry over: with stored bests no loss can beat, a resumed epoch leaves
+    # best.pt and best_rollout.pt as they were
+    last = checkpoint.load(tmp_path / "split" / "last.pt")
+    last.pop("path")
+    torch.save({**last, "best_valid": 0.0, "best_rollout": 0.0}, tmp_path / "unbeatable.pt")
+    run_train(dataset, tmp_path / "split", "epochs=3", *extra, f"resume={tmp_path / 'unbeatable.pt'}")
+    assert checkpoint.load(tmp_path / "split" / "last.pt")["epoch"] == 3
+    for name in ("best.pt", "best_rollout.pt"):
+        assert checkpoint.load(tmp_path / "split" / name)["epoch"] <= 2, name
 
 
 def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
@@ -77,15 +122,25 @@ def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
 
 
 def test_ddp_two_gloo_processes(dataset, tmp_path):
+    """Two gloo ranks end with the same weights (gradients averaged every step) after
+    training on disjoint samples (train.CHECK_ENV makes each rank write what it did)."""
     torchrun = Path(sys.executable).parent / "torchrun"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(
-        [str(torchrun), "--nproc-per-node", "2", "--master-port", str(29500 + os.getpid() % 1000),
+    check = tmp_path / "check"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", train.CHECK_ENV: str(check)}
+    result = subprocess.run(   # --standalone: the rendezvous takes a free port itself
+        [str(torchrun), "--standalone", "--nproc-per-node", "2",
          "-m", "tie_ros.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
         capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     payload = checkpoint.load(tmp_path / "ddp" / "last.pt")
     assert payload["metrics"]["step"] == 3
+    ranks = [torch.load(check / f"rank{k}.pt", weights_only=True) for k in (0, 1)]
+    for key, value in payload["state_dict"].items():
+        assert torch.equal(ranks[0]["state_dict"][key], value), key
+        assert torch.equal(ranks[1]["state_dict"][key], value), key
+    seen = [[k for step in r["samples"] for k in step] for r in ranks]
+    assert [len(r["samples"]) for r in ranks] == [3, 3] and [len(s) for s in seen] == [6, 6], seen
+    assert len(set(seen[0])) == 6 and not set(seen[0]) & set(seen[1]), seen
 
 
 def test_targets_are_normalised_to_unit_scale(dataset):
@@ -133,8 +188,6 @@ def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
     # and the trainer runs with it, deterministically
     run_train(dataset, tmp_path / "a", "epochs=1", "pushforward_steps=2")
     run_train(dataset, tmp_path / "b", "epochs=1", "pushforward_steps=2")
-    a = checkpoint.load(tmp_path / "a" / "last.pt")["state_dict"]
-    b = checkpoint.load(tmp_path / "b" / "last.pt")["state_dict"]
-    assert all(torch.equal(a[x], b[x]) for x in a)
+    assert_equal_weights(tmp_path / "a" / "last.pt", tmp_path / "b" / "last.pt")
     with pytest.raises(ConfigError, match="pushforward"):
         train.train(train.load_config(None, str(dataset), [f"out={tmp_path / 'c'}", *TINY, "pushforward_share=2"]))

@@ -195,12 +195,22 @@ def load_config(config_path: str | None, data: str | None, overrides: list[str])
     return cfg
 
 
+CHECK_ENV = "TIE_ROS_DDP_CHECK"
+
+
 class Distributed:
-    """torchrun sets RANK/WORLD_SIZE; without them this is a single process."""
+    """torchrun sets RANK/WORLD_SIZE; without them this is a single process.
+
+    With TIE_ROS_DDP_CHECK=FOLDER in the environment each rank also writes
+    FOLDER/rank<k>.pt at the end ({"state_dict", "samples": the training sample indices
+    of each of its steps}), so a test can check that the ranks ended with the same
+    weights and trained on disjoint samples."""
 
     def __init__(self, device: str):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
+        self.check_dir = os.environ.get(CHECK_ENV, "")
+        self.samples: list[list[int]] = []
         if self.world > 1:
             import torch.distributed as dist
             dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
@@ -225,10 +235,29 @@ class Distributed:
         dist.all_reduce(tensor)
         return float(tensor.item()) / self.world
 
+    def record(self, indices) -> None:
+        if self.check_dir:
+            self.samples.append([int(k) for k in indices])
+
+    def write_check(self, model) -> None:
+        if self.check_dir:
+            state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+            Path(self.check_dir).mkdir(parents=True, exist_ok=True)
+            torch.save({"state_dict": state, "samples": self.samples}, Path(self.check_dir) / f"rank{self.rank}.pt")
+
     def close(self):
         if self.world > 1:
             import torch.distributed as dist
             dist.destroy_process_group()
+
+
+def epoch_generators(seed: int, epoch: int, rank: int, world: int):
+    """The epoch's data order (one permutation for all ranks, each takes its own slice,
+    so the ranks train on disjoint samples) and this rank's noise and pushforward
+    generator. Both depend on (seed, epoch, rank) alone, so a run resumed at an epoch
+    draws exactly what the uninterrupted run would have, with no state to store."""
+    order_seed, *rank_seeds = np.random.SeedSequence([seed, epoch]).spawn(1 + world)
+    return np.random.default_rng(order_seed), np.random.default_rng(rank_seeds[rank])
 
 
 def train(cfg: TrainConfig) -> dict:
@@ -268,7 +297,6 @@ def train(cfg: TrainConfig) -> dict:
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
-    rng = np.random.default_rng(cfg.seed * 1000 + dist.rank)
     if cfg.resume:
         state = checkpoint.load(cfg.resume)
         model.load_state_dict(state["state_dict"])
@@ -277,7 +305,6 @@ def train(cfg: TrainConfig) -> dict:
         epoch, step, best = state["epoch"], state["step"], state["best_valid"]
         best_rollout = state.get("best_rollout", math.inf)
         elapsed_before = state.get("train_seconds", 0.0)
-        rng = np.random.default_rng([cfg.seed, epoch, dist.rank])
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.csv"
@@ -304,13 +331,16 @@ def train(cfg: TrainConfig) -> dict:
 
     while epoch < cfg.epochs and not budget_hit:
         ddp_model.train()
-        order = rng.permutation(len(train_set))[dist.rank::dist.world]
-        per_epoch = cfg.steps_per_epoch or max(1, len(order) // cfg.batch_size)
+        order_rng, rng = epoch_generators(cfg.seed, epoch, dist.rank, dist.world)
+        order = order_rng.permutation(len(train_set))[dist.rank::dist.world]
+        # from the shortest rank's slice: every rank must take as many steps (DDP syncs each one)
+        per_epoch = cfg.steps_per_epoch or max(1, len(train_set) // dist.world // cfg.batch_size)
         bar = tqdm(range(per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not dist.main,
                    unit="it", file=sys.stderr, dynamic_ncols=True)
         losses = []
         for i in bar:
             chunk = order[(i * cfg.batch_size) % len(order):][:cfg.batch_size]
+            dist.record(chunk)
             loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, len(materials), device, rng, push)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
@@ -354,6 +384,7 @@ def train(cfg: TrainConfig) -> dict:
                 best_rollout = valid_rollout
                 save("best_rollout.pt", valid_loss, train_loss, valid_rollout)
             save("last.pt", valid_loss, train_loss, valid_rollout)
+    dist.write_check(model)
     dist.close()
     return {"best_valid": best, "steps": step, "epochs": epoch, "seconds": time.perf_counter() - started}
 
