@@ -2,11 +2,17 @@
 the format: one compressed NPZ per episode + dataset.json with materials, dt,
 splits and train-split normalisation statistics).
 
-    bag2data INPUTS... -o OUT [--force] [--split 0.8 0.1 0.1] [--seed 0]
+    bag2data INPUTS... -o OUT [--force] [--split 0.8 0.1 0.1] [--seed 0] [--scene FILE]
              [--gt-topic /particles_gt] [--gripper-topic /gripper_poses]
              [--container-topic /container_pose] [--clock-topic /clock]
+    bag2data --scene-template > scene.yaml
 
 INPUTS are bags (rosbag2 folders or .mcap files), folders of bags, or glob patterns.
+Each bag's scene (materials and their kinds, walls, grippers, spacing, dt) comes from
+--scene FILE when given, else from the bag's own scene info (/tie_ros/scene_info).  A
+bag with neither is refused unless --material-kind accepts materials named
+material_<k>, all of that kind, and no walls (see docs/flex.md, "your own bags").
+
 Episodes are named after their bag (folder name or .mcap stem; a numeric suffix
 makes repeated names unique) and split train/valid/test by episode with --seed.
 
@@ -60,8 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
                 formatter_class=argparse.RawDescriptionHelpFormatter,
                 epilog="exit codes: 0 all converted; 1 nothing written (usage error, OUT exists, all bags bad); "
                        "2 dataset written but some inputs were bad")
-    p.add_argument("inputs", nargs="+", metavar="INPUTS", help="bags, folders of bags, or glob patterns")
-    p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT", help="dataset folder to create")
+    p.add_argument("inputs", nargs="*", metavar="INPUTS", help="bags, folders of bags, or glob patterns")
+    p.add_argument("-o", "--output", type=Path, metavar="OUT", help="dataset folder to create")
+    p.add_argument("--scene", type=Path, metavar="FILE",
+                   help="scene description (YAML) of every input bag: material names, kinds and points, walls, "
+                        "grippers and their pose topics, spacing, dt, up axis, scale; replaces the bags' own scene "
+                        "info (--scene-template prints every key)")
+    p.add_argument("--scene-template", action="store_true",
+                   help="print a commented scene file (the schema of --scene and of /tie_ros/scene_info) and exit")
     p.add_argument("--force", action="store_true", help="replace an existing dataset at OUT")
     p.add_argument("--split", nargs=3, type=float, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VALID", "TEST"),
                    help="split fractions by episode (default 0.8 0.1 0.1): counts are the fractions of the "
@@ -79,9 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"container PoseStamped topic (default {t.container})")
     p.add_argument("--clock-topic", default=t.clock, help=f"clock topic (default {t.clock}; not needed to read)")
     p.add_argument("--scene-info-topic", default=t.scene_info, help=f"scene info topic (default {t.scene_info})")
-    foreign = p.add_argument_group("bags without scene info")
-    foreign.add_argument("--material-kind", default="fluid", choices=["fluid", "plastic", "rigid"],
-                         help="kind of every material_<k> (default fluid)")
+    foreign = p.add_argument_group("bags without scene info and no --scene (better: write a scene file)")
+    foreign.add_argument("--material-kind", default=None, choices=["fluid", "plastic", "rigid"],
+                         help="accept such bags: materials material_<k> from the cloud's labels, all of this kind, "
+                              "no walls, zero-size grippers (without it such a bag is refused)")
     foreign.add_argument("--domain", default="unknown", help="domain name (default unknown)")
     foreign.add_argument("--spacing", type=float, default=None,
                          help="particle spacing in m (default: estimated from the first frame)")
@@ -143,7 +156,8 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
 
     topics = TopicNames(gt=args.gt_topic, grippers=args.gripper_topic, container=args.container_topic,
                         clock=args.clock_topic, scene_info=args.scene_info_topic)
-    options = ReadOptions(domain=args.domain, material_kind=args.material_kind, spacing=args.spacing)
+    options = ReadOptions(domain=args.domain, material_kind=args.material_kind or "fluid", spacing=args.spacing,
+                          scene=args.scene_parsed)
     bad: list[str] = []
     bags = find_bags(args.inputs, problems=bad)
     (work / "episodes").mkdir(parents=True)
@@ -157,6 +171,10 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
         started = time.perf_counter()
         try:
             episode, report = read_episode(bag, topics=topics, options=options)
+            if report.scene_info == "absent" and args.material_kind is None:
+                raise BagError(f"{bag}: no scene info, so material names, kinds and walls are unknown; write a "
+                               f"scene file (bag2data --scene-template > scene.yaml) and pass --scene scene.yaml, "
+                               f"or pass --material-kind to accept material_<k> of one kind and no walls")
             if materials is None:
                 materials, dt = _materials(episode), episode.dt
             elif _materials(episode) != materials:
@@ -218,6 +236,7 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
         "radius": _common([e["radius"] for e in entries.values()]),
         "topics": {"gt": topics.gt, "grippers": topics.grippers, "container": topics.container,
                    "clock": topics.clock, "scene_info": topics.scene_info},
+        "scene_file": str(args.scene) if args.scene else None,
         "seed": args.seed,
         "split_fractions": None if args.split_by_folder else list(args.split),
         "split_by_folder": bool(args.split_by_folder),
@@ -234,6 +253,26 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
           f"episodes ({'by folder' if args.split_by_folder else f'seed {args.seed}'}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s"]
     summary += [f"bag2data: note: {e['source']}: {e['report']}" for e in entries.values() if not e["clean"]]
     return len(entries), bad, summary
+
+
+def _check_args(args) -> str | None:
+    """A usage problem as one line (and the parsed scene file on args), or None."""
+    args.scene_parsed = None
+    missing = [name for name, value in (("INPUTS", args.inputs), ("-o/--output", args.output)) if not value]
+    if missing:
+        return f"the following arguments are required: {', '.join(missing)} (or --scene-template)"
+    if args.scene is None:
+        return None
+    given = [f"--{k.replace('_', '-')}" for k in ("material_kind", "spacing") if getattr(args, k) is not None]
+    if given:
+        return (f"{', '.join(given)} describe bags without a scene; with --scene put them in {args.scene} "
+                f"(materials[].kind, spacing)")
+    from tie_ros.scene_file import SceneError, load_scene_file
+    try:
+        args.scene_parsed = load_scene_file(args.scene)
+    except SceneError as err:
+        return str(err)
+    return None
 
 
 def _install(work: Path, out: Path) -> None:
@@ -258,6 +297,15 @@ def main(argv=None) -> int:
         return EXIT_FAIL
     except SystemExit as exc:  # --help (0)
         return int(exc.code or 0)
+    if args.scene_template:
+        from tie_ros.scene_file import TEMPLATE
+        _say(TEMPLATE.rstrip("\n"), sys.stdout)
+        return EXIT_OK
+    problem = _check_args(args)
+    if problem:
+        parser.print_usage(sys.stderr)
+        print(f"bag2data: {problem}", file=sys.stderr)
+        return EXIT_FAIL
     out: Path = args.output
     if any(f < 0 for f in args.split) or sum(args.split) <= 0:
         print(f"bag2data: --split needs 3 non-negative fractions with a positive sum, got {args.split}",

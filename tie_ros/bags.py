@@ -49,7 +49,7 @@ line naming the file, the problem and what to do.
 """
 from __future__ import annotations
 
-import json
+import dataclasses
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -57,9 +57,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tie_ros.cloud import CloudError, make_cloud, unpack_cloud
-from tie_ros.episode import (BoxShape, Episode, Material, MATERIAL_KINDS, info_to_json, materials_from_info,
-                             shapes_from_info)
+from tie_ros.cloud import MATERIAL_FIELDS, CloudError, cloud_field_names, make_cloud, unpack_cloud
+from tie_ros.episode import BoxShape, Episode, Material, MATERIAL_KINDS, info_to_json
+from tie_ros.scene_file import (IDENTITY, PoseSource, Scene, SceneError, convert_box, convert_poses, convert_vectors,
+                                scene_from_text)
 
 BAG_VERSION = 9  # rosbag2 metadata version on Jazzy
 SCENE_INFO_KEY = "tie_ros/scene_info"  # key in metadata.yaml custom_data
@@ -105,6 +106,7 @@ class ReadOptions:
     dt: float | None = None                # None: median spacing of the ground-truth stamps
     gripper_shapes: list[BoxShape] | None = None
     container_walls: list[BoxShape] | None = None
+    scene: Scene | None = None             # a scene file (scene_file.load_scene_file): replaces the bag's own
 
 
 @dataclass
@@ -304,39 +306,172 @@ def _nn_spacing(pos: np.ndarray) -> float:
     return float(np.median(np.concatenate(best)))
 
 
-def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
-                 options: ReadOptions | None = None) -> tuple[Episode, ReadReport]:
-    """Read one episode from a rosbag2 folder or a bare .mcap file (see module docstring)."""
+def _scene_of(path: Path, options: ReadOptions, text: str | None, topics: TopicNames, report: ReadReport):
+    """The scene to build the episode from: the scene file, else the bag's scene info, else None."""
+    if options.scene is not None:
+        if text:
+            report.notes.append("the bag's own scene info replaced by the scene file")
+        report.scene_info = "file"
+        return options.scene
+    if not text:
+        return None
+    try:
+        return scene_from_text(text, f"{path}: scene info on {topics.scene_info}")
+    except SceneError as err:
+        raise BagError(f"{err} (or override it: bag2data --scene FILE, template: bag2data --scene-template)") from None
+
+
+def _pose_plan(scene, topics: TopicNames, have: dict, first_poses) -> tuple[PoseSource, list[PoseSource]]:
+    """Where the container pose and each gripper pose come from."""
+    container = scene.container_pose if scene is not None else None
+    if container is None:
+        container = PoseSource(topic=topics.container) if topics.container in have else PoseSource(fixed=IDENTITY)
+    if scene is not None:
+        grippers = [g.pose or PoseSource(topic=topics.grippers, index=k) for k, g in enumerate(scene.grippers)]
+    else:
+        count = len(first_poses.poses) if first_poses is not None else 0
+        grippers = [PoseSource(topic=topics.grippers, index=k) for k in range(count)]
+    return container, grippers
+
+
+def _check_pose_topics(path, scene, container: PoseSource, grippers: list[PoseSource], topics, have, streams,
+                       listing):
+    if container.topic is None and scene is not None and scene.container_walls and scene.container_pose is None:
+        raise BagError(f"{path}: the scene has container walls but topic {topics.container} is missing or empty "
+                       f"(topics: {listing}); pass the right name (--container-topic) or give the scene "
+                       f"container_pose: {{fixed: [0, 0, 0, 0, 0, 0, 1]}} if the container does not move")
+    for what, source in [("container_pose", container)] + [(f"gripper_shapes[{k}].pose", g)
+                                                           for k, g in enumerate(grippers)]:
+        topic = source.topic
+        if topic is None or topic in streams:
+            continue
+        if topic in have and not have[topic] & {POSESTAMPED, POSEARRAY}:
+            expected = POSEARRAY if topic == topics.grippers else POSESTAMPED
+            raise BagError(f"{path}: topic {topic} has type {'/'.join(sorted(have[topic]))}, expected {expected}; "
+                           f"pass the right topic name")
+        if topic == topics.grippers:
+            raise BagError(f"{path}: the scene has {len(grippers)} gripper(s) but topic {topics.grippers} is "
+                           f"missing or empty (topics: {listing}); pass the right name (--gripper-topic)")
+        raise BagError(f"{path}: {what}: topic {topic} is {'empty' if topic in have else 'not in the bag'} "
+                       f"(topics: {listing}); name the right topic or give a fixed pose")
+
+
+def _pose_at(path, msg, source: PoseSource, what: str, stamp_s: float) -> list[float]:
+    if hasattr(msg, "poses"):
+        index = source.index or 0
+        if index >= len(msg.poses):
+            raise BagError(f"{path}: {source.topic} has {len(msg.poses)} pose(s) at t={stamp_s:.6f} s, but {what} "
+                           f"takes index {index}; fix the index or the gripper list")
+        return _pose_array(msg.poses[index])
+    return _pose_array(msg.pose)
+
+
+def _cloud_field(msg, name: str):
+    """The cloud with field `name` read as its material label (unpack_cloud's layout handling)."""
+    fields = [f for f in msg.fields if f.name not in MATERIAL_FIELDS or f.name == name]
+    fields = [dataclasses.replace(f, name="material") if f.name == name else f for f in fields]
+    return dataclasses.replace(msg, fields=fields)
+
+
+def _labels(path, scene, n, first_cloud, mat0, topics) -> np.ndarray:
+    where = "" if scene.where.startswith(str(path)) else f"{path}: "   # a scene file: name the bag too
+    fields = {}
+    for name in scene.fields_needed():
+        if name not in cloud_field_names(first_cloud):
+            raise BagError(f"{where}{scene.where}: a material selects points by field {name!r} but the cloud on "
+                           f"{topics.gt} has fields {', '.join(cloud_field_names(first_cloud))}; name one of those")
+        try:
+            fields[name] = unpack_cloud(_cloud_field(first_cloud, name), require_material=True)[2]
+        except CloudError as err:
+            raise BagError(f"{path}: {topics.gt}: field {name!r}: {err}") from None
+    try:
+        return scene.labels(n, fields, mat0)
+    except SceneError as err:
+        raise BagError(f"{where}{err}") from None
+
+
+def _legacy_episode(path, options: ReadOptions, report, dt, positions, velocities, cp, gp, mat0, start_ns):
+    """A bag without any scene description: what the bag has plus ReadOptions."""
+    if options.material_kind not in MATERIAL_KINDS:
+        raise BagError(f"material kind {options.material_kind!r} is not one of {', '.join(MATERIAL_KINDS)}")
+    n, n_grippers = positions.shape[1], gp.shape[1]
+    labels = mat0 if mat0 is not None else np.zeros(n, dtype=np.int32)
+    count = int(labels.max()) + 1 if n else 1
+    shapes = options.gripper_shapes
+    if shapes is None:
+        shapes = [BoxShape(f"gripper_{g}", [0.0, 0.0, 0.0]) for g in range(n_grippers)]
+        if n_grippers:
+            report.notes.append("gripper shapes unknown: zero-size placeholders")
+    elif len(shapes) != n_grippers:
+        raise BagError(f"{path}: {len(shapes)} gripper shape(s) given but the bag has {n_grippers} gripper(s)")
+    spacing = options.spacing
+    if spacing is None:
+        spacing = _nn_spacing(positions[0])
+        report.notes.append(f"spacing {spacing:.4g} m estimated from frame 0")
+    report.notes.append("no scene info: built from the bag and read options")
+    return Episode(
+        domain=options.domain, dt=dt, materials=[Material(f"material_{i}", options.material_kind)
+                                                 for i in range(count)],
+        particle_material=labels.astype(np.int32), positions=positions, velocities=velocities,
+        container_poses=cp, container_walls=list(options.container_walls or []), gripper_poses=gp,
+        gripper_shapes=list(shapes), spacing=float(spacing), start_time=start_ns / 1e9,
+        meta={"source": str(path), "scene_info": "absent"})
+
+
+def _scene_episode(path, scene, options, report, dt, positions, velocities, cp, gp, labels, start_ns, frames):
+    """An episode from a scene description, turned into metres and z up."""
+    walls, grippers = scene.container_walls, [g.shape for g in scene.grippers]
+    spacing = scene.spacing
+    if not scene.identity_frame:
+        up, s = scene.up_axis, scene.scale
+        positions, velocities = convert_vectors(positions, up, s), convert_vectors(velocities, up, s)
+        cp, gp = convert_poses(cp, up, s), convert_poses(gp, up, s)
+        walls = [convert_box(w, up, s) for w in walls]
+        grippers = [convert_box(g, up, s) for g in grippers]
+        spacing = spacing * s if spacing is not None else None
+        report.notes.append(f"converted to z up, metres (up_axis {up}, scale {s:g})")
+    if spacing is None:
+        spacing = _nn_spacing(positions[0])
+        report.notes.append(f"spacing {spacing:.4g} m estimated from frame 0")
+    start_time = scene.start_time if scene.start_time is not None else start_ns / 1e9
+    if round(start_time * 1e9) != start_ns:
+        start_time = start_ns / 1e9
+    if scene.num_frames is not None and scene.num_frames != frames:
+        report.notes.append(f"scene info says {scene.num_frames} frames, read {frames}")
+    meta = dict(scene.meta) if scene.meta or report.scene_info != "file" else {"scene": scene.where}
+    return Episode(
+        domain=scene.domain or options.domain, dt=dt, materials=[m.material for m in scene.materials],
+        particle_material=labels, positions=positions, velocities=velocities, container_poses=cp,
+        container_walls=list(walls), gripper_poses=gp, gripper_shapes=list(grippers), spacing=float(spacing),
+        start_time=start_time, meta=meta)
+
+
+def _read_raw(path: Path, src: Path, topics: TopicNames, report: ReadReport):
+    """-> (topic -> types, listing, topic -> [(log ns, raw)], custom scene info) for the
+    ground truth, the scene info and every pose topic."""
     from rosbags.rosbag2 import Reader
-    path = Path(path)
-    options = options or ReadOptions()
-    report = ReadReport(path=str(path))
-    src = _bag_files(path)
-    ts = typestore()
-    wanted = {topics.gt: POINTCLOUD2, topics.grippers: POSEARRAY, topics.container: POSESTAMPED,
-              topics.scene_info: STRING}
-    raw_items: dict[str, list] = {t: [] for t in wanted}
-    custom = None
     try:
         reader = Reader(src)
         reader.open()
     except Exception as err:  # ReaderError, FileNotFoundError, struct errors, YAML errors, ...
         raise _corrupt(path, err) from None
     try:
-        have = {}
+        have: dict[str, set] = {}
         for c in reader.connections:
             have.setdefault(c.topic, set()).add(_norm_type(c.msgtype))
         listing = ", ".join(f"{t} ({'/'.join(sorted(v))})" for t, v in sorted(have.items())) or "none"
         if topics.gt not in have:
             raise BagError(f"{path}: ground-truth topic {topics.gt} is not in the bag (topics: {listing}); "
                            f"pass the right name (--gt-topic)")
-        for topic, msgtype in wanted.items():
+        for topic, msgtype in ((topics.gt, POINTCLOUD2), (topics.scene_info, STRING)):
             if topic in have and have[topic] != {msgtype}:
                 raise BagError(f"{path}: topic {topic} has type {'/'.join(sorted(have[topic]))}, expected {msgtype}; "
                                f"pass the right topic name")
+        wanted = {topics.gt, topics.scene_info} | {t for t, v in have.items() if v & {POSESTAMPED, POSEARRAY}}
         conns = [c for c in reader.connections if c.topic in wanted]
         meta = getattr(getattr(reader, "storage", None), "metadata", None)
         custom = (getattr(meta, "custom", None) or {}).get(SCENE_INFO_KEY)
+        raw_items: dict[str, list] = {t: [] for t in wanted}
         try:
             for conn, log_ns, raw in reader.messages(connections=conns):
                 raw_items[conn.topic].append((int(log_ns), raw))
@@ -347,42 +482,33 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
             reader.close()
         except Exception:
             pass
+    return have, listing, raw_items, custom
 
-    # decode
-    decoded: dict[str, list] = {t: [] for t in wanted}
-    for topic, items in raw_items.items():
-        msgtype = wanted[topic]
-        for log_ns, raw in items:
-            try:
-                msg = ts.deserialize_cdr(raw, msgtype)
-            except Exception as err:
-                raise BagError(f"{path}: a {msgtype} message on {topic} at log time {log_ns / 1e9:.9f} s "
-                               f"does not decode ({type(err).__name__}: {err}); the bag is corrupt") from None
-            decoded[topic].append((log_ns, msg))
-    del raw_items
 
-    # scene info
-    info = None
-    text = decoded[topics.scene_info][0][1].data if decoded[topics.scene_info] else custom
-    if decoded[topics.scene_info]:
-        report.scene_info = "topic"
-    elif custom:
-        report.scene_info = "custom_data"
-    else:
-        report.scene_info = "absent"
-    if text:
+def _decode(path, topic: str, msgtype: str, items) -> list:
+    ts = typestore()
+    out = []
+    for log_ns, raw in items:
         try:
-            info = json.loads(text)
-            for key in ("dt", "materials", "particle_material", "container_walls", "gripper_shapes", "spacing"):
-                info[key]
-        except (ValueError, KeyError, TypeError) as err:
-            raise BagError(f"{path}: scene info on {topics.scene_info} is not valid ({type(err).__name__}: {err}); "
-                           f"re-record the bag") from None
+            out.append((log_ns, ts.deserialize_cdr(raw, msgtype)))
+        except Exception as err:
+            raise BagError(f"{path}: a {msgtype} message on {topic} at log time {log_ns / 1e9:.9f} s "
+                           f"does not decode ({type(err).__name__}: {err}); the bag is corrupt") from None
+    return out
 
-    # ground truth: stamps
-    gt = decoded[topics.gt]
-    if not gt:
-        raise BagError(f"{path}: topic {topics.gt} has no messages; nothing to read")
+
+def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
+                 options: ReadOptions | None = None) -> tuple[Episode, ReadReport]:
+    """Read one episode from a rosbag2 folder or a bare .mcap file (see module docstring)."""
+    path = Path(path)
+    options = options or ReadOptions()
+    report = ReadReport(path=str(path))
+    have, listing, raw_items, custom = _read_raw(path, _bag_files(path), topics, report)
+    types = {t: next(iter(v)) for t, v in have.items()}
+    info_msgs = _decode(path, topics.scene_info, STRING, raw_items.get(topics.scene_info, [])[:1])
+    text = info_msgs[0][1].data if info_msgs else custom
+    report.scene_info = "topic" if info_msgs else "custom_data" if custom else "absent"
+    scene = _scene_of(path, options, text, topics, report)
 
     def stamped(items, what):
         out = [(_ns(m.header.stamp), m) for _, m in items]
@@ -391,11 +517,20 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
             out = list(items)
         return out
 
+    def stream(topic):
+        decoded = _decode(path, topic, types[topic], raw_items.get(topic, []))
+        return _stamps_sorted(stamped(decoded, topic), topic, report) if decoded else []
+
+    # ground truth: stamps
+    gt = _decode(path, topics.gt, POINTCLOUD2, raw_items[topics.gt])
+    if not gt:
+        raise BagError(f"{path}: topic {topics.gt} has no messages; nothing to read")
+    del raw_items[topics.gt]
     clouds = _stamps_sorted(stamped(gt, topics.gt), topics.gt, report)
     frame_ns = np.array([s for s, _ in clouds], dtype=np.int64)
 
-    if info is not None:
-        dt = float(info["dt"])
+    if scene is not None and scene.dt:
+        dt = float(scene.dt)
     elif options.dt:
         dt = float(options.dt)
     elif len(frame_ns) > 1:
@@ -409,29 +544,24 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
     dt_ns = dt * 1e9
 
     # inputs matched by stamp
-    n_grippers = len(info["gripper_shapes"]) if info is not None else None
-    poses_items = _stamps_sorted(stamped(decoded[topics.grippers], topics.grippers), topics.grippers, report) \
-        if decoded[topics.grippers] else []
-    cont_items = _stamps_sorted(stamped(decoded[topics.container], topics.container), topics.container, report) \
-        if decoded[topics.container] else []
-    if not poses_items:
-        if n_grippers:
-            raise BagError(f"{path}: the scene has {n_grippers} gripper(s) but topic {topics.grippers} is missing "
-                           f"or empty (topics: {listing}); pass the right name (--gripper-topic)")
-        n_grippers = 0
-        if info is None:
-            report.notes.append(f"no {topics.grippers}: no grippers")
-    if not cont_items:
-        if info is not None and info["container_walls"]:
-            raise BagError(f"{path}: the scene has container walls but topic {topics.container} is missing or empty "
-                           f"(topics: {listing}); pass the right name (--container-topic)")
+    if scene is None and topics.grippers not in have:
+        report.notes.append(f"no {topics.grippers}: no grippers")
+    streams = {t: stream(t) for t in have if t in raw_items and t != topics.scene_info}
+    streams = {t: s for t, s in streams.items() if s}
+    first = streams[topics.grippers][0][1] if topics.grippers in streams else None
+    if scene is None and first is not None and types[topics.grippers] != POSEARRAY:
+        raise BagError(f"{path}: topic {topics.grippers} has type {types[topics.grippers]}, expected {POSEARRAY}; "
+                       f"pass the right topic name")
+    container, grippers = _pose_plan(scene, topics, streams, first)
+    _check_pose_topics(path, scene, container, grippers, topics, have, streams, listing)
+    if container.topic is None and scene is None:
         report.notes.append(f"no {topics.container}: container at the origin")
+    used = sorted({s.topic for s in [container] + grippers if s.topic})
     tol = dt_ns / 2
-    g_match = _match(frame_ns, poses_items, tol) if poses_items else [None] * len(frame_ns)
-    c_match = _match(frame_ns, cont_items, tol) if cont_items else [None] * len(frame_ns)
+    matched = {t: _match(frame_ns, streams[t], tol) for t in used}
     keep = np.ones(len(frame_ns), dtype=bool)
     for i in range(len(frame_ns)):
-        if (poses_items and g_match[i] is None) or (cont_items and c_match[i] is None):
+        if any(matched[t][i] is None for t in used):
             keep[i] = False
             report.frames_without_inputs.append(frame_ns[i] / 1e9)
 
@@ -448,7 +578,7 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
     idx = np.flatnonzero(keep)
     if len(idx) == 0:
         raise BagError(f"{path}: no frame of {topics.gt} has matching input poses within dt/2; "
-                       f"check the stamps of {topics.grippers} and {topics.container}")
+                       f"check the stamps of {', '.join(used)}")
     runs, start = [], 0
     for j in range(1, len(idx) + 1):
         if j == len(idx) or k[idx[j]] != k[idx[j - 1]] + 1:
@@ -457,17 +587,38 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
     run = max(runs, key=len)  # max keeps the first of equal-length runs
     report.dropped_frames = int(len(frame_ns) - int(same.sum()) - len(run))
 
-    # clouds -> arrays
-    need_material = info is None  # with scene info the labels come from it
-    pos_l, vel_l, mat0 = [], [], None
-    n0 = None
-    has_vel = True
+    positions, velocities, mat0 = _cloud_arrays(path, clouds, frame_ns, run, dt, scene is None, topics, report)
+    cp, gp = _pose_arrays(path, container, grippers, matched, frame_ns, run, topics)
+    start_ns = int(frame_ns[run[0]])
+    if scene is None:
+        episode = _legacy_episode(path, options, report, dt, positions, velocities, cp, gp, mat0, start_ns)
+    else:
+        labels = _labels(path, scene, positions.shape[1], clouds[run[0]][1], mat0, topics)
+        if mat0 is not None and scene.particle_material is not None and not np.array_equal(mat0, labels):
+            raise BagError(f"{path}: material labels in {topics.gt} differ from the scene info; re-record the bag "
+                           f"or pass a scene file (bag2data --scene FILE)")
+        episode = _scene_episode(path, scene, options, report, dt, positions, velocities, cp, gp, labels,
+                                 start_ns, len(run))
+    try:
+        episode.validate()
+    except ValueError as err:
+        raise BagError(f"{path}: the bag gives an {err}") from None
+    report.frames, report.particles = episode.num_frames, episode.num_particles
+    return episode, report
+
+
+def _cloud_arrays(path, clouds, frame_ns, run, dt, need_material, topics, report):
+    """Positions, velocities (differences if the cloud has none) and frame-0 labels of the run."""
+    pos_l, vel_l, mat0, n0, has_vel = [], [], None, None, True
     for i in run:
         stamp_s = frame_ns[i] / 1e9
         try:
             p, v, m = unpack_cloud(clouds[i][1], require_material=need_material)
         except CloudError as err:
-            raise BagError(f"{path}: {topics.gt} at t={stamp_s:.6f} s: {err}") from None
+            hint = ("; without scene info the labels must come from the cloud: describe the materials in a scene "
+                    "file instead (bag2data --scene FILE, template: bag2data --scene-template)"
+                    if need_material and "material" in str(err) else "")
+            raise BagError(f"{path}: {topics.gt} at t={stamp_s:.6f} s: {err}{hint}") from None
         if n0 is None:
             n0 = len(p)
         elif len(p) != n0:
@@ -492,79 +643,31 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
         report.velocities_from_differences = True
         velocities = (np.gradient(positions, dt, axis=0) if len(positions) > 1
                       else np.zeros_like(positions)).astype(np.float32)
+    return positions, velocities, mat0
 
-    # poses -> arrays
-    if poses_items and n_grippers is None:
-        n_grippers = len(g_match[run[0]].poses)
-    gp = np.zeros((len(run), n_grippers, 7))
-    if poses_items:
-        for j, i in enumerate(run):
-            arr = g_match[i].poses
-            if len(arr) != n_grippers:
-                raise BagError(f"{path}: {topics.grippers} has {len(arr)} pose(s) at t={frame_ns[i] / 1e9:.6f} s, "
-                               f"expected {n_grippers} (one per gripper)")
-            if n_grippers:
-                gp[j] = [_pose_array(q) for q in arr]
-    cp = np.zeros((len(run), 7))
-    cp[:, 6] = 1.0
-    if cont_items:
-        for j, i in enumerate(run):
-            cp[j] = _pose_array(c_match[i].pose)
+
+def _pose_arrays(path, container: PoseSource, grippers: list[PoseSource], matched, frame_ns, run, topics):
+    """(T, 7) container and (T, G, 7) gripper poses of the run."""
+    cp = np.tile(np.asarray(container.fixed or IDENTITY, dtype=np.float64), (len(run), 1))
+    gp = np.zeros((len(run), len(grippers), 7))
+    for g, source in enumerate(grippers):
+        gp[:, g] = source.fixed or IDENTITY
+    for j, i in enumerate(run):
+        stamp_s = frame_ns[i] / 1e9
+        if container.topic:
+            cp[j] = _pose_at(path, matched[container.topic][i], container, "container_pose", stamp_s)
+        for g, source in enumerate(grippers):
+            if source.topic:
+                msg = matched[source.topic][i]
+                if source.topic == topics.grippers and hasattr(msg, "poses") and len(msg.poses) != len(grippers) \
+                        and all(s.topic == topics.grippers for s in grippers):
+                    raise BagError(f"{path}: {topics.grippers} has {len(msg.poses)} pose(s) at t={stamp_s:.6f} s, "
+                                   f"expected {len(grippers)} (one per gripper)")
+                gp[j, g] = _pose_at(path, msg, source, f"gripper_shapes[{g}]", stamp_s)
     if not (np.isfinite(gp).all() and np.isfinite(cp).all()):
         raise BagError(f"{path}: {topics.grippers} or {topics.container} holds NaN or inf values; "
                        f"re-record or drop this bag")
-
-    start_ns = int(frame_ns[run[0]])
-    n = positions.shape[1]
-    if info is not None:
-        materials = materials_from_info(info["materials"])
-        particle_material = np.asarray(info["particle_material"], dtype=np.int32)
-        if len(particle_material) != n:
-            raise BagError(f"{path}: scene info lists {len(particle_material)} particles but {topics.gt} has {n}; "
-                           f"the bag is inconsistent, re-record it")
-        if mat0 is not None and not np.array_equal(mat0, particle_material):
-            raise BagError(f"{path}: material labels in {topics.gt} differ from the scene info; re-record the bag")
-        start_time = float(info.get("start_time", start_ns / 1e9))
-        if round(start_time * 1e9) != start_ns:
-            start_time = start_ns / 1e9
-        if "num_frames" in info and int(info["num_frames"]) != len(run):
-            report.notes.append(f"scene info says {info['num_frames']} frames, read {len(run)}")
-        episode = Episode(
-            domain=str(info.get("domain", options.domain)), dt=dt, materials=materials,
-            particle_material=particle_material, positions=positions, velocities=velocities,
-            container_poses=cp, container_walls=shapes_from_info(info["container_walls"]), gripper_poses=gp,
-            gripper_shapes=shapes_from_info(info["gripper_shapes"]), spacing=float(info["spacing"]),
-            start_time=start_time, meta=dict(info.get("meta") or {}))
-    else:
-        if options.material_kind not in MATERIAL_KINDS:
-            raise BagError(f"material kind {options.material_kind!r} is not one of {', '.join(MATERIAL_KINDS)}")
-        labels = mat0 if mat0 is not None else np.zeros(n, dtype=np.int32)
-        count = int(labels.max()) + 1 if n else 1
-        shapes = options.gripper_shapes
-        if shapes is None:
-            shapes = [BoxShape(f"gripper_{g}", [0.0, 0.0, 0.0]) for g in range(n_grippers)]
-            if n_grippers:
-                report.notes.append("gripper shapes unknown: zero-size placeholders")
-        elif len(shapes) != n_grippers:
-            raise BagError(f"{path}: {len(shapes)} gripper shape(s) given but the bag has {n_grippers} gripper(s)")
-        spacing = options.spacing
-        if spacing is None:
-            spacing = _nn_spacing(positions[0])
-            report.notes.append(f"spacing {spacing:.4g} m estimated from frame 0")
-        episode = Episode(
-            domain=options.domain, dt=dt, materials=[Material(f"material_{i}", options.material_kind)
-                                                     for i in range(count)],
-            particle_material=labels.astype(np.int32), positions=positions, velocities=velocities,
-            container_poses=cp, container_walls=list(options.container_walls or []), gripper_poses=gp,
-            gripper_shapes=list(shapes), spacing=float(spacing), start_time=start_ns / 1e9,
-            meta={"source": str(path), "scene_info": "absent"})
-        report.notes.append("no scene info: built from the bag and read options")
-    try:
-        episode.validate()
-    except ValueError as err:
-        raise BagError(f"{path}: the bag gives an {err}") from None
-    report.frames, report.particles = episode.num_frames, episode.num_particles
-    return episode, report
+    return cp, gp
 
 
 # --------------------------------------------------------------------------- finding bags

@@ -64,15 +64,63 @@ def load_sources(inputs: list[str], split: str) -> tuple[list[EpisodeSource], li
     return sources, problems
 
 
+SCENE_FIX = "bag2data --scene FILE again (template: bag2data --scene-template)"
+
+
+def _named(pairs) -> str:
+    """(name, kind) pairs -> "['rigid', 'water'] (rigid, fluid)" """
+    pairs = sorted(pairs)
+    return f"{[n for n, _ in pairs]} ({', '.join(k for _, k in pairs)})"
+
+
 def check_compatible(payload: dict, episode: Episode, where: str) -> None:
-    known = {m["name"] for m in payload["materials"]}
-    present = {episode.materials[k].name for k in np.unique(episode.particle_material)}
-    if not present <= known:
+    """The episode's materials (names and kinds), dt and spacing against the checkpoint's:
+    an EvaluationError saying what differs and how to fix it (a small spacing difference
+    only warns on stderr)."""
+    model = {m["name"]: m["kind"] for m in payload["materials"]}
+    ckpt = Path(payload["path"]).name
+    present = [episode.materials[k] for k in np.unique(episode.particle_material)]
+    unknown = [m for m in present if m.name not in model]
+    if unknown:
         raise EvaluationError(
-            f"{where}: checkpoint {Path(payload['path']).name} knows materials {sorted(known)}, "
-            f"the episode has {sorted(present)}: use a checkpoint trained on this domain")
+            f"{where}: checkpoint {ckpt} knows materials {_named(model.items())}, the episode has "
+            f"{_named((m.name, m.kind) for m in present)}: if they are the same stuff, name them (and give "
+            f"their kinds) as the checkpoint does with materials[].name/kind in a scene file and run {SCENE_FIX}; "
+            f"else use a checkpoint trained on these materials")
+    for m in present:
+        if model[m.name] != m.kind:
+            raise EvaluationError(f"{where}: material {m.name} is {m.kind} in the episode but {model[m.name]} in "
+                                  f"checkpoint {ckpt}; fix materials[].kind in the scene file and run {SCENE_FIX}")
     if abs(payload["dt"] - episode.dt) > 1e-6:
-        raise EvaluationError(f"{where}: checkpoint dt {payload['dt']} != episode dt {episode.dt}")
+        raise EvaluationError(f"{where}: checkpoint {ckpt} steps dt {payload['dt']:.6g} s, the episode's frames are "
+                              f"{episode.dt:.6g} s apart; if the stamps are wrong set dt in the scene file and run "
+                              f"{SCENE_FIX}, else use a checkpoint trained at this dt")
+    warning = check_spacing(payload, episode, where)
+    if warning and (payload["path"], episode.spacing) not in _SPACING_WARNED:
+        _SPACING_WARNED.add((payload["path"], episode.spacing))
+        print(f"evaluate: warning: {warning}", file=sys.stderr)
+
+
+SPACING_WARN, SPACING_FAIL = 1.1, 1.5   # data/checkpoint spacing ratio (either way) that warns, that fails
+_SPACING_WARNED: set = set()
+
+
+def check_spacing(payload: dict, episode: Episode, where: str) -> str | None:
+    """A warning line when the particle spacings differ a little; EvaluationError when
+    they differ so much that the checkpoint's radius (in metres) sees other neighbours."""
+    trained = payload.get("spacing")
+    if not trained or not episode.spacing:
+        return None
+    ratio = episode.spacing / trained
+    if max(ratio, 1 / ratio) <= SPACING_WARN:
+        return None
+    line = (f"{where}: the data's particle spacing {episode.spacing:.4g} m is {ratio:.2g}x checkpoint "
+            f"{Path(payload['path']).name}'s {trained:.4g} m")
+    if max(ratio, 1 / ratio) > SPACING_FAIL:
+        raise EvaluationError(f"{line}: its interaction radius {payload.get('radius', float('nan')):.4g} m would "
+                              f"see other neighbours; if the data is in other units set scale (and spacing) in the "
+                              f"scene file and run {SCENE_FIX}, else train a checkpoint on this data")
+    return line + "; expect larger errors"
 
 
 def leaks(positions: np.ndarray, episode: Episode) -> dict:
