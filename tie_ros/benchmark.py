@@ -10,6 +10,15 @@
     benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
                         step time at 250/1000/4000 particles, and a 100-step preview (beside
                         the same rollout in the benchmark process with no node running)
+    benchmark busy      rollout (shipped rice_grip) and training step (TIE+ small, BoxBath) idle
+                        vs with one core kept busy by a niced background process, at 1 torch
+                        thread and at torch's default: the busy/idle ratios side by side
+                        (options: benchmark busy --help)
+
+Threads: every subcommand sets torch's (and so its BLAS's) threads itself, --threads where
+it has the option; 1 by default except `models` (2). One thread keeps its speed when
+another process shares the CPU (see `benchmark busy`); more threads only pay on an idle
+machine with cores to spare.
 
 Timings depend on the machine and its load: compare numbers from one run only.
 """
@@ -42,6 +51,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("precision", help="fp32 vs bf16 for the shipped checkpoints (options: benchmark precision --help)",
                    add_help=False)
+    sub.add_parser("busy", help="idle vs one busy core, 1 thread vs torch's default (options: benchmark busy --help)",
+                   add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
     node.add_argument("--checkpoint", default="rice_grip_tie_plus")
     node.add_argument("--sizes", default="250,1000,4000", help="particle counts, comma-separated")
@@ -63,6 +74,9 @@ def main(argv=None) -> int:
     if args.what == "precision":
         from tie_ros import bench_precision
         return bench_precision.main([a for a in rest if a != "--"]) or 0
+    if args.what == "busy":
+        from tie_ros import bench_busy
+        return bench_busy.main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     if args.previews < 1:

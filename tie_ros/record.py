@@ -22,14 +22,32 @@ def parse_args(argv):
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     parser.add_argument("--frames", type=int, default=None, help="frames per episode (default: the scene's)")
     parser.add_argument("--overwrite", action="store_true", help="replace bags that already exist")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="OpenMP/BLAS/numba/torch threads of this process (default 1: record_datasets.sh runs "
+                             "one process per core, and a second thread only waits for a busy core)")
     return parser.parse_args(argv)
+
+
+def limit_threads(threads: int) -> None:
+    """Set before the simulator's libraries load (environment), and on those already loaded."""
+    import os
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    if "numba" not in sys.modules:
+        os.environ["NUMBA_NUM_THREADS"] = str(threads)
+    else:
+        import numba
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.episodes < 1 or (args.frames is not None and args.frames < 2):
-        print("record_scenes: --episodes must be >= 1 and --frames >= 2", file=sys.stderr)
+    if args.episodes < 1 or (args.frames is not None and args.frames < 2) or args.threads < 1:
+        print("record_scenes: --episodes and --threads must be >= 1 and --frames >= 2", file=sys.stderr)
         return 2
+    limit_threads(args.threads)
     from tie_ros import scenes
     from tie_ros.bags import BagError, write_episode_bag
     from tie_ros.configs import ConfigError
