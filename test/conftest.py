@@ -9,6 +9,9 @@ _CACHE = Path(__file__).resolve().parents[1] / ".cache"
 os.environ.setdefault("WARP_CACHE_PATH", str(_CACHE / "warp"))
 os.environ.setdefault("ROS_LOG_DIR", str(_CACHE / "ros_log"))
 os.environ.setdefault("MPLCONFIGDIR", str(_CACHE / "matplotlib"))
+# DDS discovery stays on this host for the test process and everything it starts
+# (ros_helpers gives each process its own ROS_DOMAIN_ID)
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -1,10 +1,13 @@
 """Helpers for tests that talk to real ROS 2 processes over Fast DDS.
 
 * :func:`claim_domain_id` gives this test process its own ROS_DOMAIN_ID (1..101),
-  held by an exclusive lock file under .cache/ros_domains/ for the process's life, so
-  parallel pytest workers (and parallel pytest runs) never see each other's topics.
+  held by an flock on a file in the machine-wide DOMAIN_LOCKS folder for the process's
+  life (the kernel drops it when the process ends, so no lock goes stale), so parallel
+  pytest workers, runs and checkouts on this machine never see each other's topics.
 * :func:`sourced_env` is the environment after ``source install/setup.bash`` (what a
-  user's shell has before ``ros2 run``), with ROS_LOG_DIR under .cache/.
+  user's shell has before ``ros2 run``), with ROS_LOG_DIR under .cache/ and discovery
+  kept to this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, as conftest sets for
+  every test process).
 * :func:`executable` finds ``lib/tie_ros/NAME`` via ament_index_python's
   ``get_package_prefix('tie_ros')`` in that environment: the lookup ``ros2 run`` makes.
 * :class:`NodeProcess` runs it with ``--ros-args`` and keeps its output in files.
@@ -17,32 +20,46 @@ import fcntl
 import os
 import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = REPO / ".cache"
+# one folder per machine, not per checkout: domain IDs are a machine-wide resource
+DOMAIN_LOCKS = Path(tempfile.gettempdir()) / "tie_ros_domain_ids"
 _DOMAIN_LOCK = None
 _SOURCED: dict | None = None
 
 
 def claim_domain_id() -> int:
-    """A ROS_DOMAIN_ID (1..101) no other process using this helper holds; set in os.environ."""
+    """A ROS_DOMAIN_ID (1..101) no other process on this machine using this helper
+    holds; set in os.environ."""
     global _DOMAIN_LOCK
     if _DOMAIN_LOCK is not None:
         return int(os.environ["ROS_DOMAIN_ID"])
-    folder = CACHE / "ros_domains"
+    folder = DOMAIN_LOCKS
     folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.chmod(0o1777)   # other users' test runs take IDs here too (sticky, like /tmp)
+    except PermissionError:    # someone else's folder: already shared
+        pass
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
     start = (os.getpid() + 17 * int("".join(c for c in worker if c.isdigit()) or 0)) % 101
     for k in range(101):
         domain = 1 + (start + k) % 101
-        handle = open(folder / f"{domain}.lock", "w")
+        try:   # another user's lock file may not open for us: taken as held
+            handle = open(folder / f"{domain}.lock", "a")   # "a": never truncates a holder's note
+        except OSError:
+            continue
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             handle.close()
             continue
+        handle.truncate(0)
+        handle.write(f"{os.getpid()} {REPO}\n")        # who holds it, for a human looking
+        handle.flush()
         _DOMAIN_LOCK = handle
         os.environ["ROS_DOMAIN_ID"] = str(domain)
         return domain
@@ -63,6 +80,7 @@ def sourced_env() -> dict:
     env = dict(_SOURCED)
     env["ROS_DOMAIN_ID"] = str(claim_domain_id())
     env["ROS_LOG_DIR"] = str(CACHE / "ros_log")
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONUNBUFFERED"] = "1"
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
     return env
@@ -114,6 +132,19 @@ class NodeProcess:
 
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout=timeout)
+
+    def children(self, marker: str) -> list[int]:
+        """Pids of this process's child processes whose command line contains `marker`."""
+        pids = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+                cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except (OSError, ValueError, IndexError):   # gone meanwhile
+                continue
+            if ppid == self.proc.pid and marker in cmdline:
+                pids.append(int(stat.parent.name))
+        return pids
 
     def stop(self, sig=signal.SIGINT, timeout: float = 15.0) -> int:
         """Send `sig` (default SIGINT, like Ctrl-C) and return the exit code."""

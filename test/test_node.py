@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
+import time
 
 import numpy as np
 import pytest
 
 from ros_helpers import NodeProcess, Probe, save_test_checkpoint, small_scene, write_params
 from tie_ros.cloud import unpack_cloud
+from tie_ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
 
 DT = 1.0 / 60.0
+MAX_LAG_S = PARAMETERS["max_lag_s"][0]   # the node's default (base_params keeps it)
 FIELDS = ["x", "y", "z", "vx", "vy", "vz", "material"]
 
 
@@ -143,12 +147,18 @@ def test_publishes_particles_with_fields_and_stamps(predictor, probe, scene_file
         assert np.isfinite(pos).all() and np.isfinite(vel).all()
         np.testing.assert_array_equal(mat, scene_files[1].particle_material)
     stamps = np.array([stamp_s(m.header.stamp) for m in clouds])
-    assert (np.diff(stamps) > 0).all()
-    np.testing.assert_allclose(np.diff(stamps), DT, atol=1e-6)      # the state's time advances by dt
+    steps = np.diff(stamps)
+    # each step advances the state's time by dt; only a lag resync (a twin more than
+    # max_lag_s behind the clock, as a loaded CPU can make it) jumps further, to the clock
+    resync = steps > MAX_LAG_S
+    assert np.all(resync | np.isclose(steps, DT, rtol=0, atol=1e-6)), steps
+    assert (~resync).any(), steps
     now = probe.node.get_clock().now().nanoseconds * 1e-9
     assert abs(now - stamps[-1]) < 1.0                            # in the node clock's time base
-    values = wait_diag(probe, lambda v: v.get("particles") == "100")
+    # diagnostics from after those steps (one from before the first step has no step times)
+    values = wait_diag(probe, lambda v: v.get("particles") == "100" and int(v["steps"]) >= 10)
     assert values["model"] == "tiny" and values["state_finite"] == "True"
+    assert np.count_nonzero(resync) <= int(values.get("events_lag_resync", 0))   # each jump a counted resync
     assert float(values["step_time_ms_mean"]) > 0 and float(values["achieved_rate_hz"]) > 5
     assert float(values["step_time_ms_median"]) > 0
 
@@ -167,20 +177,40 @@ def test_follows_stamped_gripper_poses(predictor, probe):
     recent_clouds(probe, 3)
 
 
+def positions_of(msg):
+    return unpack_cloud(msg)[0]
+
+
+def wait_cloud(probe, start, predicate, timeout=10.0, what="cloud"):
+    """The first cloud received after index `start` for which predicate(msg) holds."""
+    found = []
+
+    def seen():
+        found[:] = [m for m in probe.particles[start:] if predicate(m)][:1]
+        return bool(found)
+    assert probe.spin_until(seen, timeout), f"no {what} among {len(probe.particles) - start} clouds"
+    return found[0]
+
+
 def test_reset_and_initial_state(predictor, probe, scene_files):
     episode = scene_files[1]
+
+    def at_frame_0(m):
+        return m.width == 100 and np.array_equal(positions_of(m), episode.positions[0])
     rng = np.random.default_rng(0)
     pos = rng.uniform(-0.05, 0.05, (40, 3)).astype(np.float32)
+    mark = len(probe.particles)
     probe.initial_state.publish(cloud_msg(pos, material=np.arange(40) % 2))
-    assert probe.spin_until(lambda: probe.particles[-1].width == 40, 5), "initial_state not applied"
-    first = next(m for m in probe.particles if m.width == 40)
-    np.testing.assert_allclose(unpack_cloud(first)[0], pos, atol=1e-6)  # the observed state itself, first
-    answer = probe.reset()
-    assert answer.success and "100 particles" in answer.message
-    assert probe.spin_until(lambda: probe.particles[-1].width == 100, 5)
-    after = next(m for m in reversed(probe.particles) if m.width == 100 and
-                 np.array_equal(unpack_cloud(m)[0], episode.positions[0]))
-    assert after is not None  # the scene's first frame is published again right after the reset
+    first = wait_cloud(probe, mark, lambda m: m.width == 40, 5, "initial_state cloud")
+    np.testing.assert_allclose(positions_of(first), pos, atol=1e-6)  # the observed state itself, first
+    for attempt in range(2):   # from the observed state, then from the scene's own, moved on
+        mark = len(probe.particles)
+        answer = probe.reset()
+        assert answer.success and "100 particles" in answer.message
+        # frame 0 in a cloud received after the reset call: the reset put it there
+        wait_cloud(probe, mark, at_frame_0, 5, "frame-0 cloud after the reset")
+        mark = len(probe.particles)
+        wait_cloud(probe, mark, lambda m: m.width == 100 and not at_frame_0(m), 5, "cloud moved off frame 0")
 
 
 def test_preview_round_trip(predictor, probe):
@@ -221,27 +251,40 @@ def test_preview_round_trip(predictor, probe):
 
 def test_plans_roll_out_in_order_and_a_full_queue_refuses(predictor, probe):
     """Plans wait for the preview thread in arrival order; with PLAN_QUEUE_DEPTH waiting,
-    the next is refused at once with a done message (preview_busy)."""
-    from tie_ros.node import PLAN_QUEUE_DEPTH
+    the next is refused at once with a done message (preview_busy). The preview worker
+    process is held (SIGSTOP) while the plans arrive, so the first plan stays running and
+    what waits does not depend on how fast previews run."""
     wait_diag(probe, lambda v: v.get("preview_worker") == "ready", timeout=60)
-    (result,) = probe.set_parameters(preview_max_steps=400)
-    assert result.successful, result.reason
+    (worker,) = predictor.children("tie_ros.preview_worker")
     g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
     before = len(probe.done)
-    sent = PLAN_QUEUE_DEPTH + 3
-    for k in range(sent):   # a little apart: the subscription keeps the last 5 undelivered
-        msg = plan_msg([(400 * DT, g0)])
-        msg.header.stamp.sec = 1000 + k
+
+    def done():
+        return [json.loads(m.data) for m in probe.done[before:]]
+
+    def send(stamp):
+        msg = plan_msg([(DT, g0)])
+        msg.header.stamp.sec = stamp
         probe.plan.publish(msg)
-        probe.spin_for(0.01)
-    assert probe.spin_until(lambda: len(probe.done) >= before + sent, 60), probe.done[before:]
-    done = [json.loads(m.data) for m in probe.done[before:]]
-    refused = [d for d in done if not d["ok"]]
-    ran = [d["start_stamp"] for d in done if d["ok"]]
-    assert refused and all(d["reason"].startswith("preview_busy") for d in refused), refused
-    assert len(ran) >= PLAN_QUEUE_DEPTH + 1 and ran == sorted(ran), done
-    (result,) = probe.set_parameters(preview_max_steps=150)
-    assert result.successful, result.reason
+    queued = [1001 + k for k in range(PLAN_QUEUE_DEPTH)]
+    os.kill(worker, signal.SIGSTOP)
+    try:
+        send(1000)
+        probe.spin_for(1.0)          # the preview thread takes it (within ms) and waits on the held worker
+        for stamp in queued:
+            send(stamp)
+            probe.spin_for(0.3)      # apart: the subscription keeps the last 5 undelivered
+        for k in range(3):           # each further plan is refused while the worker is held
+            send(2000 + k)
+            assert probe.spin_until(lambda: len(done()) > k, 10), done()
+    finally:
+        os.kill(worker, signal.SIGCONT)
+    assert probe.spin_until(lambda: len(done()) >= 4 + PLAN_QUEUE_DEPTH, 60), done()
+    probe.spin_for(0.2)
+    refused, ran = done()[:3], done()[3:]
+    assert all(not d["ok"] and d["reason"].startswith("preview_busy") for d in refused), refused
+    assert [d["start_stamp"] for d in ran] == [1000, *queued], ran      # in arrival order, nothing else
+    assert all(d["ok"] and d["ran_in"] == "worker" for d in ran), ran
 
 
 def test_parameter_validation(predictor, probe, scene_files):
@@ -291,21 +334,34 @@ def test_checkpoint_for_other_materials_is_refused(predictor, probe, scene_files
 
 # ---------------------------------------------------------------- bad input: never dies, never lies
 
+def rejections(base, values, reasons):
+    return {k: int(values.get(f"rejected_{k}", 0)) - int(base.get(f"rejected_{k}", 0)) for k in reasons}
+
+
 def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
     from sensor_msgs.msg import PointCloud2
     base = wait_diag(probe, lambda v: True)
     good = [[0.05, 0, 0.1, 0, 0, 0, 1], [0.1, 0, 0.1, 0, 0, 0, 1]]
     publish_until_fresh(probe, lambda k: good)
     now = probe.node.get_clock().now()
-    # sensor-data QoS keeps 5 messages: let the node take each one before the next
     old = (now - __import__("rclpy").duration.Duration(seconds=5)).to_msg()
-    for poses, kw in [([[math.nan, 0, 0.1, 0, 0, 0, 1], good[1]], {}),     # NaN
-                      (good[:1], {}),                                     # 1 of 2 grippers
-                      ([[0.05, 0, 0.1, 0, 0, 0, 2.0], good[1]], {}),      # |q| = 2
-                      (good, dict(stamp=old)),                            # stamp backwards
-                      (good, dict(frame="map"))]:                         # another frame
-        probe.grippers.publish(gripper_msg(probe, poses, **kw))
-        probe.spin_for(0.05)
+    bad_poses = {"non_finite": ([[math.nan, 0, 0.1, 0, 0, 0, 1], good[1]], {}),
+                 "gripper_count": (good[:1], {}),
+                 "bad_quaternion": ([[0.05, 0, 0.1, 0, 0, 0, 2.0], good[1]], {}),     # |q| = 2
+                 "stamp_backwards": (good, dict(stamp=old)),
+                 "frame_mismatch": (good, dict(frame="map"))}
+    # best effort (sensor-data QoS): any one message may be lost, so each is sent again
+    # until the node has counted it (the count is at least one, not exactly one)
+    def all_counted():
+        counts = rejections(base, probe.latest_diagnostics(), bad_poses)
+        for reason, (poses, kw) in bad_poses.items():
+            if counts[reason] < 1:
+                probe.grippers.publish(gripper_msg(probe, poses, **kw))
+                probe.spin_for(0.05)   # the subscription keeps 5: let the node take each one
+        return all(n >= 1 for n in counts.values())
+    assert probe.spin_until(all_counted, 20), rejections(base, probe.latest_diagnostics(), bad_poses)
+    done_before = len(probe.done)
+    sent = time.monotonic()
     bad = cloud_msg(np.zeros((10, 3), np.float32), material=np.zeros(10))
     bad.data = bad.data[:-4]                                                                   # short data
     probe.initial_state.publish(bad)
@@ -316,24 +372,22 @@ def test_bad_inputs_are_rejected_and_node_keeps_publishing(predictor, probe):
     probe.plan.publish(plan_msg([]))                                                           # empty plan
     probe.plan.publish(plan_msg([(10.0, good)]))                                               # 600 > 150 steps
     probe.plan.publish(plan_msg([(0.5, good)], names=("finger_0", "elbow")))                   # unknown joint
-    expected = {"non_finite": 1, "gripper_count": 1, "bad_quaternion": 1, "stamp_backwards": 1,
-                "frame_mismatch": 1, "bad_cloud": 3, "unknown_material": 1, "empty_cloud": 1,
+    # reliable: each arrives once, so these counts are exact
+    expected = {"bad_cloud": 3, "unknown_material": 1, "empty_cloud": 1,
                 "empty_plan": 1, "plan_too_long": 1, "bad_plan": 1}
-
-    def counted(v):
-        return all(int(v.get(f"rejected_{k}", 0)) - int(base.get(f"rejected_{k}", 0)) >= n
-                   for k, n in expected.items())
-    values = wait_diag(probe, counted, timeout=10)
+    values = wait_diag(probe, lambda v: rejections(base, v, expected) == expected, timeout=10)
     assert values["last_rejection"]
-    assert probe.spin_until(lambda: len(probe.done) >= 3, 10)
-    reasons = [json.loads(m.data)["reason"] for m in probe.done[-3:]]
-    assert all(not json.loads(m.data)["ok"] for m in probe.done[-3:]), reasons
-    assert any(r.startswith("plan_too_long") for r in reasons), reasons
+    assert probe.spin_until(lambda: len(probe.done) >= done_before + 3, 10)
+    done = [json.loads(m.data) for m in probe.done[done_before:]]
+    assert len(done) == 3 and not any(d["ok"] for d in done), done
+    assert sorted(d["reason"].split(":")[0] for d in done) == ["bad_plan", "empty_plan", "plan_too_long"], done
     assert predictor.alive()
     clouds = recent_clouds(probe, 5)
     assert all(m.width == 100 for m in clouds)
-    log = predictor.output()
-    assert log.count("rejected input (bad_cloud)") <= 1  # throttled: one line per reason per 5 s
+    # throttled: one line per reason per LOG_THROTTLE_S, so the three bad clouds, sent
+    # together, give one line (one more per LOG_THROTTLE_S had the node taken that long)
+    lines = predictor.output().count("rejected input (bad_cloud)")
+    assert 1 <= lines <= 1 + int((time.monotonic() - sent) / LOG_THROTTLE_S), lines
 
 
 def test_non_finite_state_stops_publishing_and_reset_recovers(predictor, probe, scene_files):
@@ -357,6 +411,46 @@ def test_non_finite_state_stops_publishing_and_reset_recovers(predictor, probe, 
 
 
 # ---------------------------------------------------------------- separate processes
+
+def test_domain_ids_are_held_machine_wide(tmp_path):
+    """A test process in another checkout of this repository takes its ROS_DOMAIN_ID
+    from the same machine-wide locks: while it runs, its ID is held for everyone here,
+    and the kernel frees it when that process ends. Every test process keeps DDS
+    discovery on this host."""
+    import fcntl
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import ros_helpers
+    other = tmp_path / "other_checkout" / "test"
+    other.mkdir(parents=True)
+    shutil.copy(ros_helpers.__file__, other / "ros_helpers.py")
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import ros_helpers; "
+            "print(ros_helpers.claim_domain_id(), flush=True); sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(other)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        domain = int(holder.stdout.readline())
+        with open(ros_helpers.DOMAIN_LOCKS / f"{domain}.lock", "a") as lock:
+            with pytest.raises(BlockingIOError):
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        holder.stdin.close()
+        assert holder.wait(timeout=30) == 0
+    with open(ros_helpers.DOMAIN_LOCKS / f"{domain}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)     # free again: no stale lock
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"      # conftest, for every test process
+    bare = {k: v for k, v in os.environ.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import ros_helpers; "
+            "print(ros_helpers.sourced_env()['ROS_AUTOMATIC_DISCOVERY_RANGE'])")
+    out = subprocess.run([sys.executable, "-c", code, str(Path(ros_helpers.__file__).parent)], env=bare,
+                         capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "LOCALHOST"                                          # and ros_helpers without it
+
+
 
 def test_sim_time_backwards_jump_resets_and_sigint_exits_cleanly(scene_files, probe, tmp_path):
     from rosgraph_msgs.msg import Clock
