@@ -112,7 +112,8 @@ def test_foreign_bag_with_scene_file(tmp_path, episode):
     np.testing.assert_allclose(back.velocities, episode.velocities, atol=1e-5)
     np.testing.assert_allclose(back.gripper_poses, episode.gripper_poses, atol=1e-6)
     assert back.spacing == pytest.approx(episode.spacing)
-    for mine, theirs in zip(back.container_walls + back.gripper_shapes, episode.container_walls + episode.gripper_shapes):
+    boxes = zip(back.container_walls + back.gripper_shapes, episode.container_walls + episode.gripper_shapes)
+    for mine, theirs in boxes:
         assert mine.name == theirs.name
         np.testing.assert_allclose(mine.half_extents, theirs.half_extents, atol=1e-9)
         np.testing.assert_allclose(mine.offset, theirs.offset, atol=1e-9)
@@ -220,7 +221,8 @@ BAG_ERRORS = [
                                    {"name": "water", "kind": "fluid", "indices": "12:"}]),
      "2 point(s) (first: 10) belong to no material"),
     (lambda s: s["materials"][1].update(field=None, values=None, indices="0:40"), "goes past the cloud's 30 points"),
-    (lambda s: s["gripper_shapes"][1]["pose"].update(topic="/robot/wrist"), "gripper_shapes[1].pose: topic /robot/wrist is not in the bag"),
+    (lambda s: s["gripper_shapes"][1]["pose"].update(topic="/robot/wrist"),
+     "gripper_shapes[1].pose: topic /robot/wrist is not in the bag"),
     (lambda s: s.pop("container_pose"), "container_pose: {fixed: [0, 0, 0, 0, 0, 0, 1]}"),
 ]
 

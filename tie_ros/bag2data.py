@@ -303,7 +303,8 @@ def main(argv=None) -> int:
         return EXIT_OK
     problem = _check_args(args)
     if problem:
-        parser.print_usage(sys.stderr)
+        if not args.inputs or args.output is None:
+            parser.print_usage(sys.stderr)
         print(f"bag2data: {problem}", file=sys.stderr)
         return EXIT_FAIL
     out: Path = args.output

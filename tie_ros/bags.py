@@ -36,13 +36,20 @@ ROS2_JAZZY typestore.  Messages are matched by header.stamp, not by arrival orde
 * if header stamps are all equal (a publisher that does not stamp), log times are
   used instead (noted in the report).
 
-Without ``/tie_ros/scene_info`` (and no ``custom_data``) the Episode is built from
-what the bag has plus :class:`ReadOptions`: dt from the median stamp spacing,
-materials ``material_<k>`` of kind ``options.material_kind`` (default fluid) from
-the cloud's material labels (required then), no container walls, and one zero-size
-placeholder ``BoxShape`` per gripper (an Episode needs one shape per gripper pose;
-pass ``options.gripper_shapes`` for real ones); spacing from ``options.spacing`` or
-the median nearest-neighbour distance of frame 0.
+The scene (materials, walls, grippers and where their poses come from, spacing, dt,
+up axis, scale) comes from ``options.scene`` (a scene file, :mod:`tie_ros.scene_file`)
+when given, else from ``/tie_ros/scene_info`` or ``custom_data`` (the same schema, JSON
+or YAML text), and is turned into z up and metres.  Pose topics are those the scene
+names, by default ``/container_pose`` and element k of ``/gripper_poses``; every one is
+matched to the frames as above.
+
+Without any scene the Episode is built from what the bag has plus :class:`ReadOptions`:
+dt from the median stamp spacing, materials ``material_<k>`` of kind
+``options.material_kind`` (default fluid) from the cloud's material labels (required
+then), no container walls, and one zero-size placeholder ``BoxShape`` per gripper (an
+Episode needs one shape per gripper pose; pass ``options.gripper_shapes`` for real
+ones); spacing from ``options.spacing`` or the median nearest-neighbour distance of
+frame 0.  (bag2data refuses such bags unless asked: see its --material-kind.)
 
 Every problem with the input raises :class:`BagError` (a ``ValueError``) with one
 line naming the file, the problem and what to do.
@@ -99,7 +106,8 @@ class TopicNames:
 
 @dataclass
 class ReadOptions:
-    """Used only for what a bag without scene info cannot tell."""
+    """`scene` replaces the bag's own scene info; the rest is used only for what a bag
+    without any scene cannot tell."""
     domain: str = "unknown"
     material_kind: str = "fluid"           # kind of every material_<k>
     spacing: float | None = None           # None: median nearest-neighbour distance of frame 0
@@ -321,11 +329,11 @@ def _scene_of(path: Path, options: ReadOptions, text: str | None, topics: TopicN
         raise BagError(f"{err} (or override it: bag2data --scene FILE, template: bag2data --scene-template)") from None
 
 
-def _pose_plan(scene, topics: TopicNames, have: dict, first_poses) -> tuple[PoseSource, list[PoseSource]]:
+def _pose_plan(scene, topics: TopicNames, nonempty: set, first_poses) -> tuple[PoseSource, list[PoseSource]]:
     """Where the container pose and each gripper pose come from."""
     container = scene.container_pose if scene is not None else None
     if container is None:
-        container = PoseSource(topic=topics.container) if topics.container in have else PoseSource(fixed=IDENTITY)
+        container = PoseSource(topic=topics.container) if topics.container in nonempty else PoseSource(fixed=IDENTITY)
     if scene is not None:
         grippers = [g.pose or PoseSource(topic=topics.grippers, index=k) for k, g in enumerate(scene.grippers)]
     else:
@@ -334,7 +342,7 @@ def _pose_plan(scene, topics: TopicNames, have: dict, first_poses) -> tuple[Pose
     return container, grippers
 
 
-def _check_pose_topics(path, scene, container: PoseSource, grippers: list[PoseSource], topics, have, streams,
+def _check_pose_topics(path, scene, container: PoseSource, grippers: list[PoseSource], topics, have, nonempty,
                        listing):
     if container.topic is None and scene is not None and scene.container_walls and scene.container_pose is None:
         raise BagError(f"{path}: the scene has container walls but topic {topics.container} is missing or empty "
@@ -343,7 +351,7 @@ def _check_pose_topics(path, scene, container: PoseSource, grippers: list[PoseSo
     for what, source in [("container_pose", container)] + [(f"gripper_shapes[{k}].pose", g)
                                                            for k, g in enumerate(grippers)]:
         topic = source.topic
-        if topic is None or topic in streams:
+        if topic is None or topic in nonempty:
             continue
         if topic in have and not have[topic] & {POSESTAMPED, POSEARRAY}:
             expected = POSEARRAY if topic == topics.grippers else POSESTAMPED
@@ -446,7 +454,7 @@ def _scene_episode(path, scene, options, report, dt, positions, velocities, cp, 
         start_time=start_time, meta=meta)
 
 
-def _read_raw(path: Path, src: Path, topics: TopicNames, report: ReadReport):
+def _read_raw(path: Path, src: Path, topics: TopicNames):
     """-> (topic -> types, listing, topic -> [(log ns, raw)], custom scene info) for the
     ground truth, the scene info and every pose topic."""
     from rosbags.rosbag2 import Reader
@@ -503,7 +511,7 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
     path = Path(path)
     options = options or ReadOptions()
     report = ReadReport(path=str(path))
-    have, listing, raw_items, custom = _read_raw(path, _bag_files(path), topics, report)
+    have, listing, raw_items, custom = _read_raw(path, _bag_files(path), topics)
     types = {t: next(iter(v)) for t, v in have.items()}
     info_msgs = _decode(path, topics.scene_info, STRING, raw_items.get(topics.scene_info, [])[:1])
     text = info_msgs[0][1].data if info_msgs else custom
@@ -546,19 +554,20 @@ def read_episode(path: str | Path, topics: TopicNames = TopicNames(),
     # inputs matched by stamp
     if scene is None and topics.grippers not in have:
         report.notes.append(f"no {topics.grippers}: no grippers")
-    streams = {t: stream(t) for t in have if t in raw_items and t != topics.scene_info}
-    streams = {t: s for t, s in streams.items() if s}
-    first = streams[topics.grippers][0][1] if topics.grippers in streams else None
-    if scene is None and first is not None and types[topics.grippers] != POSEARRAY:
-        raise BagError(f"{path}: topic {topics.grippers} has type {types[topics.grippers]}, expected {POSEARRAY}; "
-                       f"pass the right topic name")
-    container, grippers = _pose_plan(scene, topics, streams, first)
-    _check_pose_topics(path, scene, container, grippers, topics, have, streams, listing)
+    nonempty = {t for t, items in raw_items.items() if items and t != topics.scene_info}
+    first = None
+    if scene is None and topics.grippers in nonempty:   # without a scene the first PoseArray counts the grippers
+        if types[topics.grippers] != POSEARRAY:
+            raise BagError(f"{path}: topic {topics.grippers} has type {types[topics.grippers]}, expected "
+                           f"{POSEARRAY}; pass the right topic name")
+        first = _decode(path, topics.grippers, POSEARRAY, raw_items[topics.grippers][:1])[0][1]
+    container, grippers = _pose_plan(scene, topics, nonempty, first)
+    _check_pose_topics(path, scene, container, grippers, topics, have, nonempty, listing)
     if container.topic is None and scene is None:
         report.notes.append(f"no {topics.container}: container at the origin")
     used = sorted({s.topic for s in [container] + grippers if s.topic})
     tol = dt_ns / 2
-    matched = {t: _match(frame_ns, streams[t], tol) for t in used}
+    matched = {t: _match(frame_ns, stream(t), tol) for t in used}
     keep = np.ones(len(frame_ns), dtype=bool)
     for i in range(len(frame_ns)):
         if any(matched[t][i] is None for t in used):

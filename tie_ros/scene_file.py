@@ -159,8 +159,9 @@ class Scene:
         if spec.ranges is not None:
             for start, stop in spec.ranges:
                 if start >= n or (stop is not None and stop > n):
-                    raise SceneError(f"{self.where}: materials[{k}].indices: range {start}:{'' if stop is None else stop} "
-                                     f"goes past the cloud's {n} points; fix the range")
+                    span = f"{start}:{'' if stop is None else stop}"
+                    raise SceneError(f"{self.where}: materials[{k}].indices: range {span} goes past the cloud's "
+                                     f"{n} points; fix the range")
                 mine[start:stop] = True
             return mine
         values = fields[spec.field]
@@ -193,6 +194,8 @@ def load_scene_file(path: str | Path) -> Scene:
         text = path.read_text()
     except OSError as err:
         raise SceneError(f"{path}: cannot read the scene file ({err.strerror or err}); check the path") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not a text file; give the scene YAML (bag2data --scene-template)") from None
     return scene_from_text(text, str(path))
 
 
@@ -230,6 +233,11 @@ def _check_keys(data, allowed, where: str, key: str) -> dict:
 
 
 def _number(value, where, key, positive=False, minimum=None) -> float:
+    if isinstance(value, str):   # YAML 1.1 reads 5e-2 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
         raise _fail(where, key, f"expected a number, got {value!r}", "write a plain number such as 0.025")
     if positive and value <= 0:
@@ -241,7 +249,8 @@ def _number(value, where, key, positive=False, minimum=None) -> float:
 
 def _vector(value, where, key, sizes, what) -> list[float]:
     if not isinstance(value, (list, tuple)) or len(value) not in sizes:
-        raise _fail(where, key, f"expected {what}, got {value!r}", f"write it as a list of {' or '.join(map(str, sizes))} numbers")
+        raise _fail(where, key, f"expected {what}, got {value!r}",
+                    f"write it as a list of {' or '.join(map(str, sizes))} numbers")
     return [_number(v, where, f"{key}[{i}]") for i, v in enumerate(value)]
 
 
@@ -376,8 +385,8 @@ def _labels_list(value, where, n_materials) -> np.ndarray:
                     "or drop it and select points per material (materials[].indices)")
     labels = np.asarray(value, dtype=np.int32)
     if len(labels) and (labels.min() < 0 or labels.max() >= n_materials):
-        raise _fail(where, "particle_material", f"labels must be 0..{n_materials - 1}, found {labels.min()}..{labels.max()}",
-                    "one label per point, indexing materials")
+        raise _fail(where, "particle_material", f"labels must be 0..{n_materials - 1}, found "
+                    f"{labels.min()}..{labels.max()}", "one label per point, indexing materials")
     return labels
 
 
