@@ -4,8 +4,11 @@ dataset split and write a markdown table beside the shipped checkpoints.
     python -m tie_ros.physics_report --runs runs_physics --domains fluid_shake,box_bath \\
         --out docs/physics_ablation.md
 
-Rows per domain: each run's best_rollout.pt with the constraints it was trained with,
-and the shipped checkpoint (old or new) with constraints none and project. Columns:
+Rows per domain: each run's best_rollout.pt with the constraints it was trained with
+(a variant without a run of its own, none or features, is its constrained sibling's
+run with the constraints off at inference: the same weights, so it shows what the
+projection alone does), and the shipped checkpoints (old or new) with constraints none
+and project. Columns:
 full-length position M3SE (mean and range over the episodes), the most particles
 outside the container / inside a gripper at any frame, failed and strictly failed
 rollouts (evaluate.score), BoxBath's fluid front against the truth's at frames 25, 50
@@ -22,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = ("none", "projection", "features", "both")
+OFF_AT_INFERENCE = {"none": "projection", "features": "both"}
 
 
 def score_model(payload: dict, sources, constraints: str | None) -> list[dict]:
@@ -71,10 +75,16 @@ def table(summaries: list[dict]) -> list[str]:
 def models_for(domain: str, runs: Path, shipped: list[tuple[str, str]]):
     """(label, checkpoint path, constraints override) to score for a domain."""
     out = []
+    trained = {v for v in VARIANTS if (runs / f"{domain}_{v}" / "best_rollout.pt").is_file()}
     for variant in VARIANTS:
         path = runs / f"{domain}_{variant}" / "best_rollout.pt"
-        if path.is_file():
-            out.append((f"{variant} (trained)", str(path), None))
+        if variant in trained:
+            out.append((f"{variant}", str(path), None))
+        elif variant in OFF_AT_INFERENCE and OFF_AT_INFERENCE[variant] in trained:
+            # no run of its own: the constrained run with the constraints off at inference
+            source = OFF_AT_INFERENCE[variant]
+            out.append((f"{variant} ({source} run, constraints off)",
+                        str(runs / f"{domain}_{source}" / "best_rollout.pt"), "none"))
     for label, pattern in shipped:
         path = pattern.format(domain=domain)
         if Path(path).is_file():
