@@ -49,6 +49,7 @@ def how_to_check(command: str) -> tuple[str, str]:
     if head.startswith("scripts/"):
         return "script", f"bash -n {head}"
     if head in TOOLS or (head == "torchrun") or command.startswith(". .venv/bin/activate"):
+        command = re.sub(r"\s*>\s*\S+", "", command)          # no file written by the check
         return "tool", f"{command} --help" if head != "." else command
     if head == ".venv/bin/python" and words[1] == "-c":
         return "python", f".venv/bin/python -c {shlex.quote('import ast, sys; ast.parse(sys.argv[1])')} " \
