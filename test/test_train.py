@@ -191,3 +191,24 @@ def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
     assert_equal_weights(tmp_path / "a" / "last.pt", tmp_path / "b" / "last.pt")
     with pytest.raises(ConfigError, match="pushforward"):
         train.train(train.load_config(None, str(dataset), [f"out={tmp_path / 'c'}", *TINY, "pushforward_share=2"]))
+
+
+def test_cosine_schedule_warms_up_decays_to_min_lr_and_resumes(dataset, tmp_path):
+    assert train.cosine_factor(0, 4, 12, 0.01) == pytest.approx(0.01)
+    assert train.cosine_factor(4, 4, 12, 0.01) == pytest.approx(1.0)
+    assert train.cosine_factor(8, 4, 12, 0.01) == pytest.approx(0.505)        # halfway down the cosine
+    assert train.cosine_factor(12, 4, 12, 0.01) == pytest.approx(0.01) == train.cosine_factor(20, 4, 12, 0.01)
+    options = ["schedule=cosine", "warmup_steps=2", "max_steps=6", "min_lr=1e-5", "lr=1e-3", "epochs=2"]
+    run_train(dataset, tmp_path / "whole", *options)
+    run_train(dataset, tmp_path / "half", *options[:-1], "epochs=1")
+    run_train(dataset, tmp_path / "half", *options, f"resume={tmp_path / 'half' / 'last.pt'}")
+    lrs = [line.split(",")[5] for line in (tmp_path / "whole" / "train_log.csv").read_text().splitlines()[1:]]
+    assert [float(x) for x in lrs] == pytest.approx([1e-3 * train.cosine_factor(3, 2, 6, 0.01), 1e-5], rel=1e-2)
+    a = checkpoint.load(tmp_path / "whole" / "last.pt")
+    b = checkpoint.load(tmp_path / "half" / "last.pt")
+    assert a["scheduler"] == b["scheduler"] and a["step"] == b["step"] == 6
+    assert all(torch.allclose(a["state_dict"][k], b["state_dict"][k], atol=1e-6) for k in a["state_dict"])
+    with pytest.raises(ConfigError, match="set max_steps"):
+        run_train(dataset, tmp_path / "x", "schedule=cosine")
+    with pytest.raises(ConfigError, match="plateau or cosine"):
+        run_train(dataset, tmp_path / "y", "schedule=linear")

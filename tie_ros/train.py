@@ -44,6 +44,9 @@ class TrainConfig:
     lr: float = 8e-4                  # Adam, as the paper
     lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
     lr_patience: int = 3              # epochs without a better validation loss before the lr drops
+    schedule: str = "plateau"         # "plateau" (lr_factor/lr_patience) | "cosine" (warm-up, then to min_lr at max_steps)
+    warmup_steps: int = 0             # cosine: steps of linear warm-up from lr/100
+    min_lr: float = 1e-6              # cosine: the lr at max_steps
     grad_clip: float = 1.0            # gradient norm clip (0: off)
     valid_samples: int = 256          # validation frames per epoch (fixed subset)
     steps_per_epoch: int = 0          # 0: one pass over the training frames
@@ -163,6 +166,30 @@ def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, 
         true = episode.positions[: len(positions)]
         errors.append(m3se(np.nan_to_num(positions[1:], nan=1e3), true[1:], episode.particle_material))
     return float(np.mean(errors)) if errors else math.nan
+
+
+def cosine_factor(step: int, warmup: int, total: int, floor: float) -> float:
+    """lr multiplier at `step`: linear from 1/100 to 1 over `warmup` steps, then a half
+    cosine down to `floor` (min_lr / lr) at `total`, and `floor` after it."""
+    if step < warmup:
+        return 0.01 + 0.99 * step / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def make_scheduler(cfg: TrainConfig, optimiser):
+    """The learning-rate schedule; its state goes into last.pt, so a resume continues it."""
+    if cfg.schedule == "plateau":
+        return torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
+    if cfg.schedule != "cosine":
+        raise ConfigError(f"schedule must be plateau or cosine, got {cfg.schedule!r}")
+    if cfg.max_steps <= 0:
+        raise ConfigError("schedule=cosine decays to min_lr at max_steps: set max_steps")
+    if not 0 <= cfg.warmup_steps < cfg.max_steps or not 0 < cfg.min_lr <= cfg.lr:
+        raise ConfigError("schedule=cosine needs 0 <= warmup_steps < max_steps and 0 < min_lr <= lr")
+    floor = cfg.min_lr / cfg.lr
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda step: cosine_factor(step, cfg.warmup_steps, cfg.max_steps, floor))
 
 
 def apply_overrides(raw: dict) -> dict:
@@ -295,7 +322,7 @@ def train(cfg: TrainConfig) -> dict:
     push = Pusher(model, train_set, stats, model_config, materials, cfg.physics, device) if cfg.pushforward_steps \
         else None
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_factor, patience=cfg.lr_patience)
+    scheduler = make_scheduler(cfg, optimiser)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
     if cfg.resume:
         state = checkpoint.load(cfg.resume)
@@ -348,6 +375,8 @@ def train(cfg: TrainConfig) -> dict:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimiser.step()
             step += 1
+            if cfg.schedule == "cosine":
+                scheduler.step()
             losses.append(float(loss.item()))
             if i % cfg.log_every == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
@@ -366,7 +395,8 @@ def train(cfg: TrainConfig) -> dict:
                              if cfg.valid_rollouts and dist.main else math.nan)
         valid_loss = dist.mean(float(np.mean(valid_losses)))
         train_loss = dist.mean(float(np.mean(losses)) if losses else math.nan)
-        scheduler.step(valid_loss)
+        if cfg.schedule == "plateau":
+            scheduler.step(valid_loss)
         epoch += 1
         if dist.main:
             seconds = time.perf_counter() - started
