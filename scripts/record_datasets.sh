@@ -63,4 +63,25 @@ for d in "${domains[@]}"; do
     2>&1 | tee -a "$log" | tail -n 3
   for s in train valid test; do echo "$d $s: $(ls "data/bags/$d/$s" 2>/dev/null | wc -l) episodes"; done | tee -a "$log"
 done
+.venv/bin/python - "${domains[@]}" <<'PY'   # docs/datasets.md: what is on disk now
+import json, subprocess, sys, time
+from pathlib import Path
+base = {"fluid_shake": 1000, "rice_grip": 2000, "box_bath": 3000, "fluid_fall": 4000}
+lines = ["# Recorded datasets", "", f"Written by `scripts/record_datasets.sh` on {time.strftime('%Y-%m-%d')}: what "
+         "data/ held then (bags in data/bags/<domain>/<split>/, datasets in data/<domain>/). Seeds per split: train "
+         "B..B+TRAIN-1, valid B+800.., test B+900.. (B per domain below).", "",
+         "| domain | B | train | valid | test | particles | bags | dataset |", "|---|---|---|---|---|---|---|---|"]
+for d in sorted({p.name for p in Path("data/bags").iterdir() if p.is_dir()}):
+    counts = [len(list((Path("data/bags") / d / s).glob("*"))) for s in ("train", "valid", "test")]
+    size = lambda p: subprocess.run(["du", "-sh", p], capture_output=True, text=True).stdout.split()[0] if Path(p).exists() else "-"
+    meta = Path("data") / d / "dataset.json"
+    parts = "-"
+    if meta.is_file():
+        n = [e["particles"] for e in json.loads(meta.read_text())["episodes"].values()]
+        parts = f"{min(n)}-{max(n)}"
+    lines.append(f"| {d} | {base.get(d, '?')} | {counts[0]} | {counts[1]} | {counts[2]} | {parts} | "
+                 f"{size(f'data/bags/{d}')} | {size(f'data/{d}')} |")
+Path("docs/datasets.md").write_text("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
 echo "record_datasets: $(date -Is) done" | tee -a "$log"
