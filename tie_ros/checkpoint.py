@@ -138,7 +138,10 @@ def build(payload: dict, device: str = "cpu", precision: str = "fp32"):
     try:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as err:
-        first = str(err).strip().splitlines()[0]
+        # torch: "Error(s) in loading state_dict for TIE:" then one problem per line
+        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+        problems = lines[1:] if len(lines) > 1 and lines[0].startswith("Error(s) in loading") else lines[:1]
+        first = problems[0] + (f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else "")
         raise CheckpointError(f"checkpoint {payload.get('path')} does not match its model config: {first}") from None
     return model.to(device).eval(), model_config
 
