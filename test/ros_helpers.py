@@ -22,6 +22,8 @@ import signal
 import subprocess
 import tempfile
 import time
+
+import pytest
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -290,3 +292,39 @@ def small_scene(particles: int = 100, frames: int = 6):
     episode.container_walls = [BoxShape("floor", [0.15, 0.15, 0.01], [0.0, 0.0, -0.12, 0.0, 0.0, 0.0, 1.0])]
     episode.spacing = 0.04
     return episode
+
+
+def plan_msg(points, names=("finger_0", "finger_1"), stamp_s: float | None = None):
+    """A MultiDOFJointTrajectory plan: points are (time_from_start, (G, 7) poses) pairs."""
+    from geometry_msgs.msg import Transform
+    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+    msg = MultiDOFJointTrajectory(joint_names=list(names))
+    msg.header.frame_id = "world"
+    if stamp_s is not None:
+        msg.header.stamp.sec, msg.header.stamp.nanosec = int(stamp_s), int(round((stamp_s % 1) * 1e9))
+    for t, poses in points:
+        pt = MultiDOFJointTrajectoryPoint()
+        pt.time_from_start.sec, pt.time_from_start.nanosec = int(t), int(round((t - int(t)) * 1e9))
+        for p in poses:
+            tf = Transform()
+            tf.translation.x, tf.translation.y, tf.translation.z = map(float, p[:3])
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = map(float, p[3:])
+            pt.transforms.append(tf)
+        msg.points.append(pt)
+    return msg
+
+
+def base_params(ckpt, bag, **extra) -> dict:
+    """The predictor parameters the process tests start from (a test checkpoint and scene)."""
+    params = dict(checkpoint=str(ckpt), scene=str(bag), rate_hz=60.0, frame_id="world", torch_threads=1,
+                  input_timeout_s=0.5, preview_max_steps=150, publish_velocities=True)
+    params.update(extra)
+    return params
+
+
+@pytest.fixture(scope="module")
+def probe():
+    """A test-side rclpy node for the module's process tests (import it into the test module)."""
+    p = Probe()
+    yield p
+    p.close()

@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import NodeProcess, Probe, save_test_checkpoint, small_scene, write_params
+from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F401 (probe: a fixture)
+                         save_test_checkpoint, small_scene, write_params)
 from tie_ros.cloud import unpack_cloud
 from tie_ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
 
@@ -40,24 +41,6 @@ def gripper_msg(probe, poses, stamp=None, frame="world"):
     return msg
 
 
-def plan_msg(points, names=("finger_0", "finger_1")):
-    """points: list of (time_from_start, (G, 7) poses)."""
-    from geometry_msgs.msg import Transform
-    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
-    msg = MultiDOFJointTrajectory(joint_names=list(names))
-    msg.header.frame_id = "world"
-    for t, poses in points:
-        pt = MultiDOFJointTrajectoryPoint()
-        pt.time_from_start.sec, pt.time_from_start.nanosec = int(t), int(round((t - int(t)) * 1e9))
-        for p in poses:
-            tf = Transform()
-            tf.translation.x, tf.translation.y, tf.translation.z = map(float, p[:3])
-            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = map(float, p[3:])
-            pt.transforms.append(tf)
-        msg.points.append(pt)
-    return msg
-
-
 def cloud_msg(positions, material=None, velocities=None, stamp=None):
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
@@ -78,18 +61,8 @@ def scene_files(tmp_path_factory):
     return folder, episode, ckpt, bag
 
 
-def base_params(ckpt, bag, **extra):
-    params = dict(checkpoint=str(ckpt), scene=str(bag), rate_hz=60.0, frame_id="world", torch_threads=1,
-                  input_timeout_s=0.5, preview_max_steps=150, publish_velocities=True)
-    params.update(extra)
-    return params
 
 
-@pytest.fixture(scope="module")
-def probe():
-    p = Probe()
-    yield p
-    p.close()
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ros_helpers import NodeProcess, Probe, save_test_checkpoint, small_scene, write_params
+from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F401 (probe: a fixture)
+                         save_test_checkpoint, small_scene, write_params)
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 1.0 / 60.0
@@ -121,18 +122,8 @@ def test_worker_exits_when_its_python_parent_is_killed(scene_files, when):
 
 # ---------------------------------------------------------------- the predictor node
 
-def node_params(ckpt, bag, **extra):
-    params = dict(checkpoint=str(ckpt), scene=str(bag), rate_hz=60.0, frame_id="world", torch_threads=1,
-                  precision="fp32", input_timeout_s=0.5, preview_max_steps=150, preview_worker=True)
-    params.update(extra)
-    return params
 
 
-@pytest.fixture(scope="module")
-def probe():
-    p = Probe()
-    yield p
-    p.close()
 
 
 def worker_status(probe, predicate, timeout):
@@ -155,25 +146,6 @@ def find_worker(node: NodeProcess, timeout: float = 60.0) -> int:
     raise AssertionError(f"no preview worker child after {timeout} s:\n{node.output()}")
 
 
-def plan_msg(points, stamp_s: float, names=("finger_0", "finger_1")):
-    """points: (time_from_start, (G, 7) poses) pairs."""
-    from geometry_msgs.msg import Transform
-    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
-    msg = MultiDOFJointTrajectory(joint_names=list(names))
-    msg.header.frame_id = "world"
-    msg.header.stamp.sec, msg.header.stamp.nanosec = int(stamp_s), int(round((stamp_s % 1) * 1e9))
-    for t, poses in points:
-        pt = MultiDOFJointTrajectoryPoint()
-        pt.time_from_start.sec, pt.time_from_start.nanosec = int(t), int(round((t - int(t)) * 1e9))
-        for p in poses:
-            tf = Transform()
-            tf.translation.x, tf.translation.y, tf.translation.z = map(float, p[:3])
-            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = map(float, p[3:])
-            pt.transforms.append(tf)
-        msg.points.append(pt)
-    return msg
-
-
 def run_preview(probe, msg, steps: int):
     """Publish a plan; -> (its done summary, the positions of its `steps` preview clouds)."""
     from tie_ros.cloud import unpack_cloud
@@ -192,7 +164,7 @@ class HeldNode:
     have imported torch, so it cannot have reported ready."""
 
     def __init__(self, folder: Path, ckpt, bag):
-        params = write_params(folder / "p.yaml", "predictor", node_params(ckpt, bag, use_sim_time=True))
+        params = write_params(folder / "p.yaml", "predictor", base_params(ckpt, bag, use_sim_time=True, precision="fp32", preview_worker=True))
         self.node = NodeProcess("predictor", folder / "run", params_file=params)
         try:
             self.worker = find_worker(self.node)
@@ -234,11 +206,11 @@ def test_preview_before_the_worker_is_up_runs_on_a_node_thread_with_the_same_sta
     g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
     g1 = g0 + [0.03, 0, -0.02, 0, 0, 0, 0]
     points = [(10 * DT, g0), (30 * DT, g1)]
-    early, here = run_preview(probe, plan_msg(points, 100.0), 30)
+    early, here = run_preview(probe, plan_msg(points, stamp_s=100.0), 30)
     assert early["ran_in"] == "node thread", early
     held_node.release()
     assert worker_status(probe, lambda s: s != "starting", 60) == "ready", held_node.node.output()
-    late, there = run_preview(probe, plan_msg(points, 200.0), 30)
+    late, there = run_preview(probe, plan_msg(points, stamp_s=200.0), 30)
     assert late["ran_in"] == "worker", late
     assert not np.array_equal(here[0], here[-1])      # the plan moved something
     for k, (a, b) in enumerate(zip(here, there)):

@@ -48,36 +48,37 @@ def coerce(value, kind, key: str):
     if value is None and len(options) < (len(typing.get_args(kind)) or 1):
         return None
     for option in options:
-        if option is bool:
-            if isinstance(value, bool):
-                return value
-            if isinstance(value, str) and value.lower() in ("true", "false"):
-                return value.lower() == "true"
-        elif option is int:
-            if isinstance(value, int) and not isinstance(value, bool):
-                return value
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            if isinstance(value, str):
-                try:
-                    return int(value)
-                except ValueError:
-                    pass
-        elif option is float:
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
-                return float(value)
-            if isinstance(value, str):
-                try:
-                    return float(value)
-                except ValueError:
-                    pass
-        elif option is str:
-            if isinstance(value, str):
-                return value
-        else:
-            return value   # other annotations (lists, dicts) are checked by the dataclass itself
+        converted = _as(option, value)
+        if converted is not _NO:
+            return converted
     wanted = " or ".join(getattr(t, "__name__", str(t)) for t in options)
     raise ConfigError(f"config key {key!r} must be {wanted}, got {value!r}")
+
+
+_NO = object()
+
+
+def _as(option, value):
+    """`value` as type `option`, or _NO; other annotations (lists, dicts) pass unchanged
+    for the dataclass itself to check."""
+    if option is bool:
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        return value if isinstance(value, bool) else _NO
+    if option in (int, float):
+        if isinstance(value, bool):
+            return _NO
+        if isinstance(value, (int, float)) and (option is float or float(value).is_integer()):
+            return option(value)
+        if isinstance(value, str):
+            try:
+                return option(value)
+            except ValueError:
+                return _NO
+        return _NO
+    if option is str:
+        return value if isinstance(value, str) else _NO
+    return value
 
 
 def describe(cls, prefix: str = "") -> list[str]:
