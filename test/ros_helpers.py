@@ -328,3 +328,11 @@ def probe():
     p = Probe()
     yield p
     p.close()
+
+
+def scene_files_in(folder):
+    """A 100-particle test scene in `folder`: (folder, episode, test checkpoint, scene bag)."""
+    from tie_ros.bags import write_episode_bag
+    episode = small_scene(particles=100)
+    ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
+    return folder, episode, ckpt, write_episode_bag(episode, folder / "scene_bag")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F401 (probe: a fixture)
-                         save_test_checkpoint, small_scene, write_params)
+                         save_test_checkpoint, scene_files_in, write_params)
 from tie_ros.cloud import unpack_cloud
 from tie_ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
 
@@ -53,12 +53,7 @@ def cloud_msg(positions, material=None, velocities=None, stamp=None):
 
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory):
-    from tie_ros.bags import write_episode_bag
-    folder = tmp_path_factory.mktemp("predictor")
-    episode = small_scene(particles=100)
-    ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
-    bag = write_episode_bag(episode, folder / "scene_bag")
-    return folder, episode, ckpt, bag
+    return scene_files_in(tmp_path_factory.mktemp("predictor"))
 
 
 

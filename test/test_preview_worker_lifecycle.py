@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F401 (probe: a fixture)
-                         save_test_checkpoint, small_scene, write_params)
+                         scene_files_in, write_params)
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 1.0 / 60.0
@@ -64,12 +64,7 @@ def kill_leftover(pid: int, started: int | None) -> None:
 
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory):
-    from tie_ros.bags import write_episode_bag
-    folder = tmp_path_factory.mktemp("worker_lifecycle")
-    episode = small_scene(particles=100)
-    ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
-    bag = write_episode_bag(episode, folder / "scene_bag")
-    return folder, episode, ckpt, bag
+    return scene_files_in(tmp_path_factory.mktemp("worker_lifecycle"))
 
 
 PARENT = """
