@@ -34,21 +34,85 @@ def _extent(*arrays):
     return lower - pad, upper + pad
 
 
+VIEWS = (("side", 0, 2, "x (m)", "z (m)"), ("top", 0, 1, "x (m)", "y (m)"))
+
+
+def _box_outlines(episode, t: int) -> list[np.ndarray]:
+    """World corners (8, 3) of every wall and gripper box of `episode` at frame `t`."""
+    from tie_ros.constraints import SceneConstraints
+    solids = SceneConstraints(episode.container_walls, episode.gripper_shapes, 0.0)
+    boxes = solids.solids(episode.container_poses[t], episode.gripper_poses[t])
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    return [c + (signs * h) @ r.T for c, r, h in zip(boxes.centres, boxes.rotations, boxes.half)]
+
+
+def _draw_boxes(ax, corners: list[np.ndarray], i: int, j: int, n_walls: int) -> None:
+    """Each box's outline in the (i, j) view; walls seen face-on (thinnest along the axis
+    the view hides: the front and back walls in a side view) are left out, they would
+    cover the inside."""
+    from matplotlib.patches import Polygon
+    from scipy.spatial import ConvexHull
+    hidden = ({0, 1, 2} - {i, j}).pop()
+    for k, box in enumerate(corners):
+        if k < n_walls and np.argmin(np.ptp(box, axis=0)) == hidden:
+            continue
+        flat = box[:, [i, j]]
+        try:
+            hull = flat[ConvexHull(flat).vertices]
+        except Exception:  # noqa: BLE001 - a box seen edge-on is a line: draw its extent
+            hull = np.array([flat.min(0), [flat.max(0)[0], flat.min(0)[1]], flat.max(0), [flat.min(0)[0], flat.max(0)[1]]])
+        wall = k < n_walls
+        ax.add_patch(Polygon(hull, closed=True, facecolor="0.8" if wall else "tan", edgecolor="0.4" if wall else "saddlebrown",
+                             alpha=0.55 if wall else 0.7, lw=0.8, zorder=0))
+
+
+def _view_limits(true, pred, corners, i, j):
+    """Axis limits of a view: the truth, and the boxes and the prediction as far as they
+    lie within the truth's extent again on each side (a leak shows; a 1 m floor or an
+    exploded particle does not shrink the scene to a dot)."""
+    lo, hi = true[..., [i, j]].reshape(-1, 2).min(0), true[..., [i, j]].reshape(-1, 2).max(0)
+    span = np.maximum(hi - lo, 0.05)
+    reach_lo, reach_hi = lo - span, hi + span
+    extra = [pred[..., [i, j]].reshape(-1, 2)] + ([np.concatenate(corners)[:, [i, j]]] if corners else [])
+    for pts in extra:
+        pts = np.clip(pts[np.isfinite(pts).all(1)], reach_lo, reach_hi)
+        if len(pts):
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+    pad = 0.04 * (hi - lo).max() + 1e-3
+    return lo - pad, hi + pad
+
+
 def snapshots(path: Path, true: np.ndarray, pred: np.ndarray, material: np.ndarray, frames=None,
-              title: str = "") -> Path:
-    """True (top) vs predicted (bottom) particles at three frames."""
+              title: str = "", episode=None) -> Path:
+    """Truth and prediction at three frames, side (x-z) and top (x-y) views at equal
+    scale: the truth coloured by material, the prediction by each particle's position
+    error, the container walls (grey) and grippers (brown) drawn where they are at that
+    frame when `episode` is given."""
     plt = _plt()
     frames = frames or [len(true) // 3, 2 * len(true) // 3, len(true) - 1]
-    lower, upper = _extent(true[frames], pred[frames])
-    fig = plt.figure(figsize=(3.2 * len(frames), 6.4))
+    error = np.linalg.norm(np.nan_to_num(pred[frames], nan=1e3) - true[frames], axis=-1)
+    vmax = max(float(np.percentile(error, 99)), 1e-6)
+    n_walls = len(episode.container_walls) if episode is not None else 0
+    outlines = {t: _box_outlines(episode, t) if episode is not None else [] for t in frames}
+    fig, axes = plt.subplots(4, len(frames), figsize=(4.2 * len(frames) + 1.0, 12.5), squeeze=False)
+    fig.subplots_adjust(left=0.06, right=0.88, top=0.92, bottom=0.04, hspace=0.35, wspace=0.3)
     for col, t in enumerate(frames):
-        _scatter(fig.add_subplot(2, len(frames), col + 1, projection="3d"), true[t], material, lower, upper,
-                 f"truth, frame {t}")
-        _scatter(fig.add_subplot(2, len(frames), len(frames) + col + 1, projection="3d"), pred[t], material,
-                 lower, upper, f"predicted, frame {t}")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+        for v, (view, i, j, xl, yl) in enumerate(VIEWS):
+            lo, hi = _view_limits(true[frames], pred[frames], sum(outlines.values(), []), i, j)
+            for row, (data, name) in enumerate(((true[t], "truth"), (pred[t], "predicted"))):
+                ax = axes[2 * v + row, col]
+                _draw_boxes(ax, outlines[t], i, j, n_walls)
+                if name == "truth":
+                    art = ax.scatter(data[:, i], data[:, j], c=material, cmap="tab10", vmin=0, vmax=9, s=3)
+                else:
+                    art = ax.scatter(data[:, i], data[:, j], c=error[col], cmap="viridis", vmin=0, vmax=vmax, s=3)
+                ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), xlabel=xl, ylabel=yl, aspect="equal")
+                ax.set_title(f"{name}, {view} view, frame {t}", fontsize=9)
+                ax.tick_params(labelsize=7)
+    fig.colorbar(art, cax=fig.add_axes([0.91, 0.3, 0.015, 0.4]), label="prediction: position error (m)")
+    fig.suptitle(title + "\ntruth coloured by material, prediction by error; grey: walls, brown: grippers",
+                 fontsize=10)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
 

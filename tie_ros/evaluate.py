@@ -421,7 +421,8 @@ def main(argv=None) -> int:
         source = next(s for s in sources if s.name == episode_name)
         true_p = source.episode.positions[: len(pred_p)]
         charts.snapshots(args.output / f"snapshots_{model_name}_{Path(episode_name).name}.png", true_p, pred_p,
-                         source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction")
+                         source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction",
+                         episode=source.episode)
     write_outputs(args.output, rows)
     print((args.output / "summary.md").read_text(), end="")
     print(f"wrote {args.output}/: metrics.json, metrics.csv, summary.md, error_vs_step.png"

@@ -880,7 +880,7 @@ def main(argv=None) -> int:
             episode = next(s for j in jobs if j["name"] == pic.name for s in j["sources"] if s.name == bag_name).episode
             true = episode.positions[:len(pred)]
             charts.snapshots(out / f"snapshots_{d}.png", true, pred, episode.particle_material,
-                             title=f"{pic.label} on {bag_name}: truth (top) vs prediction (bottom)")
+                             title=f"{pic.label} on {bag_name}", episode=episode)
             figures[(d, "snapshots")] = f"snapshots_{d}.png"
             gif, every = make_gif(out / f"rollout_{d}.gif", true, pred, episode.particle_material,
                                   f"{TITLES[d]}: truth vs {pic.label}")
