@@ -138,24 +138,33 @@ def animation(path: Path, true: np.ndarray, pred: np.ndarray, material: np.ndarr
     return path
 
 
+MARKERS = {"tiny": "v", "small": "o", "default": "s", "paper": "D", "shipped": "*"}
+
+
 def speed_vs_accuracy(path: Path, rows: list[dict], title: str) -> Path:
-    """rows: {model, params, ms_per_step, m3se}; log-log, one marker per model size."""
+    """rows: {family, size, params, ms_per_step, m3se}; log-log, one colour per model
+    family (the same family, the same colour in every chart), one marker per size, each
+    point labelled with its family, size and parameter count."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    families = {}
+    fig, ax = plt.subplots(figsize=(7, 5))
+    palette = plt.get_cmap("tab10")
+    families = sorted({r["family"] for r in rows})
     for r in rows:
-        colour = families.setdefault(r["family"], f"C{len(families)}")
-        ax.scatter(r["ms_per_step"], r["m3se"], color=colour, s=40, label=r["family"])
-        ax.annotate(f"{r['params'] / 1e6:.2f}M", (r["ms_per_step"], r["m3se"]), fontsize=7,
-                    textcoords="offset points", xytext=(4, 4))
-    handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles))
-    ax.legend(unique.values(), unique.keys(), fontsize=8)
+        colour = palette(families.index(r["family"]) % 10)
+        size = r.get("size", "default")
+        ax.scatter(r["ms_per_step"], r["m3se"], color=colour, s=55, marker=MARKERS.get(size, "P"),
+                   edgecolor="k", linewidth=0.4)
+        name = r["family"] if size == "default" else f"{r['family']} {size}"
+        ax.annotate(f"{name} ({r['params'] / 1e6:.2f}M)",
+                    (r["ms_per_step"], r["m3se"]), fontsize=7, color=colour, textcoords="offset points",
+                    xytext=(5, 3))
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import NullFormatter
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("inference ms/step (this CPU)")
     ax.set_ylabel("rollout position M3SE (m²)")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title + "\ncolour: model family; marker: size (v tiny, o small, s default)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

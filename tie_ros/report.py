@@ -865,7 +865,8 @@ def main(argv=None) -> int:
         if not mine:
             continue
         summaries = [Summary(e, test[e.name]) for e in mine]
-        pts = [{"family": e.label, "params": e.parameters, "ms_per_step": s.ms, "m3se": s.rollout}
+        pts = [{"family": FAMILIES.get(e.family, (e.family, None))[0], "size": e.size or "default",
+                "params": e.parameters, "ms_per_step": s.ms, "m3se": s.rollout}
                for e, s in zip(mine, summaries) if s.ms and s.rollout and math.isfinite(s.rollout)]
         if pts:
             charts.speed_vs_accuracy(out / f"speed_vs_accuracy_{d}.png", pts,
