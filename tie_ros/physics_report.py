@@ -37,6 +37,25 @@ def score_model(payload: dict, sources, constraints: str | None) -> list[dict]:
     return rows
 
 
+def score_task(task) -> tuple[str, dict]:
+    """One (domain, model) cell, in a worker process of its own (one torch thread)."""
+    import torch
+
+    from tie_ros import checkpoint
+    from tie_ros.evaluate import load_sources
+    torch.set_num_threads(1)
+    domain, label, path, constraints, data, split, episodes = task
+    sources, _ = load_sources([str(Path(data) / domain)], split)
+    sources = sources[:episodes] if episodes else sources
+    payload = checkpoint.load(path)
+    summary = summarise(label, score_model(payload, sources, constraints))
+    metrics = payload.get("metrics", {})
+    summary |= {"checkpoint": path, "steps": metrics.get("step"),
+                "valid_rollout_m3se": float(metrics.get("valid_rollout_m3se", float("nan")))}
+    print(f"{domain}: {table([summary])[-1]}", file=sys.stderr, flush=True)
+    return domain, summary
+
+
 def summarise(label: str, rows: list[dict]) -> dict:
     m3se = np.array([r["position_m3se"] for r in rows], dtype=np.float64)
     out = {"model": label, "episodes": len(rows),
@@ -120,13 +139,10 @@ def main(argv=None) -> int:
                              "'shipped before=.cache/old/{domain}_tie_plus.pt'")
     parser.add_argument("--before", metavar="REV", default=None,
                         help="also score the checkpoints shipped at git revision REV (as 'shipped at REV')")
+    parser.add_argument("--jobs", type=int, default=2, help="evaluation processes (default 2: both cores)")
     parser.add_argument("--out", type=Path, default=Path("docs/physics_ablation.md"))
     args = parser.parse_args(argv)
-    import torch
-
-    from tie_ros import checkpoint
     from tie_ros.evaluate import load_sources
-    torch.set_num_threads(1)
     shipped = [tuple(item.split("=", 1)) for item in args.shipped]
     if any(len(s) != 2 for s in shipped):
         parser.error("--shipped takes LABEL=PATTERN")
@@ -140,23 +156,26 @@ def main(argv=None) -> int:
              "density, or a frame's M3SE above (10 spacings)²); `strict failed`: the same with (5 spacings)², "
              "which still fires when a projection keeps wrong particles inside the box. Front: the fluid's "
              "largest distance from the -x inner wall, predicted over true (mean over episodes).", ""]
-    everything = {}
-    for domain in args.domains.split(","):
-        sources, problems = load_sources([str(args.data / domain)], args.split)
+    domains = args.domains.split(",")
+    for domain in domains:
+        _, problems = load_sources([str(args.data / domain)], args.split)
         if problems:
             print(f"physics_report: {'; '.join(problems)}", file=sys.stderr)
             return 2
-        sources = sources[: args.episodes] if args.episodes else sources
-        summaries = []
-        for label, path, constraints in models_for(domain, args.runs, shipped):
-            payload = checkpoint.load(path)
-            rows = score_model(payload, sources, constraints)
-            summaries.append(summarise(label, rows) | {"checkpoint": path,
-                                                      "steps": payload.get("metrics", {}).get("step")})
-            print(f"{domain}: {table([summaries[-1]])[-1]}", file=sys.stderr)
+    tasks = [(domain, label, path, constraints, str(args.data), args.split, args.episodes)
+             for domain in domains for label, path, constraints in models_for(domain, args.runs, shipped)]
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        done = list(pool.map(score_task, tasks))
+    everything = {}
+    for domain in domains:
+        summaries = [s for (d, s) in done if d == domain]
         everything[domain] = summaries
-        lines += [f"## {domain} ({len(sources)} episodes)", ""] + table(summaries) + [""]
-        lines += [f"- {s['model']}: `{s['checkpoint']}` (optimiser step {s['steps']})" for s in summaries] + [""]
+        count = summaries[0]["episodes"] if summaries else 0
+        lines += [f"## {domain} ({count} episodes)", ""] + table(summaries) + [""]
+        lines += [f"- {s['model']}: `{s['checkpoint']}` (optimiser step {s['steps']}, validation rollout "
+                  f"M3SE {s['valid_rollout_m3se']:.4g} over its training's validation episodes)"
+                  for s in summaries] + [""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps(everything, indent=1))
