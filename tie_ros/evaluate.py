@@ -420,7 +420,8 @@ def main(argv=None) -> int:
     for (model_name, episode_name), pred_p in pictures.items():
         source = next(s for s in sources if s.name == episode_name)
         true_p = source.episode.positions[: len(pred_p)]
-        charts.snapshots(args.output / f"snapshots_{model_name}_{Path(episode_name).name}.png", true_p, pred_p,
+        stem = f"{model_name}_{Path(episode_name).name}".replace("/", "_")   # model names may hold folders
+        charts.snapshots(args.output / f"snapshots_{stem}.png", true_p, pred_p,
                          source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction",
                          episode=source.episode)
     write_outputs(args.output, rows)
