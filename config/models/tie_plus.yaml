@@ -14,3 +14,4 @@ model:
   history: 3
   target: acceleration
   input_noise: 0.02      # m/s at the last history step (about 3e-4 m per frame at 60 Hz)
+  boundary_features: true      # nearest-wall offset as input: lower validation rollout error on all four domains (docs/physics_ablation.md)

@@ -17,3 +17,4 @@ model:
   heads: 4
   blocks: 4
   ffn: 128
+  boundary_features: true      # nearest-wall offset as input: lower validation rollout error on all four domains (docs/physics_ablation.md)

@@ -17,3 +17,4 @@ model:
   heads: 2
   blocks: 4
   ffn: 64
+  boundary_features: true      # nearest-wall offset as input: lower validation rollout error on all four domains (docs/physics_ablation.md)
