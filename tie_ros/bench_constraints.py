@@ -2,10 +2,11 @@
 
     python -m tie_ros.bench_constraints [--domains rice_grip,box_bath] [--repeats 3]
 
-For each shipped checkpoint on its bundled bag: the full rollout stepped with
-constraints none and project, alternating rollout by rollout in one process (this VM's
-speed drifts within minutes, so only interleaved numbers compare), median ms per step
-of each and their ratio; and, per step, the projection and the boundary features alone.
+For each shipped checkpoint on its bundled bag: one model step from every true state of
+the episode with constraints none and with project, the two alternating call by call on
+the same state (this VM's speed drifts within minutes, and rollouts with and without
+constraints visit other states), median ms per step of each and their ratio; and, per
+step, the projection and the boundary features alone.
 """
 from __future__ import annotations
 
@@ -51,9 +52,15 @@ def measure(domain: str, repeats: int, precision: str) -> dict:
                                     constraints=c) for c in ("none", "project")}
     rollout_step_ms(sims["project"], episode)          # warm-up: kernels, GEMM shapes
     steps = {c: [] for c in sims}
-    for _ in range(repeats):
-        for c, sim in sims.items():
-            steps[c] += rollout_step_ms(sim, episode)
+    for c, sim in sims.items():
+        sim.set_rest_shapes(sim.initial_state(episode, 0))
+    for _ in range(repeats):   # the same true states through both, call by call
+        for t in range(episode.num_frames - 1):
+            state = sims["none"].initial_state(episode, t)
+            for c, sim in sims.items():
+                began = time.perf_counter()
+                sim.step(state, episode.container_poses[t + 1], episode.gripper_poses[t + 1])
+                steps[c].append(1000 * (time.perf_counter() - began))
     sim = sims["project"]
     state = sim.initial_state(episode, 10)
     rigid = [k for k, kind in enumerate(sim.material_kinds) if kind == "rigid"]
@@ -70,14 +77,14 @@ def measure(domain: str, repeats: int, precision: str) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="bench_constraints", description=__doc__.split("\n\n")[0])
     parser.add_argument("--domains", default="rice_grip,fluid_fall,fluid_shake,box_bath")
-    parser.add_argument("--repeats", type=int, default=3, help="rollouts per setting, interleaved")
+    parser.add_argument("--repeats", type=int, default=3, help="passes over the episode's true states")
     parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     import torch
     torch.set_num_threads(args.threads)
     print(f"model step with constraints none vs project, shipped checkpoints on the bundled bags, "
-          f"{args.precision}, {args.threads} thread(s), {args.repeats} interleaved rollouts each")
+          f"{args.precision}, {args.threads} thread(s), {args.repeats} passes over every true state, interleaved call by call")
     print(f"{'domain':12s} {'particles':>9s} {'none ms':>8s} {'project ms':>10s} {'ratio':>6s} "
           f"{'projection us':>13s} {'features us':>11s}")
     for domain in args.domains.split(","):
