@@ -10,6 +10,9 @@
     benchmark node      the predictor process over DDS: pose->cloud latency, achieved rate,
                         step time at 250/1000/4000 particles, and a 100-step preview (beside
                         the same rollout in the benchmark process with no node running)
+    benchmark constraints  model step with the physical constraints none vs project on the same
+                        states, shipped checkpoints on the bundled bags, and the projection and
+                        boundary-feature stages alone (options: benchmark constraints --help)
     benchmark busy      rollout (shipped rice_grip) and training step (TIE+ small, BoxBath) idle
                         vs with one core kept busy by a niced background process, at 1 torch
                         thread and at torch's default: the busy/idle ratios side by side
@@ -41,6 +44,10 @@ while True:
 """
 
 
+SUBTOOLS = {"models": "bench_models", "scaling": "bench_scaling", "precision": "bench_precision",
+            "busy": "bench_busy", "constraints": "bench_constraints"}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -51,6 +58,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("precision", help="fp32 vs bf16 for the shipped checkpoints (options: benchmark precision --help)",
                    add_help=False)
+    sub.add_parser("constraints", help="model step with constraints none vs project, same states "
+                                       "(options: benchmark constraints --help)", add_help=False)
     sub.add_parser("busy", help="idle vs one busy core, 1 thread vs torch's default (options: benchmark busy --help)",
                    add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
@@ -65,18 +74,9 @@ def main(argv=None) -> int:
                       help="run a lowest-priority (SCHED_IDLE) busy loop meanwhile: on a VM whose idle vCPUs halt (this one), "
                            "timer wake-ups otherwise take milliseconds and dominate latency and rate")
     args, rest = parser.parse_known_args(argv)
-    if args.what == "models":
-        from tie_ros import bench_models
-        return bench_models.main([a for a in rest if a != "--"]) or 0
-    if args.what == "scaling":
-        from tie_ros import bench_scaling
-        return bench_scaling.main([a for a in rest if a != "--"]) or 0
-    if args.what == "precision":
-        from tie_ros import bench_precision
-        return bench_precision.main([a for a in rest if a != "--"]) or 0
-    if args.what == "busy":
-        from tie_ros import bench_busy
-        return bench_busy.main([a for a in rest if a != "--"]) or 0
+    if args.what in SUBTOOLS:   # each parses its own options
+        import importlib
+        return importlib.import_module(f"tie_ros.{SUBTOOLS[args.what]}").main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     if args.previews < 1:
