@@ -478,14 +478,24 @@ def test_bad_checkpoint_is_one_line_error(scene_files, tmp_path, problem):
 def test_signals_end_the_node_cleanly_with_a_subscriber_connected(scene_files, probe, tmp_path, sig):
     """What launch and process managers send: exit 0 and no traceback, three times over,
     each while clouds are flowing to a subscriber."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
     folder, episode, ckpt, bag = scene_files
-    params = write_params(tmp_path / "p.yaml", "predictor", base_params(ckpt, bag))
-    for attempt in range(3):
-        proc = NodeProcess("predictor", tmp_path / f"run{attempt}", params_file=params)
-        try:
-            seen = len(probe.particles)
-            assert probe.spin_until(lambda: len(probe.particles) > seen + 5, 30), proc.output()
-        finally:
-            rc = proc.stop(sig)
-        assert rc == 0, f"attempt {attempt}: exit code {rc}:\n{proc.output()}"
-        assert "Traceback" not in proc.output() and "RCLError" not in proc.output(), proc.output()
+    # own node name and topic: the module's predictor may publish /particles beside it
+    params = write_params(tmp_path / "p.yaml", "predictor_sig", base_params(ckpt, bag))
+    got = []
+    sub = probe.node.create_subscription(PointCloud2, "/sig_particles", got.append,
+                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        for attempt in range(3):
+            proc = NodeProcess("predictor", tmp_path / f"run{attempt}", params_file=params,
+                               ros_args=["-r", "__node:=predictor_sig", "-r", "particles:=sig_particles"])
+            try:
+                seen = len(got)
+                assert probe.spin_until(lambda: len(got) > seen + 5, 30), proc.output()   # this process's clouds
+            finally:
+                rc = proc.stop(sig)
+            assert rc == 0, f"attempt {attempt}: exit code {rc}:\n{proc.output()}"
+            assert "Traceback" not in proc.output() and "RCLError" not in proc.output(), proc.output()
+    finally:
+        probe.node.destroy_subscription(sub)
