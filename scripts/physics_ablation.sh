@@ -26,10 +26,10 @@ declare -A PUSH=([fluid_shake]=3 [box_bath]=0 [rice_grip]=0 [fluid_fall]=0)   # 
 train_one() {  # domain variant
   local d=$1 v=$2 out="$RUNS/$1_$2" extra=()
   case $v in
-    none) extra=(physics.constraints=none) ;;
-    projection) extra=(physics.constraints=project) ;;
-    features) extra=(physics.constraints=none model.boundary_features=true) ;;
-    both) extra=(physics.constraints=project model.boundary_features=true) ;;
+    none) extra=(physics.constraints=none model.boundary_features=false) ;;
+    projection) extra=(physics.constraints=project model.boundary_features=false) ;;
+    features) extra=(physics.constraints=none model.boundary_features=true) ;;   # each variant says both,
+    both) extra=(physics.constraints=project model.boundary_features=true) ;;    # whatever the YAML's default
     *) echo "physics_ablation: unknown variant $v" >&2; return 2 ;;
   esac
   if grep -qs '^trained' "$out.log"; then return 0; fi
