@@ -17,7 +17,8 @@ unbounded, e.g. the top of an open box, or every side but the floor).
   point and a closeness, both zero beyond the interaction radius (GNS/LagrangeBench give
   their models the clipped wall distances in the same spirit).
 
-Pure numpy: a handful of boxes against N particles is a few vector passes.
+The per-particle passes are numba kernels (one loop over particles x boxes); placing the
+handful of boxes for a pose is numpy.
 """
 from __future__ import annotations
 
@@ -27,96 +28,82 @@ import numpy as np
 
 from tie_ros.kinematics import quat_to_matrix
 
-try:
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a hard requirement of the package
-    njit = None
+from numba import njit
 
 BOUNDARY_FEATURES = 4   # (p - q) / R for the nearest surface point q within R, and 1 - |p - q| / R
 
 
-if njit is not None:
-    @njit(cache=True, nogil=True)
-    def _push_out(points, centres, rotations, reach, c_origin, c_rot, lower, upper, rounds):
-        """Each point moved out of every box grown to `reach` (to the nearest face) and
-        clamped into [lower, upper] in the container frame, `rounds` times over."""
-        out = points.copy()
-        local = np.empty(3)
-        for i in range(len(out)):
-            for _ in range(rounds):
-                for b in range(len(centres)):
-                    for c in range(3):
-                        local[c] = ((out[i, 0] - centres[b, 0]) * rotations[b, 0, c]
-                                    + (out[i, 1] - centres[b, 1]) * rotations[b, 1, c]
-                                    + (out[i, 2] - centres[b, 2]) * rotations[b, 2, c])
-                    axis, least = -1, np.inf
-                    for c in range(3):
-                        depth = reach[b, c] - abs(local[c])
-                        if depth <= 0.0:
-                            axis = -2
-                            break
-                        if depth < least:
-                            axis, least = c, depth
-                    if axis < 0:
-                        continue
-                    local[axis] = reach[b, axis] if local[axis] >= 0.0 else -reach[b, axis]
-                    for c in range(3):
-                        out[i, c] = (centres[b, c] + rotations[b, c, 0] * local[0] + rotations[b, c, 1] * local[1]
-                                     + rotations[b, c, 2] * local[2])
-                clamped = False
-                for c in range(3):
-                    local[c] = ((out[i, 0] - c_origin[0]) * c_rot[0, c] + (out[i, 1] - c_origin[1]) * c_rot[1, c]
-                                + (out[i, 2] - c_origin[2]) * c_rot[2, c])
-                    inside = min(max(local[c], lower[c]), upper[c])
-                    clamped = clamped or inside != local[c]
-                    local[c] = inside
-                if clamped:   # only then: a point inside stays bit for bit where it is
-                    for c in range(3):
-                        out[i, c] = (c_origin[c] + c_rot[c, 0] * local[0] + c_rot[c, 1] * local[1]
-                                     + c_rot[c, 2] * local[2])
-        return out
-
-    @njit(cache=True, nogil=True)
-    def _nearest_surface(points, centres, rotations, half, radius, out):
-        """out[i] = ((p - q) / R, 1 - |p - q| / R) for the nearest box surface point q within R."""
-        local = np.empty(3)
-        q = np.empty(3)
-        for i in range(len(points)):
-            best = radius
+@njit(cache=True, nogil=True)
+def _push_out(points, centres, rotations, reach, c_origin, c_rot, lower, upper, rounds):
+    """Each point moved out of every box grown to `reach` (to the nearest face) and
+    clamped into [lower, upper] in the container frame, `rounds` times over."""
+    out = points.copy()
+    local = np.empty(3)
+    for i in range(len(out)):
+        for _ in range(rounds):
             for b in range(len(centres)):
                 for c in range(3):
-                    local[c] = ((points[i, 0] - centres[b, 0]) * rotations[b, 0, c]
-                                + (points[i, 1] - centres[b, 1]) * rotations[b, 1, c]
-                                + (points[i, 2] - centres[b, 2]) * rotations[b, 2, c])
-                inside = True
-                axis, least = 0, np.inf
+                    local[c] = ((out[i, 0] - centres[b, 0]) * rotations[b, 0, c]
+                                + (out[i, 1] - centres[b, 1]) * rotations[b, 1, c]
+                                + (out[i, 2] - centres[b, 2]) * rotations[b, 2, c])
+                axis, least = -1, np.inf
                 for c in range(3):
-                    q[c] = min(max(local[c], -half[b, c]), half[b, c])
-                    depth = half[b, c] - abs(local[c])
-                    if depth < 0.0:
-                        inside = False
+                    depth = reach[b, c] - abs(local[c])
+                    if depth <= 0.0:
+                        axis = -2
+                        break
                     if depth < least:
                         axis, least = c, depth
-                if inside:   # the nearest face
-                    q[axis] = half[b, axis] if local[axis] >= 0.0 else -half[b, axis]
-                d = np.sqrt((local[0] - q[0]) ** 2 + (local[1] - q[1]) ** 2 + (local[2] - q[2]) ** 2)
-                if d < best or (inside and best == radius):
-                    best = d
-                    for c in range(3):   # (p - q) in the world frame
-                        out[i, c] = (rotations[b, c, 0] * (local[0] - q[0]) + rotations[b, c, 1] * (local[1] - q[1])
-                                     + rotations[b, c, 2] * (local[2] - q[2])) / radius
-                    out[i, 3] = 1.0 - d / radius
-        return out
+                if axis < 0:
+                    continue
+                local[axis] = reach[b, axis] if local[axis] >= 0.0 else -reach[b, axis]
+                for c in range(3):
+                    out[i, c] = (centres[b, c] + rotations[b, c, 0] * local[0] + rotations[b, c, 1] * local[1]
+                                 + rotations[b, c, 2] * local[2])
+            clamped = False
+            for c in range(3):
+                local[c] = ((out[i, 0] - c_origin[0]) * c_rot[0, c] + (out[i, 1] - c_origin[1]) * c_rot[1, c]
+                            + (out[i, 2] - c_origin[2]) * c_rot[2, c])
+                inside = min(max(local[c], lower[c]), upper[c])
+                clamped = clamped or inside != local[c]
+                local[c] = inside
+            if clamped:   # only then: a point inside stays bit for bit where it is
+                for c in range(3):
+                    out[i, c] = (c_origin[c] + c_rot[c, 0] * local[0] + c_rot[c, 1] * local[1]
+                                 + c_rot[c, 2] * local[2])
+    return out
 
-
-def _rotation(q) -> np.ndarray:
-    """quat_to_matrix for one [x, y, z, w] quaternion, without the array overhead."""
-    x, y, z, w = (float(v) for v in q)
-    n = (x * x + y * y + z * z + w * w) ** 0.5
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+@njit(cache=True, nogil=True)
+def _nearest_surface(points, centres, rotations, half, radius, out):
+    """out[i] = ((p - q) / R, 1 - |p - q| / R) for the nearest box surface point q within R."""
+    local = np.empty(3)
+    q = np.empty(3)
+    for i in range(len(points)):
+        best = radius
+        for b in range(len(centres)):
+            for c in range(3):
+                local[c] = ((points[i, 0] - centres[b, 0]) * rotations[b, 0, c]
+                            + (points[i, 1] - centres[b, 1]) * rotations[b, 1, c]
+                            + (points[i, 2] - centres[b, 2]) * rotations[b, 2, c])
+            inside = True
+            axis, least = 0, np.inf
+            for c in range(3):
+                q[c] = min(max(local[c], -half[b, c]), half[b, c])
+                depth = half[b, c] - abs(local[c])
+                if depth < 0.0:
+                    inside = False
+                if depth < least:
+                    axis, least = c, depth
+            if inside:   # the nearest face
+                q[axis] = half[b, axis] if local[axis] >= 0.0 else -half[b, axis]
+            d = np.sqrt((local[0] - q[0]) ** 2 + (local[1] - q[1]) ** 2 + (local[2] - q[2]) ** 2)
+            if d < best or (inside and best == radius):
+                best = d
+                for c in range(3):   # (p - q) in the world frame
+                    out[i, c] = (rotations[b, c, 0] * (local[0] - q[0]) + rotations[b, c, 1] * (local[1] - q[1])
+                                 + rotations[b, c, 2] * (local[2] - q[2])) / radius
+                out[i, 3] = 1.0 - d / radius
+    return out
 
 
 @dataclass(frozen=True)
@@ -226,7 +213,7 @@ class SceneConstraints:
     @staticmethod
     def _frame(container_pose):
         pose = np.asarray(container_pose, dtype=np.float64).reshape(7)
-        return pose[:3].copy(), _rotation(pose[3:])
+        return pose[:3].copy(), quat_to_matrix(pose[3:])
 
     def outside_container(self, points: np.ndarray, container_pose, margin: float = 0.0) -> np.ndarray:
         origin, rotation = self._frame(container_pose)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tie_ros import charts, checkpoint, metrics
-from tie_ros.constraints import SceneConstraints
+from tie_ros.constraints import SceneConstraints, container_inside
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
 from tie_ros.rollout import timed_rollout
@@ -153,7 +153,7 @@ def fluid_shape(pred_p: np.ndarray, true_p: np.ndarray, episode: Episode) -> dic
         return {}
     members = episode.particle_material == fluid[0]
     # distances from the container's -x inside face (where BoxBath's dam stands) and floor
-    back = SceneConstraints(episode.container_walls, [], 0.0).inside_lower
+    back = container_inside(episode.container_walls)[0]
     origin = episode.container_poses[: len(pred_p), None, :3] + np.where(np.isfinite(back), back, 0.0)
     pred, true = pred_p[:, members] - origin, true_p[:, members] - origin
     out = {"fluid_front_pred": pred[..., 0].max(1).tolist(), "fluid_front_true": true[..., 0].max(1).tolist(),
