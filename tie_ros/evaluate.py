@@ -23,6 +23,7 @@ from tie_ros.constraints import SceneConstraints, container_inside
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
 from tie_ros.rollout import timed_rollout
+from tie_ros.tracking import SyntheticCamera, TrackedSteps, Tracker, TrackingConfig
 
 
 class EvaluationError(ValueError):
@@ -224,16 +225,42 @@ def save_rollout(folder: Path, name: str, pred_p, pred_v, episode: Episode) -> P
     return path
 
 
+@dataclass
+class ObserveOptions:
+    """Synthetic observations of the truth for `--observe` (see tracking.SyntheticCamera)."""
+
+    rate_hz: float = 10.0
+    fraction: float = 0.3
+    noise_m: float = 0.002
+    occlude: bool = True
+
+    def every(self, dt: float) -> int:
+        return max(1, int(round(1.0 / (self.rate_hz * dt))))
+
+
 def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
-                     precision: str = "fp32", constraints: str | None = None):
-    """-> (scores, predicted positions, predicted velocities)"""
+                     precision: str = "fp32", constraints: str | None = None, observe: ObserveOptions | None = None):
+    """-> (scores, predicted positions, predicted velocities); with `observe`, the rollout
+    is corrected by synthetic observations of the truth (tie_ros.tracking)."""
     episode = source.episode
     check_compatible(payload, episode, source.name)
     sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision,
                                constraints)
-    pred_p, pred_v, stamps = timed_rollout(sim, episode, steps)
+    hook = None
+    if observe is not None:
+        camera = SyntheticCamera(episode.positions.astype(np.float64), sim.material_index(episode),
+                                 observe.every(episode.dt), observe.fraction, observe.noise_m, observe.occlude)
+        hook = TrackedSteps(sim, Tracker(TrackingConfig(), payload["spacing"]), camera)
+    pred_p, pred_v, stamps = timed_rollout(sim, episode, steps, correct=hook)
     out = score(pred_p, pred_v, episode, stamps, payload["spacing"])
     out["constraints"] = sim.physics.constraints
+    if hook is not None:
+        out["tracking"] = {"observations": len(hook.reports), "every_frames": camera.every,
+                           "reinitialisations": sum(r.reinitialised for r in hook.reports),
+                           "discrepancy_before_mean_m": float(np.mean([r.discrepancy_before for r in hook.reports]))
+                           if hook.reports else None,
+                           "discrepancy_after_mean_m": float(np.mean([r.discrepancy_after for r in hook.reports]))
+                           if hook.reports else None}
     return out, pred_p, pred_v
 
 
@@ -379,11 +406,26 @@ def main(argv=None) -> int:
                         help="write DIR/<episode>.npz per evaluated episode (positions, velocities, truth: "
                              "float32 frames x particles x 3, frame 0 first; materials); with several "
                              "checkpoints DIR/<model>/<episode>.npz")
+    parser.add_argument("--observe", action="store_true",
+                        help="also roll out with tracking: synthetic observations of the truth correct the twin "
+                             "(rows <model>+tracking beside the plain ones)")
+    parser.add_argument("--observe-rate", type=float, default=10.0, metavar="HZ", help="observations per second (10)")
+    parser.add_argument("--observe-fraction", type=float, default=0.3, metavar="F",
+                        help="fraction of the particles each observation sees, at random (0.3)")
+    parser.add_argument("--observe-noise", type=float, default=0.002, metavar="M", help="position noise, m (0.002)")
+    parser.add_argument("--no-occlusion", action="store_true",
+                        help="observe the whole scene (default: the half with y above the frame-0 median is hidden)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: fast on a busy machine; 0 = torch's default)")
     args = parser.parse_args(argv)
     if args.threads < 0:
         parser.error("--threads must be >= 0")
+    if not (args.observe_rate > 0 and 0 < args.observe_fraction <= 1 and args.observe_noise >= 0):
+        parser.error("--observe-rate must be > 0, --observe-fraction in (0, 1], --observe-noise >= 0")
+    if args.observe and args.live:
+        parser.error("--observe rolls out in-process; it does not combine with --live")
+    observe = ObserveOptions(args.observe_rate, args.observe_fraction, args.observe_noise, not args.no_occlusion)
+    variants = [("", None)] + ([("+tracking", observe)] if args.observe else [])
     import torch
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -400,18 +442,23 @@ def main(argv=None) -> int:
         print("evaluate: no episodes to evaluate", file=sys.stderr)
         return 2
     rows, pictures = [], {}
-    for payload, model_name in zip(payloads, model_names([p["path"] for p in payloads])):
+    names = model_names([p["path"] for p in payloads])
+    runs = [(payload, name + suffix, variant) for payload, name in zip(payloads, names) for suffix, variant in variants]
+    for payload, model_name, variant in runs:
         parameters = sum(v.numel() for k, v in payload["state_dict"].items())
         for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
             try:
-                run = evaluate_live if args.live else evaluate_offline
-                result, pred_p, pred_v = run(payload, source, args.steps, args.device, args.precision,
-                                             args.constraints)
+                if args.live:
+                    result, pred_p, pred_v = evaluate_live(payload, source, args.steps, args.device, args.precision,
+                                                           args.constraints)
+                else:
+                    result, pred_p, pred_v = evaluate_offline(payload, source, args.steps, args.device,
+                                                              args.precision, args.constraints, variant)
             except (EvaluationError, LiveError) as err:
                 print(f"evaluate: {err}", file=sys.stderr)
                 return 2
             if args.save_rollouts is not None:
-                folder = args.save_rollouts / model_name if len(payloads) > 1 else args.save_rollouts
+                folder = args.save_rollouts / model_name if len(runs) > 1 else args.save_rollouts
                 save_rollout(folder, source.name, pred_p, pred_v, source.episode)
             rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
             if len(pictures) < args.pictures and (model_name, source.name) not in pictures:

@@ -27,6 +27,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from tie_ros import ros_convert as rc
+from tie_ros.tracking import TrackingConfig
 from tie_ros.twin import InputRejected, build_twin
 
 # ---------------------------------------------------------------- defaults (one place)
@@ -60,7 +61,29 @@ PARAMETERS = {
     "preview_max_steps": (600, "longest preview plan accepted, in model steps", (1, 100_000)),
     "preview_worker": (True, "roll previews out in a worker process (another core; the live twin keeps its pace); "
                        "false, or until the worker is up: on a node thread", None),
+    "voxelise_initial_state": (False, "~/initial_state clouds are a sensor's: one particle per occupied "
+                               "voxel of the model's spacing (false: one point per particle)", None),
+    "tracking": (True, "correct the twin with the clouds on ~/observed_particles (false: ignore them)", None),
+    "observed_material": ("", "material name of observed clouds without a material field ('' = any)",
+                          None),
 }
+# tracking_<field> for each TrackingConfig field: the defaults and ranges live there
+TRACKING_HELP = {
+    "gain": "fraction of the registered move applied per observation",
+    "iterations": "registration iterations per observation (coarse to fine)",
+    "coarse_spacings": "length scale of the first iteration, in particle spacings",
+    "support_spacings": "only particles this near an observed point move (spacings): occluded parts keep the "
+                        "prediction",
+    "reach_spacings": "an observed point with no particle near pulls its nearest one from this far (spacings)",
+    "max_correction_spacings": "largest move of a particle per observation (spacings)",
+    "velocity_gain": "fraction of move / time since the last correction added to the velocities",
+    "reinit_spacings": "observed points this far (mean, spacings) from the particles count toward a "
+                       "re-initialisation",
+    "reinit_after": "that many such observations in a row re-initialise the twin from the observation (0: never)",
+}
+_DEFAULT_TRACKING = TrackingConfig()
+for _name, _help in TRACKING_HELP.items():
+    PARAMETERS[f"tracking_{_name}"] = (getattr(_DEFAULT_TRACKING, _name), _help, TrackingConfig.RANGES[_name])
 RELOAD = ("checkpoint", "scene", "device", "precision")
 WORKER = RELOAD + ("torch_threads", "preview_worker")   # a change restarts the preview worker
 
@@ -70,15 +93,17 @@ TIE+ particle digital twin: steps a learned simulator at the model's dt followin
 latest gripper/container poses and publishes the predicted particles.
 
 parameters (node "{NODE_NAME}"):
-""" + "\n".join(f"  {name:<19} {default!r:<22} {desc}" + (f" [{rng[0]}..{rng[1]}]" if isinstance(rng, tuple)
+""" + "\n".join(f"  {name:<33} {default!r:<21} {desc}" + (f" [{rng[0]}..{rng[1]}]" if isinstance(rng, tuple)
                  and not isinstance(rng[0], str) else f" {{{'|'.join(rng)}}}" if rng else "")
                  for name, (default, desc, rng) in PARAMETERS.items()) + """
-  use_sim_time        False                  follow /clock (replayed bags); a backwards jump resets the twin
+  use_sim_time                      False                 follow /clock (replayed bags); a backwards jump resets the twin
 
 topics (relative names, remappable):
   in  gripper_poses        geometry_msgs/PoseArray       one pose per gripper, scene order (sensor-data QoS)
   in  container_pose       geometry_msgs/PoseStamped     container frame pose (sensor-data QoS)
   in  ~/initial_state      sensor_msgs/PointCloud2       re-initialise from an observed cloud (x y z material [vx vy vz])
+  in  ~/observed_particles sensor_msgs/PointCloud2       a camera's cloud (x y z [material]; any number of points):
+                                                         corrects the twin at the next step (sensor-data QoS)
   in  ~/preview/plan       trajectory_msgs/MultiDOFJointTrajectory  planner "what if": joint_names = grippers
                                                          (+ optional "container"), one transform per joint per point
   out particles            sensor_msgs/PointCloud2       x y z [vx vy vz] float32 + material uint32; stamp = state time
@@ -122,6 +147,11 @@ def validate_value(name: str, value) -> str | None:
     if rng and not (rng[0] <= value <= rng[1]):
         return f"{name}={value} is outside [{rng[0]}, {rng[1]}]"
     return None
+
+
+def tracking_config(p: dict) -> TrackingConfig:
+    """The TrackingConfig of the node's tracking_* parameters (ValueError naming a bad one)."""
+    return TrackingConfig(**{name: p[f"tracking_{name}"] for name in TRACKING_HELP})
 
 
 def guarded(method):
@@ -181,6 +211,7 @@ class PredictorNode(Node):
         self.create_subscription(PoseArray, "gripper_poses", self._on_grippers, sensor)
         self.create_subscription(PoseStamped, "container_pose", self._on_container, sensor)
         self.create_subscription(PointCloud2, "~/initial_state", self._on_initial_state, reliable)
+        self.create_subscription(PointCloud2, "~/observed_particles", self._on_observed, sensor)
         self.create_subscription(MultiDOFJointTrajectory, "~/preview/plan", self._queue_plan,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
         self.particles_pub = self.create_publisher(PointCloud2, "particles", reliable)
@@ -225,9 +256,13 @@ class PredictorNode(Node):
                 raise StartupError(f"parameter {name}: {err}") from None
 
     def _build(self, p: dict):
-        return build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
+        twin = build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
                           input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"],
-                          max_lag_s=p["max_lag_s"])
+                          max_lag_s=p["max_lag_s"], tracking=tracking_config(p))
+        if p["observed_material"] and p["observed_material"] not in twin.material_names:
+            raise ValueError(f"observed_material {p['observed_material']!r} is not a material of the model "
+                             f"({', '.join(twin.material_names)})")
+        return twin
 
     def _start_worker(self, p: dict):
         if not p["preview_worker"]:
@@ -282,6 +317,13 @@ class PredictorNode(Node):
                 return self._refuse(str(err))
             self.get_logger().info(f"twin reloaded: model {twin.model_name}, scene {twin.scene_name}, "
                                    f"{twin.num_particles} particles")
+        try:
+            twin.tracker.config = tracking_config(new)
+        except ValueError as err:
+            return self._refuse(str(err))
+        if new["observed_material"] and new["observed_material"] not in twin.material_names:
+            return self._refuse(f"observed_material {new['observed_material']!r} is not a material of the model "
+                                f"({', '.join(twin.material_names)})")
         twin.input_timeout_s = float(new["input_timeout_s"])
         twin.max_lag_s = float(new["max_lag_s"])
         twin.max_particles = int(new["max_particles"])
@@ -358,13 +400,29 @@ class PredictorNode(Node):
         try:
             stamp, pos, vel, mat = rc.cloud_to_numpy(msg, self.p["frame_id"], twin.max_particles)
             with self._twin_lock:
-                twin.set_state(pos, vel, mat, stamp=stamp)
+                twin.set_state(pos, vel, mat, stamp=stamp, voxelise=self.p["voxelise_initial_state"])
         except InputRejected as err:
             self._rejected(err, twin)
             return
         self._halt_logged = False
-        self._warn("initial_state", f"twin re-initialised from ~/initial_state: {len(pos)} particles"
+        self._warn("initial_state", f"twin re-initialised from ~/initial_state: {twin.num_particles} particles"
                    f"{'' if vel is not None else ' (no velocities: zero)'}", "info")
+
+    @guarded
+    def _on_observed(self, msg):
+        if not self.p["tracking"]:
+            self.twin.events["observation_ignored"] += 1
+            return
+        twin = self.twin
+        try:
+            stamp, pos, _vel, mat = rc.cloud_to_numpy(msg, self.p["frame_id"], twin.max_particles,
+                                                      "observed_particles", require_material=False)
+            if mat is None and self.p["observed_material"]:
+                mat = [twin.material_names.index(self.p["observed_material"])] * len(pos)
+            with self._twin_lock:
+                twin.observe(pos, mat, stamp=stamp, arrival=self._now())
+        except InputRejected as err:
+            self._rejected(err, twin)
 
     @guarded
     def _on_reset(self, request, response):

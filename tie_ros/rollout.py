@@ -159,6 +159,7 @@ class Simulator:
     device: str = "cpu"
     rigid_rest: dict = field(default_factory=dict)  # material index -> rest shape (n_k, 3)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    spacing: float = 0.0   # the dataset's particle spacing (m): constraint margins, tracking lengths
 
     @classmethod
     def create(cls, model, model_config, stats: dict, materials: list, walls: list, grippers: list, *, dt: float,
@@ -171,7 +172,7 @@ class Simulator:
         geometry = KinematicGeometry.from_shapes(walls, grippers, spacing, physics.margin_spacings)
         return cls(model=model, model_config=model_config, stats=stats, material_names=names, material_kinds=kinds,
                    geometry=geometry, dt=float(dt), radius=float(model_config.radius), device=device,
-                   physics=physics)
+                   physics=physics, spacing=float(spacing))
 
     def set_rest_shapes(self, state: TwinState) -> None:
         """Rigid bodies keep the shape they have in this state (one body per rigid material)."""
@@ -221,11 +222,14 @@ class Simulator:
         state.material = self.material_index(episode)
         return state
 
-    def unroll(self, state: TwinState, containers, grippers, stop_on_non_finite: bool = False):
+    def unroll(self, state: TwinState, containers, grippers, stop_on_non_finite: bool = False, correct=None):
         """The states after each step of a pose sequence (containers (T, 7), grippers
-        (T, G, 7)): the one rollout loop; optionally stop after a non-finite state."""
-        for container, gripper in zip(containers, grippers):
+        (T, G, 7)): the one rollout loop; optionally stop after a non-finite state.
+        `correct(k, state) -> state` may replace the state after step k (1-based)."""
+        for k, (container, gripper) in enumerate(zip(containers, grippers), start=1):
             state = self.step(state, container, gripper)
+            if correct is not None:
+                state = correct(k, state)
             yield state
             if stop_on_non_finite and not state.is_finite():
                 return
@@ -253,15 +257,17 @@ def state_from_episode(episode: Episode, frame: int, history: int) -> TwinState:
 
 
 def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None = None,
-            on_step=None) -> tuple[np.ndarray, np.ndarray]:
+            on_step=None, correct=None) -> tuple[np.ndarray, np.ndarray]:
     """Roll the model out from the true state at `start`, driven by the episode's poses.
-    Returns predicted positions and velocities (steps + 1, N, 3), frame `start` first."""
+    Returns predicted positions and velocities (steps + 1, N, 3), frame `start` first.
+    `correct(k, state) -> state`, if given, may change the state after step k before it is kept
+    and stepped on (tracking observations)."""
     last = episode.num_frames - 1 if steps is None else min(start + steps, episode.num_frames - 1)
     state = sim.initial_state(episode, start)
     sim.set_rest_shapes(state)
     positions, velocities = [state.positions], [state.velocities]
     poses = episode.container_poses[start + 1:last + 1], episode.gripper_poses[start + 1:last + 1]
-    for k, state in enumerate(sim.unroll(state, *poses), start=1):
+    for k, state in enumerate(sim.unroll(state, *poses, correct=correct), start=1):
         positions.append(state.positions)
         velocities.append(state.velocities)
         if on_step is not None:
@@ -269,7 +275,7 @@ def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None 
     return np.stack(positions), np.stack(velocities)
 
 
-def timed_rollout(sim: Simulator, episode: Episode, steps: int | None = None):
+def timed_rollout(sim: Simulator, episode: Episode, steps: int | None = None, correct=None):
     """rollout() from frame 0 plus the wall seconds of every step -> (positions, velocities, seconds)."""
     import time
     seconds: list[float] = []
@@ -281,5 +287,5 @@ def timed_rollout(sim: Simulator, episode: Episode, steps: int | None = None):
         last[0] = now
 
     last[0] = time.perf_counter()
-    positions, velocities = rollout(sim, episode, steps=steps, on_step=tick)
+    positions, velocities = rollout(sim, episode, steps=steps, on_step=tick, correct=correct)
     return positions, velocities, seconds

@@ -74,18 +74,18 @@ def state_to_cloud(state, frame_id: str, with_velocity: bool = True, stamp: floa
                       state.velocities if with_velocity else None, state.material)
 
 
-def cloud_to_numpy(msg, frame_id: str, max_points: int):
-    """(stamp, positions, velocities or None, material) from an observed PointCloud2."""
-    check_frame(msg.header, frame_id, "initial_state")
+def cloud_to_numpy(msg, frame_id: str, max_points: int, what: str = "initial_state", require_material: bool = True):
+    """(stamp, positions, velocities or None, material or None) from an observed PointCloud2."""
+    check_frame(msg.header, frame_id, what)
     n = int(msg.width) * int(msg.height)
     if n > max_points:  # before unpacking: never allocate for a huge cloud
-        raise InputRejected("too_many_particles", f"initial_state: {n} points > max_particles {max_points}")
+        raise InputRejected("too_many_particles", f"{what}: {n} points > max_particles {max_points}")
     try:
-        pos, vel, mat = unpack_cloud(msg, require_material=True)
+        pos, vel, mat = unpack_cloud(msg, require_material=require_material)
     except CloudError as err:
-        raise InputRejected("bad_cloud", f"initial_state: {err}") from None
+        raise InputRejected("bad_cloud", f"{what}: {err}") from None
     if len(pos) == 0:
-        raise InputRejected("empty_cloud", "initial_state: cloud has no points")
+        raise InputRejected("empty_cloud", f"{what}: cloud has no points")
     return stamp_to_seconds(msg.header.stamp), pos, vel, mat
 
 

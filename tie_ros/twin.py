@@ -56,6 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from tie_ros.kinematics import quat_multiply as quat_mul
+from tie_ros.tracking import Observation, Tracker, TrackingConfig, voxel_resample
 
 QUAT_TOLERANCE = 1e-3          # |‖q‖ - 1| up to this is normalised, beyond it rejected
 DEFAULT_INPUT_TIMEOUT_S = 0.5
@@ -288,7 +289,8 @@ class Twin:
                  max_extrapolation_s: float = DEFAULT_MAX_EXTRAPOLATION_S,
                  max_lag_s: float = DEFAULT_MAX_LAG_S,
                  max_steps_per_tick: int = DEFAULT_MAX_STEPS_PER_TICK,
-                 max_particles: int = DEFAULT_MAX_PARTICLES):
+                 max_particles: int = DEFAULT_MAX_PARTICLES,
+                 tracking: TrackingConfig | None = None):
         self.sim = simulator
         self.initial = initial_state.copy()
         self.num_grippers = int(simulator.geometry.num_grippers)
@@ -309,6 +311,10 @@ class Twin:
         self.preview_time = _Timing()
         self._step_clock: deque = deque(maxlen=240)   # node-clock times of recent steps
         self.steps = 0
+        self.tracker = Tracker(tracking or TrackingConfig(), simulator.spacing)
+        self.tracking_time = _Timing()
+        self.observed_at: float | None = None   # node-clock arrival of the last observation used
+        self._pending = None                    # (Observation, arrival) for the next tick
         self.reset(count=False)
 
     # ------------------------------------------------------------ properties
@@ -337,45 +343,70 @@ class Twin:
         self.halted = ""
         self.grippers = PoseTrack("gripper_poses")
         self.container = PoseTrack("container_pose")
+        self.tracker.reset()
+        self._pending = None
         if count:
             self.events["reset"] += 1
 
-    def set_state(self, positions, velocities=None, material=None, stamp: float | None = None) -> None:
-        """Re-initialise from an observed cloud.  Kinematic objects keep their current
-        poses; inputs are kept.  A stamp (> 0) sets the state's time, else the next tick does."""
+    def _check_cloud(self, positions, material, what: str, need_material: bool = True):
+        """(positions (N, 3) float64, material (N,) int64 or None) of an observed cloud, or
+        InputRejected (counted) naming what is wrong."""
         try:
             pos = np.asarray(positions, dtype=np.float64)
             if pos.ndim != 2 or pos.shape[1] != 3:
-                raise InputRejected("bad_cloud", f"positions must be (N, 3), got {pos.shape}")
+                raise InputRejected("bad_cloud", f"{what}: positions must be (N, 3), got {pos.shape}")
             n = pos.shape[0]
             if n == 0:
-                raise InputRejected("empty_cloud", "observed state has no particles")
+                raise InputRejected("empty_cloud", f"{what}: the cloud has no points")
             if n > self.max_particles:
-                raise InputRejected("too_many_particles", f"{n} particles > max_particles {self.max_particles}")
+                raise InputRejected("too_many_particles", f"{what}: {n} points > max_particles {self.max_particles}")
+            if not np.isfinite(pos).all():
+                raise InputRejected("non_finite", f"{what}: the cloud has NaN or inf positions")
             if material is None:
-                raise InputRejected("bad_cloud", "observed state has no material labels")
+                if need_material:
+                    raise InputRejected("bad_cloud", f"{what}: the cloud has no material labels")
+                return pos, None
             mat = np.asarray(material).astype(np.int64)
             if mat.shape != (n,):
-                raise InputRejected("bad_cloud", f"material must be ({n},), got {mat.shape}")
+                raise InputRejected("bad_cloud", f"{what}: material must be ({n},), got {mat.shape}")
             known = len(self.sim.material_names)
             if mat.min() < 0 or mat.max() >= known:
                 bad = int(mat[(mat < 0) | (mat >= known)][0])
                 names = ", ".join(f"{i}={m}" for i, m in enumerate(self.sim.material_names))
-                raise InputRejected("unknown_material", f"material label {bad} unknown to the model ({names})")
-            vel = np.zeros_like(pos) if velocities is None else np.asarray(velocities, dtype=np.float64)
-            if vel.shape != pos.shape:
-                raise InputRejected("bad_cloud", f"velocities must be {pos.shape}, got {vel.shape}")
-            if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-                raise InputRejected("non_finite", "observed state has NaN or inf")
+                raise InputRejected("unknown_material", f"{what}: material label {bad} unknown to the model ({names})")
+            return pos, mat
         except InputRejected as err:
             self._reject(err)
             raise
+
+    def set_state(self, positions, velocities=None, material=None, stamp: float | None = None,
+                  voxelise: bool = False) -> None:
+        """Re-initialise from an observed cloud.  Kinematic objects keep their current
+        poses; inputs are kept.  A stamp (> 0) sets the state's time, else the next tick does.
+        `voxelise` (a sensor's cloud, not one point per particle): one particle per occupied
+        voxel of the model's spacing and material, at rest."""
+        pos, mat = self._check_cloud(positions, material, "initial_state")
+        vel = np.zeros_like(pos) if velocities is None else np.asarray(velocities, dtype=np.float64)
+        try:
+            if vel.shape != pos.shape:
+                raise InputRejected("bad_cloud", f"initial_state: velocities must be {pos.shape}, got {vel.shape}")
+            if not np.isfinite(vel).all():
+                raise InputRejected("non_finite", "initial_state: the cloud has NaN or inf velocities")
+        except InputRejected as err:
+            self._reject(err)
+            raise
+        if voxelise:
+            pos, mat = _voxelised(pos, mat, self.sim.spacing)
+            vel = np.zeros_like(pos)
+            self.events["set_state_resampled"] += 1
         history = self.state.velocity_history.shape[0]
         new = dataclasses.replace(self.state, positions=pos, velocity_history=np.repeat(vel[None], history, axis=0),
                                   material=mat, container_pose=self.state.container_pose.copy(),
                                   gripper_poses=self.state.gripper_poses.copy())
         self.state = new
         self.sim.set_rest_shapes(new)
+        self.tracker.reset()
+        self._pending = None
         self.halted = ""
         if stamp is not None and stamp > 0:
             self.state.time = float(stamp)
@@ -383,6 +414,36 @@ class Twin:
         else:
             self._anchored = False
         self.events["set_state"] += 1
+
+    def observe(self, positions, material=None, stamp: float = 0.0, arrival: float = 0.0) -> None:
+        """Queue an observed cloud (any number of points; material labels as model indices,
+        or None: any material) to correct the state at the next tick (tie_ros.tracking; a
+        newer observation replaces one not yet used). InputRejected for a bad cloud, a
+        halted twin, or a stamp older than input_timeout_s against the state's time."""
+        pos, mat = self._check_cloud(positions, material, "observed_particles", need_material=False)
+        try:
+            if self.halted:
+                raise InputRejected("halted", f"observed_particles: twin is halted: {self.halted}")
+            if stamp > 0 and self._anchored and self.state.time - stamp > self.input_timeout_s:
+                raise InputRejected("stale_observation", f"observed_particles: stamp {stamp:.3f} is "
+                                    f"{self.state.time - stamp:.3f} s behind the twin (> input_timeout_s)")
+        except InputRejected as err:
+            self._reject(err)
+            raise
+        if self._pending is not None:
+            self.events["observation_superseded"] += 1
+        self._pending = (Observation(pos, mat, float(stamp)), float(arrival))
+
+    def _apply_observation(self) -> None:
+        if self._pending is None:
+            return
+        (obs, arrival), self._pending = self._pending, None
+        start = time.perf_counter()
+        self.state, report = self.tracker.correct(self.sim, self.state, obs)
+        self.tracking_time.add(time.perf_counter() - start)
+        if report.reinitialised:
+            self.events["tracking_reinit"] += 1
+        self.observed_at = arrival
 
     # ------------------------------------------------------------ inputs
     def count_rejection(self, err: InputRejected) -> None:
@@ -457,6 +518,7 @@ class Twin:
         """Advance to the node clock `now`; returns the states to publish, oldest first."""
         if self.halted or now <= 0:
             return []
+        self._apply_observation()
         if not self._anchored:
             self.state.time = float(now)
             self._anchored = True
@@ -575,7 +637,28 @@ class Twin:
             "last_rejection": self.last_rejection,
             **{f"events_{k}": v for k, v in sorted(self.events.items())},
             "preview_ms_last": round(1000 * self.preview_time.last, 2),
+            **self._tracking_status(now),
         }
+
+    def _tracking_status(self, now: float) -> dict:
+        last = self.tracker.last
+        return {
+            "observation_age_s": "never" if self.observed_at is None else round(now - self.observed_at, 3),
+            "tracking_corrections": self.tracker.corrections,
+            "tracking_reinits": self.tracker.reinits,
+            "tracking_discrepancy_before_m": None if last is None else round(last.discrepancy_before, 5),
+            "tracking_discrepancy_after_m": None if last is None else round(last.discrepancy_after, 5),
+            "tracking_particles_moved_last": 0 if last is None else last.moved,
+            "tracking_ms_last": round(1000 * self.tracking_time.last, 2),
+            "tracking_ms_mean": round(1000 * self.tracking_time.mean, 2),
+        }
+
+
+def _voxelised(positions: np.ndarray, material: np.ndarray, spacing: float):
+    """One point per occupied voxel of side `spacing` and material."""
+    parts = [(voxel_resample(positions[material == k], spacing), k) for k in np.unique(material)]
+    return (np.concatenate([p for p, _ in parts]),
+            np.concatenate([np.full(len(p), k, np.int64) for p, k in parts]))
 
 
 # ---------------------------------------------------------------- building a twin

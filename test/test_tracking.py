@@ -1,0 +1,227 @@
+"""Tracking observed clouds (tie_ros.tracking): plain logic on a real Simulator (a
+random-weight TIE+ model through checkpoint.save/load) in a closed box."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_episode
+from ros_helpers import save_test_checkpoint
+from tie_ros import checkpoint
+from tie_ros.episode import Material
+from tie_ros.evaluate import ObserveOptions, main as evaluate_main
+from tie_ros.scenes.common import box_walls
+from tie_ros.tracking import (Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
+                              synthetic_observation, voxel_resample)
+from tie_ros.twin import InputRejected, twin_from_episode
+
+torch.set_num_threads(1)
+S = 0.025   # spacing
+
+
+def lattice(nx, ny, nz, origin=(-0.1, -0.05, 0.02)):
+    grid = np.stack(np.meshgrid(*(np.arange(n) for n in (nx, ny, nz)), indexing="ij"), -1).reshape(-1, 3)
+    return np.asarray(origin) + S * grid.astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Water (a 10 x 5 x 4 lattice) and a rigid 2 x 2 x 2 cube in a closed box |x|, |y| < 0.2, z > 0."""
+    water, cube = lattice(10, 5, 4), lattice(2, 2, 2, origin=(0.12, 0.0, 0.02))
+    frames = 4
+    episode = make_episode(frames=frames, particles=len(water) + len(cube), grippers=0)
+    episode.materials = [Material("water", "fluid"), Material("cube", "rigid")]
+    episode.particle_material = np.r_[np.zeros(len(water)), np.ones(len(cube))].astype(np.int32)
+    episode.positions = np.repeat(np.r_[water, cube][None], frames, 0).astype(np.float32)
+    episode.velocities = np.zeros_like(episode.positions)
+    episode.container_walls = box_walls(0.2, 0.2, 0.3, 0.05)
+    episode.container_poses[:] = [0, 0, 0, 0, 0, 0, 1.0]
+    episode.spacing = S
+    return episode
+
+
+@pytest.fixture(scope="module")
+def sim(scene, tmp_path_factory):
+    path = save_test_checkpoint(tmp_path_factory.mktemp("ckpt") / "track.pt", scene, radius=0.045)
+    return checkpoint.simulator(checkpoint.load(path), scene.container_walls, scene.gripper_shapes)
+
+
+@pytest.fixture
+def state(sim, scene):
+    s = sim.initial_state(scene, 0)
+    sim.set_rest_shapes(s)
+    return s
+
+
+def observed(points, material=None, fraction=1.0, seed=0, noise=0.0):
+    rng = np.random.default_rng(seed)
+    keep = rng.random(len(points)) < fraction
+    q = points[keep] + rng.normal(0, noise, (int(keep.sum()), 3))
+    return Observation(q, None if material is None else np.asarray(material)[keep])
+
+
+def water(state):
+    return state.material == 0
+
+
+def test_config_rejects_bad_values_naming_the_key():
+    for bad in [dict(gain=0.0), dict(gain=1.5), dict(iterations=0), dict(velocity_gain=-1),
+                dict(support_spacings="far"), dict(reinit_after=True), dict(iterations=2.5)]:
+        with pytest.raises(ValueError, match=f"tracking.{next(iter(bad))}|integers"):
+            TrackingConfig(**bad)
+
+
+def test_an_exact_observation_moves_almost_nothing(sim, state):
+    """Observed points right on the particles (edges included): the edge bias is removed."""
+    new, report = Tracker(TrackingConfig(), S).correct(sim, state, observed(state.positions, state.material))
+    assert np.abs(new.positions - state.positions).max() < 0.15 * S
+    assert report.discrepancy_before == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_shifted_partial_noisy_observation_pulls_the_water_toward_it(sim, state):
+    truth = state.positions + [0.02, 0.0, 0.01]
+    obs = observed(truth, state.material, fraction=0.3, noise=0.002)
+    tracker = Tracker(TrackingConfig(), S)
+    new, report = tracker.correct(sim, state, obs)
+    w = water(state)
+    before = np.linalg.norm(state.positions[w] - truth[w], axis=1).mean()
+    after = np.linalg.norm(new.positions[w] - truth[w], axis=1).mean()
+    assert after < 0.5 * before, (before, after)
+    assert report.discrepancy_after < report.discrepancy_before and report.moved > 0
+    assert tracker.corrections == 1 and tracker.reinits == 0
+    # velocities follow the move (velocity_gain of it per elapsed time, here one dt)
+    move = new.positions[w] - state.positions[w]
+    np.testing.assert_allclose(new.velocities[w], 0.3 * move / sim.dt, atol=1e-9)
+
+
+def test_an_occluded_half_keeps_its_prediction(sim, state):
+    truth = state.positions + [0.015, 0.0, 0.0]
+    seen = state.positions[:, 0] < -0.02          # only the left part is observed
+    obs = observed(truth[seen], state.material[seen])
+    new, _ = Tracker(TrackingConfig(), S).correct(sim, state, obs)
+    support = TrackingConfig().support_spacings * S
+    far = state.positions[:, 0] > -0.02 + support + S   # out of support of every observed point
+    assert far.sum() > 50
+    np.testing.assert_array_equal(new.positions[far], state.positions[far])
+    inner = state.positions[:, 0] < -0.02 - 2 * S     # observed, away from the occluder's edge
+    # followed in part only: next to an occluder the edge-bias estimate is itself biased
+    assert (new.positions[inner, 0] - state.positions[inner, 0]).mean() > 0.3 * 0.015
+
+
+def test_a_rigid_body_moves_as_a_whole(sim, state):
+    cube = state.material == 1
+    truth = state.positions.copy()
+    truth[cube] += [0.0, 0.015, 0.0]
+    new, _ = Tracker(TrackingConfig(), S).correct(sim, state, observed(truth, state.material, fraction=0.6))
+    body = new.positions[cube]
+    shift = body - state.positions[cube]
+    np.testing.assert_allclose(shift, shift.mean(0)[None].repeat(len(shift), 0), atol=1e-6)  # one translation
+    assert shift.mean(0)[1] > 0.008
+
+
+def test_corrections_respect_the_container(sim, state):
+    """An observation beyond the wall (a bad sensor) cannot pull particles out of the box."""
+    truth = state.positions + [-0.2, 0.0, -0.05]     # through the x wall and the floor
+    new, _ = Tracker(TrackingConfig(max_correction_spacings=10.0, reinit_after=0), S).correct(
+        sim, state, observed(truth, state.material))
+    assert sim.violations(new) == {"outside_container": 0, "inside_wall": 0, "inside_gripper": 0}
+    assert (new.positions != state.positions).any()
+
+
+def test_far_observations_reinitialise_with_each_materials_count(sim, state):
+    cloud = lattice(20, 10, 8, origin=(-0.15, -0.1, 0.03))[::2]      # another scene, denser than spacing/1
+    labels = np.zeros(len(cloud), np.int64)
+    tracker = Tracker(TrackingConfig(reinit_spacings=2.0, reinit_after=2, max_correction_spacings=0.0), S)
+    s = state
+    s, first = tracker.correct(sim, s, Observation(cloud, labels))
+    assert not first.reinitialised and tracker.far_in_a_row == 1
+    s, second = tracker.correct(sim, s, Observation(cloud, labels))
+    assert second.reinitialised and tracker.reinits == 1
+    assert len(s.positions) == len(state.positions) and (s.material == state.material).all()
+    assert second.discrepancy_after < 0.5 * second.discrepancy_before
+    np.testing.assert_array_equal(s.positions[~water(state)], state.positions[~water(state)])  # not observed
+    assert np.all(s.velocity_history == 0)
+
+
+def test_voxel_resample_counts_and_places():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 0.1, (5000, 3))
+    centres = voxel_resample(points, S)
+    assert len(centres) == 4 ** 3
+    for count in (10, 64, 100):
+        out = voxel_resample(points, S, count)
+        assert out.shape == (count, 3) and (out > -S).all() and (out < 0.1 + S).all()
+
+
+def test_discrepancy_is_one_sided_and_per_material(state):
+    obs = Observation(state.positions[:10] + [0.01, 0, 0], state.material[:10])
+    assert discrepancy(state.positions, state.material, obs) == pytest.approx(0.01, rel=1e-6)
+    # labelled as the other material, the same points are farther away
+    assert discrepancy(state.positions, state.material, Observation(obs.positions, 1 - obs.material)) > 0.01
+
+
+def test_synthetic_camera_samples_hides_and_keeps_its_rate(scene):
+    truth = np.repeat(lattice(10, 10, 4)[None], 13, 0)
+    cam = SyntheticCamera(truth, np.zeros(400, np.int64), every=6, fraction=0.3, noise=0.0)
+    assert cam.observe(5) is None and cam.observe(12) is not None
+    obs = cam.observe(6)
+    assert 60 < len(obs.positions) < 180 and (obs.positions[:, 1] <= cam.hidden_above_y).all()
+    rng = np.random.default_rng(0)
+    noisy = synthetic_observation(truth[0], np.zeros(400), rng, fraction=1.0, noise=0.002)
+    assert np.std(noisy.positions - truth[0]) == pytest.approx(0.002, rel=0.2)
+    assert ObserveOptions(rate_hz=10).every(1 / 60) == 6
+
+
+def test_twin_observe_validates_and_applies_at_the_next_tick(sim, scene, tmp_path):
+    path = save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.045)
+    twin = twin_from_episode(checkpoint.load(path), scene, scene_name="s", model_name="m")
+    twin.tick(1.0)
+    for bad, reason in [(np.full((5, 3), np.nan), "non_finite"), (np.zeros((0, 3)), "empty_cloud"),
+                        (np.zeros((5, 2)), "bad_cloud")]:
+        with pytest.raises(InputRejected) as info:
+            twin.observe(bad, None, stamp=1.0, arrival=1.0)
+        assert info.value.reason == reason
+    with pytest.raises(InputRejected) as info:
+        twin.observe(np.zeros((5, 3)), np.full(5, 9), stamp=1.0, arrival=1.0)
+    assert info.value.reason == "unknown_material"
+    with pytest.raises(InputRejected) as info:
+        twin.observe(np.zeros((5, 3)), None, stamp=0.2, arrival=1.0)   # 0.8 s behind the state
+    assert info.value.reason == "stale_observation"
+    before = twin.state.positions.copy()
+    twin.observe(before + [0.01, 0, 0], twin.state.material, stamp=1.0, arrival=1.0)
+    assert twin.status(1.0)["tracking_corrections"] == 0        # queued, not applied yet
+    twin.tick(1.0 + 1 / 60)
+    status = twin.status(1.1)
+    assert status["tracking_corrections"] == 1 and status["tracking_particles_moved_last"] > 0
+    assert status["observation_age_s"] == pytest.approx(0.1)
+    assert status["tracking_discrepancy_after_m"] < status["tracking_discrepancy_before_m"]
+
+
+def test_initial_state_from_a_dense_sensor_cloud_is_voxelised(scene, tmp_path):
+    path = save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.045)
+    twin = twin_from_episode(checkpoint.load(path), scene, scene_name="s", model_name="m")
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform([-0.1, -0.05, 0.02], [0.0, 0.05, 0.07], (4000, 3))   # 4 x 4 x 2 voxels of S
+    twin.set_state(cloud, None, np.zeros(4000), stamp=2.0, voxelise=True)
+    assert 25 <= twin.num_particles <= 4 * 5 * 3 and twin.events["set_state_resampled"] == 1
+    assert np.all(twin.state.velocity_history == 0)
+
+
+def test_evaluate_observe_writes_tracked_rows(scene, tmp_path):
+    from tie_ros.bags import write_episode_bag
+    bag = tmp_path / "bag"
+    longer = dataclasses.replace(scene, positions=np.repeat(scene.positions[:1], 13, 0),
+                                 velocities=np.zeros((13, *scene.positions.shape[1:]), np.float32),
+                                 container_poses=np.repeat(scene.container_poses[:1], 13, 0),
+                                 gripper_poses=np.zeros((13, 0, 7)))
+    write_episode_bag(longer, bag)
+    path = save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.045)
+    assert evaluate_main(["-c", str(path), str(bag), "-o", str(tmp_path / "ev"), "--observe", "--pictures", "0"]) == 0
+    import json
+    rows = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert [r["model"] for r in rows] == ["t", "t+tracking"]
+    assert rows[1]["tracking"]["observations"] == 2 and rows[1]["tracking"]["every_frames"] == 6
+    assert "tracking" not in rows[0]
