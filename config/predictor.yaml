@@ -16,3 +16,15 @@ predictor:
     max_lag_s: 0.5                   # a twin further behind the clock (model slower than real time) jumps to it
     preview_max_steps: 600           # longest preview plan, in model steps
     preview_worker: true             # previews in a worker process (another core), else on a node thread
+    voxelise_initial_state: false    # ~/initial_state is a sensor's cloud: one particle per voxel of the model's spacing
+    tracking: true                   # correct the twin with clouds on ~/observed_particles
+    observed_material: ""            # material of observed clouds without a material field ("" = any)
+    tracking_gain: 1.0               # fraction of the registered move applied per observation
+    tracking_iterations: 4           # registration iterations per observation, coarse to fine
+    tracking_coarse_spacings: 3.0    # length scale of the first iteration (particle spacings)
+    tracking_support_spacings: 2.0   # only particles this near an observed point move: occluded parts keep the prediction
+    tracking_reach_spacings: 8.0     # an observed point with no particle near pulls its nearest one from this far
+    tracking_max_correction_spacings: 2.0   # largest move of a particle per observation
+    tracking_velocity_gain: 0.3      # fraction of move / time since the last correction added to the velocities
+    tracking_reinit_spacings: 4.0    # observed points this far (mean) from the particles count toward a re-initialisation
+    tracking_reinit_after: 3         # that many in a row re-initialise from the observation (0: never)

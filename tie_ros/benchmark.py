@@ -17,6 +17,9 @@
                         vs with one core kept busy by a niced background process, at 1 torch
                         thread and at torch's default: the busy/idle ratios side by side
                         (options: benchmark busy --help)
+    benchmark tracking  the live twin (shipped BoxBath, 1024 particles) plain vs with a synthetic
+                        10 Hz observation: ms/step, correction ms, the rate that leaves, the ratio
+                        (options: benchmark tracking --help)
 
 Threads: every subcommand sets torch's (and so its BLAS's) threads itself, --threads where
 it has the option; 1 by default except `models` (2). One thread keeps its speed when
@@ -45,7 +48,7 @@ while True:
 
 
 SUBTOOLS = {"models": "bench_models", "scaling": "bench_scaling", "precision": "bench_precision",
-            "busy": "bench_busy", "constraints": "bench_constraints"}
+            "busy": "bench_busy", "constraints": "bench_constraints", "tracking": "bench_tracking"}
 
 
 def main(argv=None) -> int:
@@ -60,6 +63,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("constraints", help="model step with constraints none vs project, same states "
                                        "(options: benchmark constraints --help)", add_help=False)
+    sub.add_parser("tracking", help="live twin ms/step plain vs with 10 Hz observations "
+                                    "(options: benchmark tracking --help)", add_help=False)
     sub.add_parser("busy", help="idle vs one busy core, 1 thread vs torch's default (options: benchmark busy --help)",
                    add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
