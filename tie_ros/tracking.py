@@ -42,7 +42,6 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from tie_ros.neighbours import grid_neighbours
 from tie_ros.rigid import project_rigid
 
 PRIOR_MASS = 0.3     # zero-displacement prior in the smoothing, in units of one observed point's mass
@@ -122,61 +121,62 @@ def discrepancy(positions: np.ndarray, material: np.ndarray, obs: Observation) -
     return total / count if count else 0.0
 
 
-@njit(cache=True)
-def _spread(indptr, members, p, q, sigma):
-    """Each observed point q[j] spreads a unit of mass over its CSR row of particles
-    (Gaussian weights, normalised per point) -> (mass (n,), mass-weighted sum of the
-    points (n, 3), has-a-particle per point (m,))."""
-    n, m = p.shape[0], q.shape[0]
-    mass, pull, found = np.zeros(n), np.zeros((n, 3)), np.zeros(m, np.bool_)
-    for j in range(m):
-        total = 0.0
-        for e in range(indptr[j], indptr[j + 1]):
-            i = members[e]
-            d2 = (p[i, 0] - q[j, 0]) ** 2 + (p[i, 1] - q[j, 1]) ** 2 + (p[i, 2] - q[j, 2]) ** 2
-            total += np.exp(-0.5 * d2 / sigma ** 2)
-        if total <= 0.0:
-            continue
-        found[j] = True
-        for e in range(indptr[j], indptr[j + 1]):
-            i = members[e]
-            d2 = (p[i, 0] - q[j, 0]) ** 2 + (p[i, 1] - q[j, 1]) ** 2 + (p[i, 2] - q[j, 2]) ** 2
-            share = np.exp(-0.5 * d2 / sigma ** 2) / total
-            mass[i] += share
-            for a in range(3):
-                pull[i, a] += share * q[j, a]
+@njit(cache=True, nogil=True)
+def _kernel_sums(recv, src, values, weights, sigma, radius):
+    """For each receiver r: W[r] = sum of w(r, s) and V[r] = sum of w(r, s) values[s] over
+    the sources s within `radius`, w = weights[s] exp(-|r - s|^2 / 2 sigma^2). A cell list
+    of side `radius` over the sources; no pair list is built."""
+    n_recv, n_src = recv.shape[0], src.shape[0]
+    total, acc = np.zeros(n_recv), np.zeros((n_recv, values.shape[1]))
+    if n_src == 0 or n_recv == 0:
+        return total, acc
+    lo = np.empty(3)
+    dims = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = src[:, a].min()
+        dims[a] = int((src[:, a].max() - lo[a]) / radius) + 1
+    cell = np.empty(n_src, np.int64)
+    for s in range(n_src):
+        ix = int((src[s, 0] - lo[0]) / radius)
+        iy = int((src[s, 1] - lo[1]) / radius)
+        iz = int((src[s, 2] - lo[2]) / radius)
+        cell[s] = (ix * dims[1] + iy) * dims[2] + iz
+    order = np.argsort(cell)
+    starts = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
+    for s in range(n_src):
+        starts[cell[s] + 1] += 1
+    for c in range(1, starts.shape[0]):
+        starts[c] += starts[c - 1]
+    inv, r2 = -0.5 / sigma ** 2, radius ** 2
+    for r in range(n_recv):
+        cx = int(np.floor((recv[r, 0] - lo[0]) / radius))
+        cy = int(np.floor((recv[r, 1] - lo[1]) / radius))
+        cz = int(np.floor((recv[r, 2] - lo[2]) / radius))
+        for ix in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+            for iy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                for iz in range(max(cz - 1, 0), min(cz + 2, dims[2])):
+                    c = (ix * dims[1] + iy) * dims[2] + iz
+                    for e in range(starts[c], starts[c + 1]):
+                        s = order[e]
+                        d2 = (recv[r, 0] - src[s, 0]) ** 2 + (recv[r, 1] - src[s, 1]) ** 2 \
+                            + (recv[r, 2] - src[s, 2]) ** 2
+                        if d2 > r2:
+                            continue
+                        w = weights[s] * np.exp(inv * d2)
+                        total[r] += w
+                        for k in range(values.shape[1]):
+                            acc[r, k] += w * values[s, k]
+    return total, acc
+
+
+def _spread(p: np.ndarray, q: np.ndarray, sigma: float, radius: float):
+    """Each observed point q[j] spreads a unit of mass over the particles within
+    `radius` (Gaussian weights normalised per point) -> (mass (n,), mass-weighted sum
+    of the points (n, 3), has-a-particle per point (m,))."""
+    per_point, _ = _kernel_sums(q, p, q[:, :1], np.ones(len(p)), sigma, radius)
+    found = per_point > 0
+    mass, pull = _kernel_sums(p, q, q, np.where(found, 1.0 / np.maximum(per_point, 1e-300), 0.0), sigma, radius)
     return mass, pull, found
-
-
-@njit(cache=True)
-def _smooth(indptr, members, p, source, own, mass, sigma, prior):
-    """Each particle p[i]'s move: the mass- and distance-weighted mean of the moves `own`
-    of the source particles in its CSR row, with `prior` mass on no move."""
-    out = np.zeros((p.shape[0], 3))
-    for i in range(p.shape[0]):
-        total = prior
-        for e in range(indptr[i], indptr[i + 1]):
-            k = members[e]
-            d2 = (p[i, 0] - source[k, 0]) ** 2 + (p[i, 1] - source[k, 1]) ** 2 + (p[i, 2] - source[k, 2]) ** 2
-            w = np.exp(-0.5 * d2 / sigma ** 2) * mass[k]
-            total += w
-            for a in range(3):
-                out[i, a] += w * own[k, a]
-        for a in range(3):
-            out[i, a] /= total
-    return out
-
-
-def _rows(recv: np.ndarray, send: np.ndarray, radius: float, tree: cKDTree | None = None):
-    """CSR (indptr, members) of the `send` points within `radius` of each `recv` point."""
-    csr = grid_neighbours(recv, send, radius)
-    if csr is not None:
-        return csr
-    lists = (tree or cKDTree(send)).query_ball_point(recv, radius)
-    indptr = np.zeros(len(recv) + 1, np.int64)
-    indptr[1:] = np.cumsum([len(x) for x in lists])
-    members = np.fromiter((i for x in lists for i in x), np.int64, int(indptr[-1]))
-    return indptr, members
 
 
 def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float, sigma: float,
@@ -184,7 +184,7 @@ def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float,
     """One registration pass of particles p (n, 3) to observed points q (m, 3) at length
     scale sigma -> displacement (n, 3), zero where `movable` (n,) is False."""
     p, q, support = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64), KERNEL_REACH * sigma
-    mass, pull, found = _spread(*_rows(q, p, support), p, q, sigma)
+    mass, pull, found = _spread(p, q, sigma, support)
     lonely = np.flatnonzero(~found)
     if len(lonely) and config.reach_spacings > 0:
         distance, nearest = cKDTree(p).query(q[lonely], k=1, distance_upper_bound=config.reach_spacings * spacing)
@@ -197,15 +197,15 @@ def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float,
     # the observed region alone pulls (inward at its edges, where points lie on one side only;
     # measured against the particles within one spacing instead: 4.2x better M3SE on BoxBath
     # with 30 % of the points seen, not 9.2x)
-    pseudo = np.ascontiguousarray(p[movable])
-    mass0, pull0, _ = _spread(*_rows(pseudo, p, support), p, pseudo, sigma)
+    mass0, pull0, _ = _spread(p, np.ascontiguousarray(p[movable]), sigma, support)
     own -= np.where(mass0[held, None] > 0, pull0[held] / np.maximum(mass0[held, None], 1e-12) - p[held], 0.0)
-    source, rows = np.ascontiguousarray(p[held]), np.flatnonzero(movable)
+    # smooth over neighbouring particles, each weighted by its observed mass, with a prior of no move
     move = np.zeros_like(p)
+    rows = np.flatnonzero(movable)
     if len(held) and len(rows):
-        receivers = np.ascontiguousarray(p[rows])
-        move[rows] = _smooth(*_rows(receivers, source, support), receivers, source, own, mass[held], sigma,
-                             PRIOR_MASS)
+        weight, moved = _kernel_sums(np.ascontiguousarray(p[rows]), np.ascontiguousarray(p[held]),
+                                     np.ascontiguousarray(own), mass[held], sigma, support)
+        move[rows] = moved / (weight + PRIOR_MASS)[:, None]
     return move
 
 
