@@ -1,6 +1,7 @@
 """Pictures of rollouts and benchmark results (matplotlib, Agg backend, PNG/GIF)."""
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -138,6 +139,54 @@ def animation(path: Path, true: np.ndarray, pred: np.ndarray, material: np.ndarr
     return path
 
 
+def _mark_failure(ax, curve: np.ndarray, failure: int, colour: str, fallback: float) -> None:
+    t = min(failure, len(curve) - 1)
+    ax.plot([t], [max(curve[t] if math.isfinite(curve[t]) else fallback, 1e-12)], "x", color=colour, markersize=10,
+            mew=2)
+
+
+def error_vs_step(path: Path, title: str, series: list[dict], long_title: str | None = None,
+                  training_frames: int = 0) -> Path:
+    """Position M3SE per rollout step (log), one colour per model, an x where a rollout
+    failed. series: {label, runs: [(per-step M3SE from frame 0, failure step or None)],
+    long: one such pair or None}. Left panel: every model's runs; with `long_title` a
+    right panel of the long rollouts, the training episodes' length dashed."""
+    plt = _plt()
+    panels = 2 if long_title is not None else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 4.2), squeeze=False)
+    for k, s in enumerate(series):
+        colour = f"C{k % 10}"
+        for j, (curve, failure) in enumerate(s["runs"]):
+            curve = np.asarray(curve, dtype=np.float64)
+            axes[0, 0].plot(np.arange(1, len(curve)), np.maximum(curve[1:], 1e-12), color=colour, alpha=0.75, lw=1.2,
+                            label=s["label"] if j == 0 else None)
+            if failure is not None:
+                _mark_failure(axes[0, 0], curve, failure, colour, 1.0)
+        if s.get("long") is not None:
+            curve, failure = np.asarray(s["long"][0], dtype=np.float64), s["long"][1]
+            axes[0, 1].plot(np.arange(1, len(curve)), np.maximum(curve[1:], 1e-12), color=colour, lw=1.2,
+                            label=s["label"])
+            if failure is not None:
+                finite = np.isfinite(curve)
+                _mark_failure(axes[0, 1], curve, failure, colour, curve[finite].max() if finite.any() else 1.0)
+    axes[0, 0].set_title(title, fontsize=10)
+    if long_title is not None:
+        axes[0, 1].set_title(long_title, fontsize=10)
+        axes[0, 1].axvline(training_frames - 1, color="grey", ls="--", lw=1)
+        axes[0, 1].text(training_frames - 1, 1, " training length", fontsize=7, color="grey",
+                        transform=axes[0, 1].get_xaxis_transform(), va="top")
+    for ax in axes[0]:
+        ax.set_yscale("log")
+        ax.set_xlabel("rollout step")
+        ax.set_ylabel("position M3SE (m²)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 MARKERS = {"tiny": "v", "small": "o", "default": "s", "paper": "D", "shipped": "*"}
 
 
@@ -194,5 +243,47 @@ def cost_vs_interactions(path: Path, rows: list[dict]) -> Path:
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def tracking_snapshots(path: Path, true: np.ndarray, untracked: np.ndarray, tracked: np.ndarray,
+                       material: np.ndarray, episode, hidden_above_y: float | None, frames=None,
+                       title: str = "") -> Path:
+    """Truth, the untracked and the tracked rollout at three frames: side view (x-z) of
+    each, and a top view (x-y) of the tracked one with the hidden half shaded; the
+    rollouts coloured by each particle's position error on one scale."""
+    plt = _plt()
+    frames = frames or [len(true) // 3, 2 * len(true) // 3, len(true) - 1]
+    errors = {name: np.linalg.norm(np.nan_to_num(p[frames], nan=1e3) - true[frames], axis=-1)
+              for name, p in (("untracked", untracked), ("tracked", tracked))}
+    vmax = max(float(np.percentile(errors["untracked"], 99)), 1e-6)
+    n_walls = len(episode.container_walls)
+    rows = (("truth", true, 0, 2), ("no tracking", untracked, 0, 2), ("tracking", tracked, 0, 2),
+            ("tracking, top", tracked, 0, 1))
+    fig, axes = plt.subplots(len(rows), len(frames), figsize=(4.2 * len(frames) + 1.0, 3.1 * len(rows)), squeeze=False)
+    fig.subplots_adjust(left=0.06, right=0.88, top=0.9, bottom=0.05, hspace=0.4, wspace=0.3)
+    for col, t in enumerate(frames):
+        outline = _box_outlines(episode, t)
+        for row, (name, data, i, j) in enumerate(rows):
+            ax = axes[row, col]
+            lo, hi = _view_limits(true[frames], np.concatenate([untracked[frames], tracked[frames]]), outline, i, j)
+            _draw_boxes(ax, outline, i, j, n_walls)
+            if row == 0:
+                art = ax.scatter(data[t][:, i], data[t][:, j], c=material, cmap="tab10", vmin=0, vmax=9, s=3)
+            else:
+                error = errors["untracked" if row == 1 else "tracked"][col]
+                art = ax.scatter(data[t][:, i], data[t][:, j], c=error, cmap="viridis", vmin=0, vmax=vmax, s=3)
+                colour_bar = art
+            if j == 1 and hidden_above_y is not None:
+                ax.axhspan(hidden_above_y, hi[1], color="k", alpha=0.12, zorder=0)
+                ax.text(lo[0], hi[1], " hidden from the camera", fontsize=7, va="top")
+            ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), xlabel="x (m)", ylabel="yz"[j - 1] + " (m)",
+                   aspect="equal")
+            ax.set_title(f"{name}, frame {t}", fontsize=9)
+            ax.tick_params(labelsize=7)
+    fig.colorbar(colour_bar, cax=fig.add_axes([0.91, 0.3, 0.015, 0.4]), label="position error (m)")
+    fig.suptitle(title + "\ntruth coloured by material, rollouts by error; grey: walls", fontsize=10)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path

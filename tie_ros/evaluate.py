@@ -293,6 +293,19 @@ SUMMARY_KEYS = ["position_m3se", "velocity_m3se", "position_h1", "position_h10",
                 "outside_container_max", "inside_gripper_max", "ms_per_step_median"]
 
 
+def tracking_picture(folder: Path, model_name: str, source: EpisodeSource, untracked, tracked,
+                     observe: ObserveOptions) -> Path:
+    """folder/tracking_<model>_<episode>.png: truth, untracked and tracked rollouts."""
+    episode = source.episode
+    truth = episode.positions[: len(tracked)]
+    hidden = float(np.median(episode.positions[0][:, 1])) if observe.occlude else None
+    stem = f"{model_name}_{Path(source.name).name}".replace("/", "_")
+    seen = f"{observe.fraction:.0%} of the particles at {observe.rate_hz:g} Hz" + (", far half hidden" if hidden else "")
+    return charts.tracking_snapshots(folder / f"tracking_{stem}.png", truth, untracked, tracked,
+                                     episode.particle_material, episode, hidden,
+                                     title=f"{model_name} on {source.name}: tracking ({seen}) vs none")
+
+
 def model_names(paths: list[str]) -> list[str]:
     """File stems, with as many parent folders as it takes to tell repeated stems apart
     (runs/a/best.pt, runs/b/best.pt -> a/best, b/best)."""
@@ -396,7 +409,8 @@ def main(argv=None) -> int:
                         help="GEMM precision (default fp32, as trained; the node's default is auto: bf16 "
                              "on CPUs with AMX/AVX512-BF16)")
     parser.add_argument("--pictures", type=int, default=1,
-                        help="snapshot figures (truth vs prediction) for this many model/episode pairs (default 1)")
+                        help="snapshot figures (truth vs prediction) of the first this many episodes per model "
+                             "(default 1); with --observe, tracked vs untracked in one figure")
     parser.add_argument("--live", action="store_true",
                         help="replay bags over ROS 2 topics into a running predictor node instead of in-process")
     parser.add_argument("--constraints", choices=["none", "project"], default=None,
@@ -446,7 +460,7 @@ def main(argv=None) -> int:
     runs = [(payload, name + suffix, variant) for payload, name in zip(payloads, names) for suffix, variant in variants]
     for payload, model_name, variant in runs:
         parameters = sum(v.numel() for k, v in payload["state_dict"].items())
-        for source in tqdm(sources, desc=model_name, unit="episode", file=sys.stderr):
+        for index, source in enumerate(tqdm(sources, desc=model_name, unit="episode", file=sys.stderr)):
             try:
                 if args.live:
                     result, pred_p, pred_v = evaluate_live(payload, source, args.steps, args.device, args.precision,
@@ -461,11 +475,15 @@ def main(argv=None) -> int:
                 folder = args.save_rollouts / model_name if len(runs) > 1 else args.save_rollouts
                 save_rollout(folder, source.name, pred_p, pred_v, source.episode)
             rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
-            if len(pictures) < args.pictures and (model_name, source.name) not in pictures:
+            if index < args.pictures:
                 pictures[(model_name, source.name)] = pred_p
     args.output.mkdir(parents=True, exist_ok=True)
     for (model_name, episode_name), pred_p in pictures.items():
         source = next(s for s in sources if s.name == episode_name)
+        if model_name.endswith("+tracking") and (model_name[:-9], episode_name) in pictures:
+            tracking_picture(args.output, model_name[:-9], source, pictures[(model_name[:-9], episode_name)], pred_p,
+                             observe)
+            continue
         true_p = source.episode.positions[: len(pred_p)]
         stem = f"{model_name}_{Path(episode_name).name}".replace("/", "_")   # model names may hold folders
         charts.snapshots(args.output / f"snapshots_{stem}.png", true_p, pred_p,
@@ -474,7 +492,7 @@ def main(argv=None) -> int:
     write_outputs(args.output, rows)
     print((args.output / "summary.md").read_text(), end="")
     print(f"wrote {args.output}/: metrics.json, metrics.csv, summary.md, error_vs_step.png"
-          + (", snapshots_*.png" if pictures else "")
+          + (", snapshots_*.png" if pictures else "") + (", tracking_*.png" if pictures and args.observe else "")
           + (f"; rollouts in {args.save_rollouts}/" if args.save_rollouts is not None else ""))
     return 0
 
