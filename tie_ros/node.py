@@ -30,6 +30,7 @@ from tie_ros import ros_convert as rc
 from tie_ros.node_params import (DIAGNOSTICS_PERIOD_S, LOG_THROTTLE_S, NODE_NAME, PARAMETERS,  # noqa: F401
                                  PLAN_QUEUE_DEPTH, PREVIEW_QUEUE_DEPTH, RELOAD, USAGE, WORKER, LogThrottle,
                                  diagnostics_summary, tracking_config, validate_value)
+from tie_ros.previews import run_preview
 from tie_ros.twin import InputRejected, build_twin
 
 class StartupError(RuntimeError):
@@ -388,35 +389,26 @@ class PredictorNode(Node):
     @guarded
     def _on_plan(self, msg):
         twin, frame, with_vel = self.twin, self.p["frame_id"], self.p["publish_velocities"]
-        began = time.perf_counter()
-        start, steps = 0.0, 0
         try:
             stamp, points = rc.plan_to_points(msg, twin.gripper_names, frame)
-            start = stamp if stamp > 0 else twin.state.time
-
-            def on_state(_k, t_from_start, state):
-                self.preview_pub.publish(rc.state_to_cloud(state, frame, with_vel, stamp=start + t_from_start))
-
-            worker = self._worker if self._worker is not None and self._worker.ready() else None
-            lost = twin.events["preview_worker_lost"]
-            result = twin.preview(points, int(self.p["preview_max_steps"]), on_state, worker=worker)
-            if worker is not None and not worker.ready():
-                self._warn("preview_worker", f"preview worker {worker.state}; previews now run on a node thread",
-                           "error")
-            steps = len(result.states)
-            ran_in = "node thread" if worker is None else \
-                "worker" if twin.events["preview_worker_lost"] == lost else "worker, then node thread"
-            done = dict(ok=True, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
-                        rollout_ms=round(1000 * result.elapsed_s, 2), start_stamp=start,
-                        last_stamp=start + float(result.times_from_start[-1]), dt=twin.dt, ran_in=ran_in,
-                        reason="")
         except InputRejected as err:
             self._rejected(err, twin)
-            done = dict(ok=False, steps=steps, elapsed_ms=round(1000 * (time.perf_counter() - began), 2),
-                        start_stamp=start, reason=f"{err.reason}: {err}")
+            self.preview_done_pub.publish(String(data=rc.done_message(ok=False, steps=0, start_stamp=0.0,
+                                                                      reason=f"{err.reason}: {err}")))
+            return
+        worker = self._worker if self._worker is not None and self._worker.ready() else None
+        try:
+            done, refused = run_preview(twin, points, stamp if stamp > 0 else twin.state.time,
+                                        self.p["preview_max_steps"], worker,
+                                        lambda state, t: self.preview_pub.publish(
+                                            rc.state_to_cloud(state, frame, with_vel, stamp=t)))
         except Exception as err:  # noqa: BLE001
             self._warn("preview_error", f"preview failed: {type(err).__name__}: {err}", "error")
-            done = dict(ok=False, steps=steps, start_stamp=start, reason=f"error: {type(err).__name__}: {err}")
+            done, refused = dict(ok=False, steps=0, start_stamp=0.0, reason=f"error: {type(err).__name__}: {err}"), None
+        if refused is not None:
+            self._rejected(refused, twin)
+        if worker is not None and not worker.ready():
+            self._warn("preview_worker", f"preview worker {worker.state}; previews now run on a node thread", "error")
         self.preview_done_pub.publish(String(data=rc.done_message(**done)))
 
     # -------------------------------------------------------- diagnostics
