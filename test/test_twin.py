@@ -383,3 +383,15 @@ def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
     bad = PreviewWorker(payload["path"] + ".missing", scene_bag)
     assert not wait_ready(bad) and "not found" in bad.state.lower(), bad.state
     bad.close()
+
+
+def test_run_preview_gives_the_done_fields_and_refusals(twin):
+    from tie_ros.previews import run_preview
+    twin.tick(1.0)
+    clouds = []
+    done, refused = run_preview(twin, [PlanPoint(0.05, grippers_at(0.02))], 1.0, 100, None,
+                                lambda state, t: clouds.append(t))
+    assert refused is None and done["ok"] and done["steps"] == len(clouds) == 3 and done["ran_in"] == "node thread"
+    assert done["last_stamp"] == pytest.approx(clouds[-1]) and clouds[0] == pytest.approx(1.0 + DT)
+    done, refused = run_preview(twin, [], 1.0, 100, None, lambda state, t: None)
+    assert not done["ok"] and refused.reason == done["reason"].split(":")[0]
