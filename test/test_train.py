@@ -212,3 +212,21 @@ def test_cosine_schedule_warms_up_decays_to_min_lr_and_resumes(dataset, tmp_path
         run_train(dataset, tmp_path / "x", "schedule=cosine")
     with pytest.raises(ConfigError, match="plateau or cosine"):
         run_train(dataset, tmp_path / "y", "schedule=linear")
+
+
+def test_weight_average_is_validated_saved_and_resumed(dataset, tmp_path):
+    """ema_decay: the checkpoints hold the average (not the trained weights, which last.pt
+    keeps for resuming); a resume continues both exactly."""
+    run_train(dataset, tmp_path / "whole", "epochs=2", "ema_decay=0.9")
+    run_train(dataset, tmp_path / "split", "epochs=1", "ema_decay=0.9")
+    run_train(dataset, tmp_path / "split", "epochs=2", "ema_decay=0.9", f"resume={tmp_path / 'split' / 'last.pt'}")
+    whole, split = (checkpoint.load(tmp_path / run / "last.pt") for run in ("whole", "split"))
+    for key in ("state_dict", "trained_state_dict", "optimizer"):
+        assert_same_tensors(whole[key], split[key], key)
+    averaged, trained = whole["state_dict"], whole["trained_state_dict"]
+    assert any(not torch.equal(averaged[k], trained[k]) for k in averaged)
+    with pytest.raises(ConfigError, match="ema_decay"):
+        run_train(dataset, tmp_path / "bad", "ema_decay=1.0")
+    run_train(dataset, tmp_path / "plain", "epochs=1")
+    with pytest.raises(ConfigError, match="without ema_decay"):
+        run_train(dataset, tmp_path / "plain", "epochs=2", "ema_decay=0.9", f"resume={tmp_path / 'plain' / 'last.pt'}")

@@ -48,6 +48,7 @@ class TrainConfig:
     warmup_steps: int = 0             # cosine: steps of linear warm-up from lr/100
     min_lr: float = 1e-6              # cosine: the lr at max_steps
     grad_clip: float = 1.0            # gradient norm clip (0: off)
+    ema_decay: float = 0.0            # weight average per step (0.999; 0: off): validated, selected and saved
     valid_samples: int = 256          # validation frames per epoch (fixed subset)
     steps_per_epoch: int = 0          # 0: one pass over the training frames
     seed: int = 0                     # weights, data order and noise
@@ -287,6 +288,23 @@ def epoch_generators(seed: int, epoch: int, rank: int, world: int):
     return np.random.default_rng(order_seed), np.random.default_rng(rank_seeds[rank])
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights (Polyak averaging): a copy
+    whose parameters follow the trained ones with `decay` per step."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        import copy
+        self.decay = float(decay)
+        self.model = copy.deepcopy(model).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        for mine, theirs in zip(self.model.parameters(), model.parameters()):
+            mine.lerp_(theirs, 1.0 - self.decay)
+        for mine, theirs in zip(self.model.buffers(), model.buffers()):
+            mine.copy_(theirs)
+
+
 def train(cfg: TrainConfig) -> dict:
     from tqdm import tqdm
 
@@ -321,12 +339,20 @@ def train(cfg: TrainConfig) -> dict:
     ddp_model = dist.wrap(model)
     push = Pusher(model, train_set, stats, model_config, materials, cfg.physics, device) if cfg.pushforward_steps \
         else None
+    if not 0.0 <= cfg.ema_decay < 1.0:
+        raise ConfigError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
+    average = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
+    evaluated = average.model if average else model   # what validation sees and the checkpoints hold
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = make_scheduler(cfg, optimiser)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
     if cfg.resume:
         state = checkpoint.load(cfg.resume)
-        model.load_state_dict(state["state_dict"])
+        if average is not None and "trained_state_dict" not in state:
+            raise ConfigError(f"resume: {cfg.resume} was trained without ema_decay; resume it with ema_decay=0")
+        model.load_state_dict(state["trained_state_dict"] if average else state["state_dict"])
+        if average is not None:
+            average.model.load_state_dict(state["state_dict"])
         optimiser.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         epoch, step, best = state["epoch"], state["step"], state["best_valid"]
@@ -347,14 +373,16 @@ def train(cfg: TrainConfig) -> dict:
     budget_hit = False
 
     def save(name: str, valid_loss: float, train_loss: float, valid_rollout: float):
-        checkpoint.save(out / name, model=model, model_config=model_config, materials=materials,
+        checkpoint.save(out / name, model=evaluated, model_config=model_config, materials=materials,
                         domain=info.get("domain", ""), dt=info["dt"], radius=radius, spacing=info["spacing"],
                         stats=stats, physics=cfg.physics, train_config=cfg, data_summary=summary,
                         metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
                                  "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
                         extra={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
                                "epoch": epoch, "step": step, "best_valid": best, "best_rollout": best_rollout,
-                               "train_seconds": time.perf_counter() - started})
+                               "train_seconds": time.perf_counter() - started,
+                               # with averaging, the trained weights themselves (to resume from)
+                               **({"trained_state_dict": model.state_dict()} if average else {})})
 
     while epoch < cfg.epochs and not budget_hit:
         ddp_model.train()
@@ -374,6 +402,8 @@ def train(cfg: TrainConfig) -> dict:
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimiser.step()
+            if average is not None:
+                average.update(model)
             step += 1
             if cfg.schedule == "cosine":
                 scheduler.step()
@@ -387,10 +417,10 @@ def train(cfg: TrainConfig) -> dict:
         bar.close()
         ddp_model.eval()
         with torch.no_grad():
-            valid_losses = [float(batch_loss(model, valid_set, valid_indices[j:j + cfg.batch_size], stats,
+            valid_losses = [float(batch_loss(evaluated, valid_set, valid_indices[j:j + cfg.batch_size], stats,
                                              model_config, len(materials), device, None).item())
                             for j in range(0, len(valid_indices), cfg.batch_size)]
-            valid_rollout = (rollout_error(model, valid_set, stats, model_config, materials, cfg.physics,
+            valid_rollout = (rollout_error(evaluated, valid_set, stats, model_config, materials, cfg.physics,
                                            cfg.valid_rollout_steps, cfg.valid_rollouts)
                              if cfg.valid_rollouts and dist.main else math.nan)
         valid_loss = dist.mean(float(np.mean(valid_losses)))
