@@ -215,7 +215,8 @@ def write_bag(path: Path, positions, velocities, shapes, dt: float, start: float
     """A rosbag2 MCAP folder with the clouds, the shapes' poses and /clock (no scene info)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from tie_ros.bags import BAG_VERSION, CLOCK, FRAME_ID, POINTCLOUD2, POSEARRAY, _pose, _time, typestore
+    from tie_ros.bags.messages import (BAG_VERSION, CLOCK, FRAME_ID, POINTCLOUD2, POSEARRAY, pose_msg, time_msg,
+                                       typestore)
     from tie_ros.cloud import make_cloud
     ts = typestore()
     T = ts.types
@@ -228,10 +229,10 @@ def write_bag(path: Path, positions, velocities, shapes, dt: float, start: float
     conns = {t: writer.add_connection(t, m, typestore=ts) for t, m in topics}
     for k in range(len(positions)):
         ns = int(round((start + k * dt) * 1e9))
-        header = T["std_msgs/msg/Header"](stamp=_time(ns), frame_id=FRAME_ID)
-        writer.write(conns["/clock"], ns, ts.serialize_cdr(T[CLOCK](clock=_time(ns)), CLOCK))
+        header = T["std_msgs/msg/Header"](stamp=time_msg(ns), frame_id=FRAME_ID)
+        writer.write(conns["/clock"], ns, ts.serialize_cdr(T[CLOCK](clock=time_msg(ns)), CLOCK))
         if shapes.shape[1]:
-            msg = T[POSEARRAY](header=header, poses=[_pose(p) for p in shapes[k]])
+            msg = T[POSEARRAY](header=header, poses=[pose_msg(p) for p in shapes[k]])
             writer.write(conns["/gripper_poses"], ns, ts.serialize_cdr(msg, POSEARRAY))
         cloud = make_cloud(T[POINTCLOUD2], T["sensor_msgs/msg/PointField"], header, positions[k], velocities[k])
         writer.write(conns["/particles_gt"], ns, ts.serialize_cdr(cloud, POINTCLOUD2))
@@ -241,8 +242,8 @@ def write_bag(path: Path, positions, velocities, shapes, dt: float, start: float
 
 
 def estimate_spacing(points: np.ndarray) -> float:
-    from tie_ros.bags import _nn_spacing
-    return _nn_spacing(points.astype(np.float32))
+    from tie_ros.bags.assemble import nn_spacing
+    return nn_spacing(points.astype(np.float32))
 
 
 def scene_text(domain, dt, spacing, mats, walls, grippers, source) -> str:

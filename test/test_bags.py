@@ -312,15 +312,15 @@ def test_bad_data_length(tmp_path, episode):
 
 
 def test_crash_while_writing_leaves_no_bag(tmp_path, episode, monkeypatch):
-    import tie_ros.bags as bags_mod
-    real = bags_mod.episode_messages
+    import tie_ros.bags.writer as writer_mod
+    real = writer_mod.episode_messages
 
     def crashing(ep, topics):
         for i, item in enumerate(real(ep, topics)):
             if i == 7:
                 raise OSError(28, "No space left on device")
             yield item
-    monkeypatch.setattr(bags_mod, "episode_messages", crashing)
+    monkeypatch.setattr(writer_mod, "episode_messages", crashing)
     with pytest.raises(BagError, match="writing the bag failed.*No space left") as info:
         write_episode_bag(episode, tmp_path / "ep")
     assert "\n" not in str(info.value)
