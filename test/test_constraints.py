@@ -185,7 +185,7 @@ def count_leaks(frames, episode):
 
 def callers(payload, episode, tmp_path):
     """Each entry point's predicted frames for the episode (what it publishes or scores)."""
-    from tie_ros import evaluate, report, stability, train
+    from tie_ros import evaluate, report_jobs, stability, train
     from tie_ros.twin import PlanPoint, twin_from_episode
     out = {}
     source = evaluate.EpisodeSource("leaky", episode)
@@ -196,7 +196,7 @@ def callers(payload, episode, tmp_path):
     stepped = []
     real = sim.step
     sim.step = lambda *a: stepped.append(real(*a)) or stepped[-1]
-    report.one_step_m3se(sim, episode, episode.num_frames - 1, frames=5)
+    report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=5)
     out["report one-step"] = [s.positions for s in stepped]
     model, cfg = checkpoint.build(payload)
     sampler_sims = train.Pusher(model, _Sampler(episode), payload["stats"], cfg, episode.materials,

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from conftest import assert_picture, make_dataset
-from tie_ros import bench_scaling, benchmark, report, train
+from tie_ros import bench_scaling, benchmark, report, report_checkpoints, report_figures, report_text, train
 
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
         "steps_per_epoch=3", "valid_samples=8", "threads=1", "epochs=1"]
@@ -46,7 +46,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     for name in ("speed_vs_accuracy_rice_grip.png", "error_vs_step_rice_grip.png", "snapshots_rice_grip.png"):
         assert_picture(out / name)
     gif = Image.open(out / "rollout_rice_grip.gif")
-    assert gif.n_frames >= 2 and (out / "rollout_rice_grip.gif").stat().st_size < report.GIF_LIMIT_BYTES
+    assert gif.n_frames >= 2 and (out / "rollout_rice_grip.gif").stat().st_size < report_figures.GIF_LIMIT_BYTES
     data = json.loads((out / "results.json").read_text())
     kinds = {(r["kind"], r["checkpoint"]) for r in data["rows"]}
     assert ("test", "rice_grip_tie_plus_tiny") in kinds and ("stability", "rice_grip_gns_tiny") in kinds
@@ -54,45 +54,45 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     assert rows and all(r["frames"] == "5" for r in rows)        # --steps 4: frame 0 + 4 steps
     # every M3SE in Table 1 is one of the numbers in results.json (no hand-typed values)
     tie = [r for r in data["rows"] if r["kind"] == "test" and r["checkpoint"] == "rice_grip_tie_plus_tiny"]
-    assert report.sci(np.mean([r["position_m3se"] for r in tie])) in text
+    assert report_text.sci(np.mean([r["position_m3se"] for r in tie])) in text
 
 
 def test_discovery_prefers_rollout_selected_checkpoints(runs):
-    entries, notes = report.discover([runs / "runs"], shipped=False)
+    entries, notes = report_checkpoints.discover([runs / "runs"], shipped=False)
     assert {e.name for e in entries} == {"rice_grip_tie_plus_tiny", "rice_grip_gns_tiny"}
     for e in entries:
         run = runs / "runs" / e.name
         expected = "best_rollout.pt" if (run / "best_rollout.pt").is_file() else "best.pt"
         assert e.path.endswith(expected) and e.parameters > 0 and "steps x batch 2" in e.budget
     assert any("unfinished" in n for n in notes)
-    only_best, _ = report.discover([runs / "runs"], files=("best.pt",), shipped=False)
+    only_best, _ = report_checkpoints.discover([runs / "runs"], files=("best.pt",), shipped=False)
     assert all(e.path.endswith("best.pt") for e in only_best)
-    shipped = [e for e in report.discover([runs / "nothing"], shipped=True)[0]]
+    shipped = [e for e in report_checkpoints.discover([runs / "nothing"], shipped=True)[0]]
     assert all(e.size == "shipped" and e.label.endswith("(shipped)") for e in shipped)
 
 
 def test_run_names_and_generated_sentences():
-    assert report.parse_run_name("fluid_shake_tie_plus_small") == ("fluid_shake", "tie_plus", "small")
-    assert report.parse_run_name("fluid_shake_tie_small") == ("fluid_shake", "tie", "small")
-    assert report.parse_run_name("box_bath_gns") == ("box_bath", "gns", "")
-    assert report.parse_run_name("rice_grip_mystery") is None
+    assert report_checkpoints.parse_run_name("fluid_shake_tie_plus_small") == ("fluid_shake", "tie_plus", "small")
+    assert report_checkpoints.parse_run_name("fluid_shake_tie_small") == ("fluid_shake", "tie", "small")
+    assert report_checkpoints.parse_run_name("box_bath_gns") == ("box_bath", "gns", "")
+    assert report_checkpoints.parse_run_name("rice_grip_mystery") is None
 
     def summary(family, m3se, ms):
-        e = report.Entry("fluid_shake", family, "small", f"fluid_shake_{family}_small", "x.pt", 1000)
+        e = report_checkpoints.Entry("fluid_shake", family, "small", f"fluid_shake_{family}_small", "x.pt", 1000)
         rows = [{"position_m3se": v, "one_step_m3se": v / 100, "ms_per_step_median": ms, "failure_step": None}
                 for v in m3se]
-        return report.Summary(e, rows)
+        return report_text.Summary(e, rows)
 
     ours, gns = summary("tie_plus", [2e-3, 3e-3], 10.0), summary("gns", [1e-3, 1.2e-3], 20.0)
-    text = " ".join(report.loss_sentences("FluidShake", [ours, gns]))
+    text = " ".join(report_text.loss_sentences("FluidShake", [ours, gns]))
     assert "**TIE+ loses on rollout M3SE** (0.0025)" in text and "GNS (small) (0.0011" in text
     assert "TIE+ is the fastest per step" in text
     faster = summary("gns", [9e-3, 9.5e-3], 5.0)
-    text = " ".join(report.loss_sentences("FluidShake", [ours, faster]))
+    text = " ".join(report_text.loss_sentences("FluidShake", [ours, faster]))
     assert "TIE+ has the lowest rollout M3SE" in text and "**TIE+ is slower** (10.0 ms/step)" in text
-    assert "only TIE+ (TIE+ (small)) was evaluated" in report.loss_sentences("RiceGrip", [ours])[0]
+    assert "only TIE+ (TIE+ (small)) was evaluated" in report_text.loss_sentences("RiceGrip", [ours])[0]
     diverged = summary("tie_plus", [float("nan"), 1e-3], 10.0)   # a non-finite rollout ranks worst
-    assert "**TIE+ loses on rollout M3SE** (NaN)" in " ".join(report.loss_sentences("X", [diverged, gns]))
+    assert "**TIE+ loses on rollout M3SE** (NaN)" in " ".join(report_text.loss_sentences("X", [diverged, gns]))
 
 
 def test_bench_scaling_tiny(tmp_path):
@@ -122,7 +122,7 @@ def test_safe_rollout_equals_the_node_rollout(runs):
     from tie_ros import checkpoint, stability
     from tie_ros.bags import read_episode
     from tie_ros.rollout import rollout
-    ep, _ = read_episode(report.REPO / "bags" / "rice_grip")
+    ep, _ = read_episode(report_checkpoints.REPO / "bags" / "rice_grip")
     payload = checkpoint.load(runs / "runs" / "rice_grip_tie_plus_tiny" / "best.pt")
     a, va = rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, steps=5)
     b, vb, why = stability.safe_rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, 5)

@@ -25,10 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 def measure(payload: dict, episode, one_step_frames: int = 20) -> dict:
     """The numbers for one checkpoint on one episode."""
-    from tie_ros import checkpoint, evaluate, report
+    from tie_ros import checkpoint, evaluate, report_jobs
     from tie_ros.rollout import rollout
     sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, precision="fp32")
-    one_step = report.one_step_m3se(sim, episode, episode.num_frames - 1, frames=one_step_frames)
+    one_step = report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=one_step_frames)
     with np.errstate(all="ignore"):
         positions, _ = rollout(sim, episode)
     from tie_ros import metrics
