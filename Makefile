@@ -29,7 +29,7 @@ $(REQ_STAMP): requirements.txt
 install/.built: $(REQ_STAMP) $(SOURCES)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/colcon --log-base .cache/colcon_log build \
 		--base-paths . --build-base build --install-base install 2>&1 | tail -n 4
-	source install/setup.bash && $(BIN)/python -P -c "from tie_ros.models import kernels; kernels.warm_up()"  # numba cache for the installed copy
+	source install/setup.bash && $(BIN)/python -P -c "from tie_ros.models import kernel_warm_up; kernel_warm_up.warm_up()"  # numba cache for the installed copy
 	for exe in install/tie_ros/lib/tie_ros/*; do ln -sf "$(CURDIR)/$$exe" $(BIN)/; done  # on PATH once the venv is active
 	touch $@
 
