@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 from tie_ros import checkpoint  # noqa: E402
 from tie_ros.rollout import rollout  # noqa: E402
-from tie_ros.twin import episode_for_scene  # noqa: E402
+from tie_ros.twin_build import episode_for_scene  # noqa: E402
 
 STEPS = 30
 

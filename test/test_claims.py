@@ -58,7 +58,7 @@ def cpu_flags() -> set[str]:
 def test_precision_auto_is_bf16_exactly_on_cpus_with_native_bf16(tiny, scene):
     """Checked against the flags read here, not through torch: on this CPU, whichever
     branch it has; test below covers the other one."""
-    from tie_ros.twin import twin_from_episode
+    from tie_ros.twin_build import twin_from_episode
     native = bool(cpu_flags() & NATIVE_BF16_FLAGS)
     expected = "bf16" if native else "fp32"
     assert checkpoint.native_bf16() is native
@@ -87,7 +87,7 @@ def test_bf16_rollout_stays_close_to_fp32_on_a_shipped_bag():
     the rollout (they are in use) but not its error (docs/precision.md: within a few %)."""
     from tie_ros.metrics import m3se
     from tie_ros.rollout import rollout
-    from tie_ros.twin import episode_for_scene
+    from tie_ros.twin_build import episode_for_scene
     payload = checkpoint.load("fluid_fall_tie_plus")
     episode, _ = episode_for_scene("fluid_fall")
     pred, error = {}, {}
@@ -162,7 +162,7 @@ def test_checkpoint_format_errors_are_one_line_and_name_the_problem(kind, tiny, 
     assert re.search(expected, text), text
     assert target in text                               # which file (or name) it is about
     # the way the node and the tools load a model reports it the same way
-    from tie_ros.twin import build_twin
+    from tie_ros.twin_build import build_twin
     with pytest.raises(CheckpointError, match=expected):
         build_twin(target, scene_bag)
 

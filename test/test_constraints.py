@@ -186,7 +186,8 @@ def count_leaks(frames, episode):
 def callers(payload, episode, tmp_path):
     """Each entry point's predicted frames for the episode (what it publishes or scores)."""
     from tie_ros import evaluate, report_jobs, stability, train
-    from tie_ros.twin import PlanPoint, twin_from_episode
+    from tie_ros.twin import PlanPoint
+    from tie_ros.twin_build import twin_from_episode
     out = {}
     source = evaluate.EpisodeSource("leaky", episode)
     out["evaluate"] = evaluate.evaluate_offline(payload, source, None)[1]
@@ -238,7 +239,8 @@ def test_every_caller_steps_through_the_constraints(leaky, tmp_path):
 def test_the_preview_worker_steps_through_the_constraints(leaky, tmp_path):
     from tie_ros.bags import write_episode_bag
     from tie_ros.preview_worker import PreviewWorker
-    from tie_ros.twin import PlanPoint, twin_from_episode
+    from tie_ros.twin import PlanPoint
+    from tie_ros.twin_build import twin_from_episode
     payload, episode = leaky
     bag = write_episode_bag(episode, tmp_path / "leaky_bag")
     worker = PreviewWorker(payload["path"], str(bag), precision="fp32")

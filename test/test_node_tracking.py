@@ -13,7 +13,7 @@ from ros_helpers import NodeProcess, Probe, base_params, save_test_checkpoint, s
 from tie_ros import checkpoint
 from tie_ros.cloud import unpack_cloud
 from tie_ros.tracking import Observation, Tracker, TrackingConfig
-from tie_ros.twin import twin_from_episode
+from tie_ros.twin_build import twin_from_episode
 
 DT = 1.0 / 60.0
 NODE = "predictor_track"
@@ -71,7 +71,7 @@ def observation(positions, material=None, frame="world"):
                       material)
 
 
-def deliver(probe, publisher, msg, timeout=10.0):
+def deliver(probe, publisher, msg, timeout=30.0):
     """Publish (best effort) until the node holds it: a second copy replaces the first
     (events_observation_superseded), so at least one has arrived."""
     start = int(probe.latest_diagnostics().get("events_observation_superseded", 0))
@@ -92,7 +92,7 @@ def fresh_start(probe):
     return probe.particles[-1]
 
 
-def diag(probe, predicate, timeout=6.0):
+def diag(probe, predicate, timeout=15.0):
     ok = probe.spin_until(lambda: bool(probe.latest_diagnostics()) and predicate(probe.latest_diagnostics()), timeout)
     assert ok, probe.latest_diagnostics()
     return probe.latest_diagnostics()

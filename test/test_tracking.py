@@ -16,7 +16,8 @@ from tie_ros.evaluate import ObserveOptions, main as evaluate_main
 from tie_ros.scenes.common import box_walls
 from tie_ros.tracking import (Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
                               synthetic_observation, voxel_resample)
-from tie_ros.twin import InputRejected, twin_from_episode
+from tie_ros.twin import InputRejected
+from tie_ros.twin_build import twin_from_episode
 
 torch.set_num_threads(1)
 S = 0.025   # spacing

@@ -12,8 +12,9 @@ import torch
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint, small_scene
 from tie_ros import checkpoint
-from tie_ros.twin import (InputRejected, PlanPoint, PoseTrack, SceneError, Twin, build_twin, interpolate_poses,
-                          plan_schedule, slerp, twin_from_episode)
+from tie_ros.twin import Twin
+from tie_ros.twin_build import build_twin, twin_from_episode
+from tie_ros.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule, slerp
 
 DT = 1.0 / 60.0
 torch.set_num_threads(1)  # as the node's default torch_threads: 2 threads on a busy 2-core CPU are ~10x slower

@@ -48,7 +48,7 @@ def block_episode(template, n: int):
 def alone_rollout(bag: Path, checkpoint: str, precision: str = "auto"):
     """(simulator, start state) of the bag's scene, built in this process as the node
     builds its own: what rollout_alone_ms times."""
-    from tie_ros.twin import build_twin
+    from tie_ros.twin_build import build_twin
     twin = build_twin(checkpoint, str(bag), precision=precision)
     return twin.sim, twin.state
 
@@ -179,7 +179,7 @@ def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", templat
         seconds: float = 4.0, preview_steps: int = 100, params: dict | None = None,
         previews: int = 3) -> list[dict]:
     from tie_ros.bags import write_episode_bag
-    from tie_ros.twin import episode_for_scene
+    from tie_ros.twin_build import episode_for_scene
     template, _ = episode_for_scene(template_bag)
     folder = Path(tempfile.mkdtemp(prefix="tie_ros_bench_node_"))
     rows = []

@@ -19,7 +19,7 @@ def measure(checkpoint_name: str, bag: str, precision: str) -> dict:
     from tie_ros import checkpoint as ckpt
     from tie_ros.metrics import m3se
     from tie_ros.rollout import rollout, timed_rollout
-    from tie_ros.twin import episode_for_scene
+    from tie_ros.twin_build import episode_for_scene
     payload = ckpt.load(checkpoint_name)
     episode, _ = episode_for_scene(bag)
     sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision)

@@ -19,7 +19,7 @@ import torch
 
 from tie_ros import checkpoint
 from tie_ros.tracking import SyntheticCamera
-from tie_ros.twin import episode_for_scene, twin_from_episode
+from tie_ros.twin_build import episode_for_scene, twin_from_episode
 
 
 def run_twin(payload, episode, every: int | None, seed: int = 0) -> dict:

@@ -31,7 +31,8 @@ from tie_ros.node_params import (DIAGNOSTICS_PERIOD_S, LOG_THROTTLE_S, NODE_NAME
                                  PLAN_QUEUE_DEPTH, PREVIEW_QUEUE_DEPTH, RELOAD, USAGE, WORKER, LogThrottle,
                                  diagnostics_summary, tracking_config, validate_value)
 from tie_ros.previews import run_preview
-from tie_ros.twin import InputRejected, build_twin
+from tie_ros.twin import InputRejected
+from tie_ros.twin_build import build_twin
 
 class StartupError(RuntimeError):
     """Start-up problem reported as one line; the process exits non-zero."""

@@ -26,11 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tie_ros.twin_inputs import WorkerError  # noqa: F401 (callers catch it as preview_worker.WorkerError)
+
 STEP_TIMEOUT_S = 30.0    # longest wait for one step's answer before giving the worker up
-
-
-class WorkerError(RuntimeError):
-    """The worker is not usable (failed to start, died, or stopped answering)."""
 
 
 class PreviewWorker:
@@ -149,7 +147,7 @@ def _serve(conn: Connection, checkpoint: str, scene: str, device: str, precision
     import torch
     if threads > 0:
         torch.set_num_threads(threads)
-    from tie_ros.twin import build_twin
+    from tie_ros.twin_build import build_twin
     try:
         began = time.perf_counter()
         twin = build_twin(checkpoint, scene, device=device, precision=precision)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from tie_ros.twin import InputRejected
+from tie_ros.twin_inputs import InputRejected
 
 
 def run_preview(twin, points, start: float, max_steps: int, worker, publish) -> tuple[dict, InputRejected | None]:

@@ -145,7 +145,7 @@ def case_legend(r: dict) -> str:
                 f"{d.get('std_angle_deg')} deg about a random axis; truth = the clean bag")
     if r["case"] == "dropped_inputs":
         how = ("the last received pose is held" if d.get("policy") == "hold" else
-               "the predictor's input policy (tie_ros.twin.PoseTrack: interpolate, extrapolate up to 0.1 s, then hold)")
+               "the predictor's input policy (tie_ros.twin_inputs.PoseTrack: interpolate, extrapolate up to 0.1 s, then hold)")
         return (f"{100 * d.get('fraction', 0):g}% of the pose frames after frame 0 never arrive; {how}"
                 + ("; this domain's poses never change, so nothing is lost" if d.get("static") else ""))
     return r["case"]

@@ -1,6 +1,6 @@
 """ROS message <-> numpy for the predictor node (rclpy message classes; no node here).
 
-Everything that raises, raises :class:`tie_ros.twin.InputRejected` with a reason key,
+Everything that raises, raises :class:`tie_ros.twin_inputs.InputRejected` with a reason key,
 so the node reports malformed messages the same way as rejected values.
 
 Conventions
@@ -26,7 +26,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from tie_ros.cloud import CloudError, make_cloud, unpack_cloud
-from tie_ros.twin import CONTAINER_JOINT, InputRejected, PlanPoint
+from tie_ros.twin_inputs import CONTAINER_JOINT, InputRejected, PlanPoint
 
 
 def stamp_to_seconds(stamp) -> float:

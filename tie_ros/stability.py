@@ -23,7 +23,7 @@ Cases (``CASES``):
                    (default 1 mm per axis, 0.5 deg rotation about a random axis);
 - ``dropped_inputs`` a fraction (default 30 %) of the pose frames after frame 0 never
                    arrive; the twin holds the last received pose ("hold"), or follows the
-                   predictor node's own input policy ("node": tie_ros.twin.PoseTrack,
+                   predictor node's own input policy ("node": tie_ros.twin_inputs.PoseTrack,
                    interpolation, extrapolation up to max_extrapolation_s, then hold).
 
 Teacher-recorded cases are cached as bags under data/stability/ (with a case.json
@@ -139,9 +139,9 @@ def _poses_seen(stamps: np.ndarray, poses: np.ndarray, kept: np.ndarray, policy:
         return out
     if policy != "node":
         raise ValueError(f"unknown drop policy {policy!r} (hold | node)")
-    from tie_ros import twin
-    track = twin.PoseTrack("input")
-    timeout, extrapolation = twin.DEFAULT_INPUT_TIMEOUT_S, twin.DEFAULT_MAX_EXTRAPOLATION_S
+    from tie_ros import twin, twin_inputs
+    track = twin_inputs.PoseTrack("input")
+    timeout, extrapolation = twin.DEFAULT_INPUT_TIMEOUT_S, twin_inputs.DEFAULT_MAX_EXTRAPOLATION_S
     single = out.ndim == 2   # (T, 7) container vs (T, G, 7) grippers
     for t in range(len(out)):
         if kept[t]:
