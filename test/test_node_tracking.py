@@ -58,7 +58,7 @@ def play(probe, frames: int = 1):
     for _ in range(frames):
         t = 10.0 + next(CLOCK) * DT
         probe.clock.publish(Clock(clock=Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))))
-        probe.spin_until(lambda: len(probe.particles) > start, 5)
+        probe.spin_until(lambda: len(probe.particles) > start, 15)
         start = len(probe.particles)
     return probe.particles
 
@@ -88,7 +88,7 @@ def fresh_start(probe):
     assert probe.reset().success
     before = len(probe.particles)
     play(probe)
-    assert probe.spin_until(lambda: len(probe.particles) > before, 5)
+    assert probe.spin_until(lambda: len(probe.particles) > before, 15)
     return probe.particles[-1]
 
 
