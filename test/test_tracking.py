@@ -12,9 +12,9 @@ from conftest import make_episode
 from ros_helpers import save_test_checkpoint
 from tie_ros import checkpoint
 from tie_ros.episode import Material
-from tie_ros.evaluate import ObserveOptions, main as evaluate_main
+from tie_ros.evaluate import main as evaluate_main
 from tie_ros.scenes.common import box_walls
-from tie_ros.tracking import (Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
+from tie_ros.tracking import (ObserveOptions, Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
                               synthetic_observation, voxel_resample)
 from tie_ros.twin import InputRejected
 from tie_ros.twin_build import twin_from_episode

@@ -23,7 +23,7 @@ from tie_ros.constraints import SceneConstraints, container_inside
 from tie_ros.episode import Episode
 from tie_ros.live import LiveError
 from tie_ros.rollout import timed_rollout
-from tie_ros.tracking import SyntheticCamera, TrackedSteps, Tracker, TrackingConfig
+from tie_ros.tracking import ObserveOptions, SyntheticCamera, TrackedSteps, Tracker, TrackingConfig
 
 
 class EvaluationError(ValueError):
@@ -223,19 +223,6 @@ def save_rollout(folder: Path, name: str, pred_p, pred_v, episode: Episode) -> P
                         truth=episode.positions[: len(pred_p)].astype(np.float32),
                         materials=episode.particle_material.astype(np.int32))
     return path
-
-
-@dataclass
-class ObserveOptions:
-    """Synthetic observations of the truth for `--observe` (see tracking.SyntheticCamera)."""
-
-    rate_hz: float = 10.0
-    fraction: float = 0.3
-    noise_m: float = 0.002
-    occlude: bool = True
-
-    def every(self, dt: float) -> int:
-        return max(1, int(round(1.0 / (self.rate_hz * dt))))
 
 
 def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",

@@ -324,6 +324,19 @@ def synthetic_observation(truth: np.ndarray, material: np.ndarray, rng: np.rando
     return Observation(points, np.asarray(material)[keep].astype(np.int64), stamp)
 
 
+@dataclass
+class ObserveOptions:
+    """How evaluate --observe sees the truth: rate, fraction of the particles, noise, occlusion."""
+
+    rate_hz: float = 10.0
+    fraction: float = 0.3
+    noise_m: float = 0.002
+    occlude: bool = True
+
+    def every(self, dt: float) -> int:
+        return max(1, int(round(1.0 / (self.rate_hz * dt))))
+
+
 class SyntheticCamera:
     """Observations of an episode's true frames for offline evaluation: every `every`
     frames a fraction of the particles with noise; the half with y above the frame-0
