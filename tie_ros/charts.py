@@ -287,3 +287,27 @@ def tracking_snapshots(path: Path, true: np.ndarray, untracked: np.ndarray, trac
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def fluid_front(path: Path, rows: list[dict]) -> Path:
+    """The fluid's front and mean height over time, prediction against truth (BoxBath's dam break)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colours: dict[str, str] = {}
+    for r in (r for r in rows if "fluid_front_pred" in r):
+        first = r["model"] not in colours
+        colour = colours.setdefault(r["model"], f"C{len(colours) % 10}")
+        for ax, key in zip(axes, ("fluid_front", "fluid_height")):
+            ax.plot(r[f"{key}_pred"], color=colour, alpha=0.7, label=r["model"] if first else None)
+            ax.plot(r[f"{key}_true"], color="k", alpha=0.3, lw=1, label="truth" if first and not ax.lines[:-1]
+                    else None)
+    axes[0].set_ylabel("fluid front: largest distance from the -x inner wall (m)")
+    axes[1].set_ylabel("fluid mean height above the floor (m)")
+    for ax in axes:
+        ax.set_xlabel("frame")
+        ax.legend(fontsize=8)
+    fig.suptitle("Fluid front and height: prediction (colour) vs truth (grey), one line per episode")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -330,32 +330,7 @@ def write_outputs(out: Path, rows: list[dict]) -> None:
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     plot_error_curves(out / "error_vs_step.png", rows)
     if any("fluid_front_pred" in r for r in rows):
-        plot_fluid_front(out / "fluid_front.png", rows)
-
-
-def plot_fluid_front(path: Path, rows: list[dict]) -> None:
-    """The fluid's front and mean height over time, prediction against truth (BoxBath's dam break)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    colours: dict[str, str] = {}
-    for r in (r for r in rows if "fluid_front_pred" in r):
-        first = r["model"] not in colours
-        colour = colours.setdefault(r["model"], f"C{len(colours) % 10}")
-        for ax, key in zip(axes, ("fluid_front", "fluid_height")):
-            ax.plot(r[f"{key}_pred"], color=colour, alpha=0.7, label=r["model"] if first else None)
-            ax.plot(r[f"{key}_true"], color="k", alpha=0.3, lw=1, label="truth" if first and not ax.lines[:-1]
-                    else None)
-    axes[0].set_ylabel("fluid front: largest distance from the -x inner wall (m)")
-    axes[1].set_ylabel("fluid mean height above the floor (m)")
-    for ax in axes:
-        ax.set_xlabel("frame")
-        ax.legend(fontsize=8)
-    fig.suptitle("Fluid front and height: prediction (colour) vs truth (grey), one line per episode")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        charts.fluid_front(out / "fluid_front.png", rows)
 
 
 def plot_error_curves(path: Path, rows: list[dict]) -> None:
@@ -382,7 +357,7 @@ def plot_error_curves(path: Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="evaluate", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("inputs", nargs="+", help="bags (rosbag2 folders or .mcap), folders of bags, or datasets")
@@ -418,6 +393,51 @@ def main(argv=None) -> int:
                         help="observe the whole scene (default: the half with y above the frame-0 median is hidden)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: fast on a busy machine; 0 = torch's default)")
+    return parser
+
+
+def run_models(args, payloads, sources, variants):
+    """Every (checkpoint, variant) on every episode -> (rows, {(model, episode): positions}
+    of the first --pictures episodes per model); EvaluationError / LiveError stop it."""
+    rows, pictures = [], {}
+    names = model_names([p["path"] for p in payloads])
+    runs = [(payload, name + suffix, variant) for payload, name in zip(payloads, names) for suffix, variant in variants]
+    from tqdm import tqdm
+    for payload, model_name, variant in runs:
+        parameters = sum(v.numel() for k, v in payload["state_dict"].items())
+        for index, source in enumerate(tqdm(sources, desc=model_name, unit="episode", file=sys.stderr)):
+            if args.live:
+                result, pred_p, pred_v = evaluate_live(payload, source, args.steps, args.device, args.precision,
+                                                       args.constraints)
+            else:
+                result, pred_p, pred_v = evaluate_offline(payload, source, args.steps, args.device,
+                                                          args.precision, args.constraints, variant)
+            if args.save_rollouts is not None:
+                folder = args.save_rollouts / model_name if len(runs) > 1 else args.save_rollouts
+                save_rollout(folder, source.name, pred_p, pred_v, source.episode)
+            rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
+            if index < args.pictures:
+                pictures[(model_name, source.name)] = pred_p
+    return rows, pictures
+
+
+def draw_pictures(folder: Path, pictures: dict, sources, observe: ObserveOptions) -> None:
+    """Snapshots per (model, episode); a tracked rollout beside its untracked one in one figure."""
+    for (model_name, episode_name), pred_p in pictures.items():
+        source = next(s for s in sources if s.name == episode_name)
+        if model_name.endswith("+tracking") and (model_name[:-9], episode_name) in pictures:
+            tracking_picture(folder, model_name[:-9], source, pictures[(model_name[:-9], episode_name)], pred_p,
+                             observe)
+            continue
+        true_p = source.episode.positions[: len(pred_p)]
+        stem = f"{model_name}_{Path(episode_name).name}".replace("/", "_")   # model names may hold folders
+        charts.snapshots(folder / f"snapshots_{stem}.png", true_p, pred_p,
+                         source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction",
+                         episode=source.episode)
+
+
+def main(argv=None) -> int:
+    parser = make_parser()
     args = parser.parse_args(argv)
     if args.threads < 0:
         parser.error("--threads must be >= 0")
@@ -430,7 +450,6 @@ def main(argv=None) -> int:
     import torch
     if args.threads:
         torch.set_num_threads(args.threads)
-    from tqdm import tqdm
     try:
         payloads = [checkpoint.load(c) for c in args.checkpoint]
     except checkpoint.CheckpointError as err:
@@ -442,40 +461,13 @@ def main(argv=None) -> int:
     if not sources:
         print("evaluate: no episodes to evaluate", file=sys.stderr)
         return 2
-    rows, pictures = [], {}
-    names = model_names([p["path"] for p in payloads])
-    runs = [(payload, name + suffix, variant) for payload, name in zip(payloads, names) for suffix, variant in variants]
-    for payload, model_name, variant in runs:
-        parameters = sum(v.numel() for k, v in payload["state_dict"].items())
-        for index, source in enumerate(tqdm(sources, desc=model_name, unit="episode", file=sys.stderr)):
-            try:
-                if args.live:
-                    result, pred_p, pred_v = evaluate_live(payload, source, args.steps, args.device, args.precision,
-                                                           args.constraints)
-                else:
-                    result, pred_p, pred_v = evaluate_offline(payload, source, args.steps, args.device,
-                                                              args.precision, args.constraints, variant)
-            except (EvaluationError, LiveError) as err:
-                print(f"evaluate: {err}", file=sys.stderr)
-                return 2
-            if args.save_rollouts is not None:
-                folder = args.save_rollouts / model_name if len(runs) > 1 else args.save_rollouts
-                save_rollout(folder, source.name, pred_p, pred_v, source.episode)
-            rows.append({"model": model_name, "episode": source.name, "parameters": parameters, **result})
-            if index < args.pictures:
-                pictures[(model_name, source.name)] = pred_p
+    try:
+        rows, pictures = run_models(args, payloads, sources, variants)
+    except (EvaluationError, LiveError) as err:
+        print(f"evaluate: {err}", file=sys.stderr)
+        return 2
     args.output.mkdir(parents=True, exist_ok=True)
-    for (model_name, episode_name), pred_p in pictures.items():
-        source = next(s for s in sources if s.name == episode_name)
-        if model_name.endswith("+tracking") and (model_name[:-9], episode_name) in pictures:
-            tracking_picture(args.output, model_name[:-9], source, pictures[(model_name[:-9], episode_name)], pred_p,
-                             observe)
-            continue
-        true_p = source.episode.positions[: len(pred_p)]
-        stem = f"{model_name}_{Path(episode_name).name}".replace("/", "_")   # model names may hold folders
-        charts.snapshots(args.output / f"snapshots_{stem}.png", true_p, pred_p,
-                         source.episode.particle_material, title=f"{model_name} on {episode_name}: truth vs prediction",
-                         episode=source.episode)
+    draw_pictures(args.output, pictures, sources, observe)
     write_outputs(args.output, rows)
     print((args.output / "summary.md").read_text(), end="")
     print(f"wrote {args.output}/: metrics.json, metrics.csv, summary.md, error_vs_step.png"
