@@ -50,3 +50,19 @@ def test_diagnostics_summary_levels():
     assert diagnostics_summary({**ok, "stale_inputs": "gripper_poses"}, "", 0, "", 1.0)[0] == "warn"
     assert diagnostics_summary(ok, "", 2, "bad pose", 1.0) == ("warn", "2 input(s) rejected: bad pose")
     assert diagnostics_summary(ok, "", 0, "", 0.0) == ("warn", "waiting for /clock (use_sim_time)")
+
+
+def test_live_settings_are_applied_all_or_none(tmp_path):
+    from ros_helpers import save_test_checkpoint, small_scene
+    from tie_ros import checkpoint
+    from tie_ros.node_params import apply_live_settings
+    from tie_ros.twin_build import twin_from_episode
+    scene = small_scene(particles=20)
+    twin = twin_from_episode(checkpoint.load(save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.04)), scene)
+    defaults = {name: default for name, (default, _h, _r) in PARAMETERS.items()}
+    bad = {**defaults, "observed_material": "oil", "input_timeout_s": 2.0, "tracking_gain": 0.5}
+    assert apply_live_settings(bad, twin) == "observed_material 'oil' is not a material of the model (dough, water)"
+    assert twin.input_timeout_s == 0.5 and twin.tracker.config.gain == 1.0     # nothing applied
+    good = {**bad, "observed_material": "water"}
+    assert apply_live_settings(good, twin) is None
+    assert twin.input_timeout_s == 2.0 and twin.tracker.config.gain == 0.5

@@ -29,7 +29,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from tie_ros import ros_convert as rc
 from tie_ros.node_params import (DIAGNOSTICS_PERIOD_S, LOG_THROTTLE_S, NODE_NAME, PARAMETERS,  # noqa: F401
                                  PLAN_QUEUE_DEPTH, PREVIEW_QUEUE_DEPTH, RELOAD, USAGE, WORKER, LogThrottle,
-                                 diagnostics_summary, tracking_config, validate_value)
+                                 apply_live_settings, diagnostics_summary, validate_value)
 from tie_ros.previews import run_preview
 from tie_ros.twin import InputRejected
 from tie_ros.twin_build import build_twin
@@ -141,11 +141,10 @@ class PredictorNode(Node):
 
     def _build(self, p: dict):
         twin = build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
-                          input_timeout_s=p["input_timeout_s"], max_particles=p["max_particles"],
-                          max_lag_s=p["max_lag_s"], tracking=tracking_config(p))
-        if p["observed_material"] and p["observed_material"] not in twin.material_names:
-            raise ValueError(f"observed_material {p['observed_material']!r} is not a material of the model "
-                             f"({', '.join(twin.material_names)})")
+                          max_particles=p["max_particles"])   # a larger scene is refused here
+        reason = apply_live_settings(p, twin)
+        if reason:
+            raise ValueError(reason)
         return twin
 
     def _start_worker(self, p: dict):
@@ -201,16 +200,9 @@ class PredictorNode(Node):
                 return self._refuse(str(err))
             self.get_logger().info(f"twin reloaded: model {twin.model_name}, scene {twin.scene_name}, "
                                    f"{twin.num_particles} particles")
-        try:
-            twin.tracker.config = tracking_config(new)
-        except ValueError as err:
-            return self._refuse(str(err))
-        if new["observed_material"] and new["observed_material"] not in twin.material_names:
-            return self._refuse(f"observed_material {new['observed_material']!r} is not a material of the model "
-                                f"({', '.join(twin.material_names)})")
-        twin.input_timeout_s = float(new["input_timeout_s"])
-        twin.max_lag_s = float(new["max_lag_s"])
-        twin.max_particles = int(new["max_particles"])
+        reason = apply_live_settings(new, twin)
+        if reason:
+            return self._refuse(reason)
         if new["torch_threads"] != self.p["torch_threads"]:
             self._apply_torch_threads(new["torch_threads"])
         if new["rate_hz"] != self.p["rate_hz"]:

@@ -126,6 +126,23 @@ def tracking_config(p: dict) -> TrackingConfig:
 
 
 
+def apply_live_settings(p: dict, twin) -> str | None:
+    """Give `twin` the parameters it takes while running (input timeout, lag, particle
+    limit, tracking), all or none: -> the reason they are refused, or None."""
+    try:
+        tracking = tracking_config(p)
+    except ValueError as err:
+        return str(err)
+    if p["observed_material"] and p["observed_material"] not in twin.material_names:
+        return (f"observed_material {p['observed_material']!r} is not a material of the model "
+                f"({', '.join(twin.material_names)})")
+    twin.tracker.config = tracking
+    twin.input_timeout_s = float(p["input_timeout_s"])
+    twin.max_lag_s = float(p["max_lag_s"])
+    twin.max_particles = int(p["max_particles"])
+    return None
+
+
 class LogThrottle:
     """At most one line per key per `period` seconds, with the count suppressed since."""
 
