@@ -226,3 +226,13 @@ def test_evaluate_observe_writes_tracked_rows(scene, tmp_path):
     assert [r["model"] for r in rows] == ["t", "t+tracking"]
     assert rows[1]["tracking"]["observations"] == 2 and rows[1]["tracking"]["every_frames"] == 6
     assert "tracking" not in rows[0]
+
+
+def test_an_outlier_point_far_away_does_not_break_the_correction(sim, state):
+    """One stray point a kilometre off: no cell grid spans that (the KD-tree takes over)."""
+    truth = state.positions + [0.01, 0.0, 0.0]
+    obs = observed(truth, state.material, fraction=0.5)
+    obs = Observation(np.r_[obs.positions, [[1000.0, 0.0, 0.0]]], np.r_[obs.material, 0])
+    new, report = Tracker(TrackingConfig(reinit_after=0), S).correct(sim, state, obs)
+    assert np.isfinite(new.positions).all() and report.moved > 0
+    assert sim.violations(new)["outside_container"] == 0

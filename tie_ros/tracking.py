@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
+from tie_ros.neighbours import grid_neighbours
 from tie_ros.rigid import project_rigid
 
 PRIOR_MASS = 0.3     # zero-displacement prior in the smoothing, in units of one observed point's mass
@@ -122,51 +123,35 @@ def discrepancy(positions: np.ndarray, material: np.ndarray, obs: Observation) -
 
 
 @njit(cache=True, nogil=True)
-def _kernel_sums(recv, src, values, weights, sigma, radius):
+def _csr_sums(indptr, members, recv, src, values, weights, sigma):
     """For each receiver r: W[r] = sum of w(r, s) and V[r] = sum of w(r, s) values[s] over
-    the sources s within `radius`, w = weights[s] exp(-|r - s|^2 / 2 sigma^2). A cell list
-    of side `radius` over the sources; no pair list is built."""
-    n_recv, n_src = recv.shape[0], src.shape[0]
-    total, acc = np.zeros(n_recv), np.zeros((n_recv, values.shape[1]))
-    if n_src == 0 or n_recv == 0:
-        return total, acc
-    lo = np.empty(3)
-    dims = np.empty(3, np.int64)
-    for a in range(3):
-        lo[a] = src[:, a].min()
-        dims[a] = int((src[:, a].max() - lo[a]) / radius) + 1
-    cell = np.empty(n_src, np.int64)
-    for s in range(n_src):
-        ix = int((src[s, 0] - lo[0]) / radius)
-        iy = int((src[s, 1] - lo[1]) / radius)
-        iz = int((src[s, 2] - lo[2]) / radius)
-        cell[s] = (ix * dims[1] + iy) * dims[2] + iz
-    order = np.argsort(cell)
-    starts = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
-    for s in range(n_src):
-        starts[cell[s] + 1] += 1
-    for c in range(1, starts.shape[0]):
-        starts[c] += starts[c - 1]
-    inv, r2 = -0.5 / sigma ** 2, radius ** 2
-    for r in range(n_recv):
-        cx = int(np.floor((recv[r, 0] - lo[0]) / radius))
-        cy = int(np.floor((recv[r, 1] - lo[1]) / radius))
-        cz = int(np.floor((recv[r, 2] - lo[2]) / radius))
-        for ix in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-            for iy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                for iz in range(max(cz - 1, 0), min(cz + 2, dims[2])):
-                    c = (ix * dims[1] + iy) * dims[2] + iz
-                    for e in range(starts[c], starts[c + 1]):
-                        s = order[e]
-                        d2 = (recv[r, 0] - src[s, 0]) ** 2 + (recv[r, 1] - src[s, 1]) ** 2 \
-                            + (recv[r, 2] - src[s, 2]) ** 2
-                        if d2 > r2:
-                            continue
-                        w = weights[s] * np.exp(inv * d2)
-                        total[r] += w
-                        for k in range(values.shape[1]):
-                            acc[r, k] += w * values[s, k]
+    its CSR row of sources s, w = weights[s] exp(-|r - s|^2 / 2 sigma^2)."""
+    total, acc = np.zeros(recv.shape[0]), np.zeros((recv.shape[0], values.shape[1]))
+    inv = -0.5 / sigma ** 2
+    for r in range(recv.shape[0]):
+        for e in range(indptr[r], indptr[r + 1]):
+            s = members[e]
+            d2 = (recv[r, 0] - src[s, 0]) ** 2 + (recv[r, 1] - src[s, 1]) ** 2 + (recv[r, 2] - src[s, 2]) ** 2
+            w = weights[s] * np.exp(inv * d2)
+            total[r] += w
+            for k in range(values.shape[1]):
+                acc[r, k] += w * values[s, k]
     return total, acc
+
+
+def _kernel_sums(recv, src, values, weights, sigma, radius):
+    """(W, V) of _csr_sums over the sources within `radius` of each receiver, found by
+    the project's grid search (neighbours.grid_neighbours), or by a KD-tree where the
+    grid does not fit (an outlier point far from the rest)."""
+    if len(recv) == 0 or len(src) == 0:
+        return np.zeros(len(recv)), np.zeros((len(recv), values.shape[1]))
+    csr = grid_neighbours(recv, src, radius)
+    if csr is None:
+        rows = cKDTree(src).query_ball_point(recv, radius)
+        indptr = np.zeros(len(recv) + 1, np.int64)
+        indptr[1:] = np.cumsum([len(row) for row in rows])
+        csr = indptr, np.fromiter((s for row in rows for s in row), np.int64, int(indptr[-1]))
+    return _csr_sums(*csr, recv, src, np.ascontiguousarray(values), np.ascontiguousarray(weights, np.float64), sigma)
 
 
 def _spread(p: np.ndarray, q: np.ndarray, sigma: float, radius: float):

@@ -12,6 +12,7 @@ Scenes in a batch are concatenated, never padded.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import os
@@ -293,7 +294,6 @@ class WeightAverage:
     whose parameters follow the trained ones with `decay` per step."""
 
     def __init__(self, model: torch.nn.Module, decay: float):
-        import copy
         self.decay = float(decay)
         self.model = copy.deepcopy(model).requires_grad_(False)
 
