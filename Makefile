@@ -40,7 +40,7 @@ test: setup
 	$(BIN)/python -m pytest -n 2 test
 
 bench: setup
-	$(BIN)/python -m tie_ros.bench_models
+	$(BIN)/python -m tie_ros.tools.bench_models
 
 clean:
 	rm -rf build install .cache

@@ -9,12 +9,12 @@ HERE = Path(__file__).resolve().parent
 
 # name -> module with a main(); every one is also an `ros2 run tie_ros NAME` executable.
 EXECUTABLES = {
-    "record_scenes": "tie_ros.record",
-    "bag2data": "tie_ros.bag2data",
-    "predictor": "tie_ros.node",
-    "train": "tie_ros.train",
-    "evaluate": "tie_ros.evaluate",
-    "benchmark": "tie_ros.benchmark",
+    "record_scenes": "tie_ros.data.record",
+    "bag2data": "tie_ros.data.bag2data",
+    "predictor": "tie_ros.ros.node",
+    "train": "tie_ros.tools.train",
+    "evaluate": "tie_ros.tools.evaluate",
+    "benchmark": "tie_ros.tools.benchmark",
 }
 
 

@@ -215,9 +215,9 @@ def write_bag(path: Path, positions, velocities, shapes, dt: float, start: float
     """A rosbag2 MCAP folder with the clouds, the shapes' poses and /clock (no scene info)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from tie_ros.bags.messages import (BAG_VERSION, CLOCK, FRAME_ID, POINTCLOUD2, POSEARRAY, pose_msg, time_msg,
+    from tie_ros.data.bags.messages import (BAG_VERSION, CLOCK, FRAME_ID, POINTCLOUD2, POSEARRAY, pose_msg, time_msg,
                                        typestore)
-    from tie_ros.cloud import make_cloud
+    from tie_ros.core.cloud import make_cloud
     ts = typestore()
     T = ts.types
     work = path.parent / f".{path.name}.tmp-{os.getpid()}"
@@ -242,7 +242,7 @@ def write_bag(path: Path, positions, velocities, shapes, dt: float, start: float
 
 
 def estimate_spacing(points: np.ndarray) -> float:
-    from tie_ros.bags.assemble import nn_spacing
+    from tie_ros.data.bags.assemble import nn_spacing
     return nn_spacing(points.astype(np.float32))
 
 

@@ -20,7 +20,7 @@ train() {
   if [ "$v" = push ]; then extra="pushforward_steps=3"; fi
   local out=$RUNS/${d}_tie_plus_small_$v
   if [ -f "$out/last.pt" ]; then return 0; fi
-  $PY -m tie_ros.train --config config/models/tie_plus_small.yaml --data "data/$d" out="$out" \
+  $PY -m tie_ros.tools.train --config config/models/tie_plus_small.yaml --data "data/$d" out="$out" \
     max_minutes="$MINUTES" epochs=1000 steps_per_epoch=150 threads=1 valid_rollouts=4 \
     valid_rollout_steps=1000 $extra > "$RUNS/${d}_$v.log" 2>&1
 }
@@ -48,7 +48,7 @@ doc=docs/checkpoint_selection.md
       if [ "${j%%:*}" = "$d" ]; then args+=(-c "$RUNS/${d}_tie_plus_small_${j##*:}/best_rollout.pt"); fi
     done
     for split in valid test; do
-      $PY -m tie_ros.evaluate "${args[@]}" "data/$d" --split "$split" --pictures 0 \
+      $PY -m tie_ros.tools.evaluate "${args[@]}" "data/$d" --split "$split" --pictures 0 \
         -o "out/checkpoint_selection/${d}_$split" > /dev/null
       echo; echo "## $d, $split split"; echo
       sed -e "s#${d}_tie_plus_small_noise/best_rollout#full-length, noise#;

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
-from tie_ros import checkpoint  # noqa: E402
-from tie_ros.rollout import rollout  # noqa: E402
-from tie_ros.twin_build import episode_for_scene  # noqa: E402
+from tie_ros.sim import checkpoint  # noqa: E402
+from tie_ros.sim.rollout import rollout  # noqa: E402
+from tie_ros.runtime.twin_build import episode_for_scene  # noqa: E402
 
 STEPS = 30
 

@@ -4,11 +4,12 @@
     .venv/bin/python scripts/layout_report.py            # tie_ros/
     .venv/bin/python scripts/layout_report.py --max-lines 400 --max-function 60
 
-Prints three lists: cycles in the package's import graph (every import statement
+Prints four lists: cycles in the package's import graph (every import statement
 counts, the ones inside functions too, marked "lazy"), files over --max-lines lines
 and functions over --max-function lines (def line to last line, nested functions
 included in their parent; functions decorated with numba's njit / jit are kernels and
-skipped). A report only: the exit status is 0 whatever it finds.
+skipped), and imports that climb the layers (LAYERS: a module may import its own layer
+and those below it). A report only: the exit status is 0 whatever it finds.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 KERNEL_DECORATORS = {"njit", "jit"}
+# the data flow, bottom up: bag -> dataset -> model -> step/checkpoint -> twin -> node -> tools
+LAYERS = ("core", "data", "models", "sim", "runtime", "ros", "tools")
 
 
 @dataclass(frozen=True)
@@ -170,6 +173,23 @@ def cycle_lines(modules: dict[str, Path]) -> list[str]:
     return lines
 
 
+def layer_of(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 1 and parts[1] in LAYERS else None
+
+
+def upward_lines(modules: dict[str, Path]) -> list[str]:
+    """Imports from a module of a lower layer to one of a higher layer."""
+    lines = []
+    for m, p in modules.items():
+        for e in import_edges(m, p, modules):
+            low, high = layer_of(e.source), layer_of(e.target)
+            if low is not None and high is not None and high > low:
+                lines.append(f"  {e.source}:{e.line} ({LAYERS[low]}) imports {e.target} ({LAYERS[high]})"
+                             f"{' (lazy)' if e.lazy else ''}")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="layout_report", description=__doc__.split("\n\n")[0])
     parser.add_argument("root", nargs="?", type=Path, default=REPO / "tie_ros",
@@ -183,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     cycles = cycle_lines(modules)
     print(f"import cycles among {len(modules)} modules: {'none' if not cycles else ''}")
     print("\n".join(cycles)) if cycles else None
+    upward = upward_lines(modules)
+    print(f"imports that climb the layers {' < '.join(LAYERS)}: {'none' if not upward else ''}")
+    print("\n".join(upward)) if upward else None
     sizes = [(len(p.read_text().splitlines()), p) for p in modules.values()]
     big = sorted(((n, p) for n, p in sizes if n > args.max_lines), reverse=True)
     print(f"files over {args.max_lines} lines: {'none' if not big else ''}")

@@ -35,7 +35,7 @@ train_one() {  # domain variant
   if grep -qs '^trained' "$out.log"; then return 0; fi
   local resume=()
   [ -f "$out/last.pt" ] && resume=(resume="$out/last.pt")
-  nice -n "${NICE:-5}" .venv/bin/python -m tie_ros.train --config config/models/tie_plus_small.yaml --data "data/$d" \
+  nice -n "${NICE:-5}" .venv/bin/python -m tie_ros.tools.train --config config/models/tie_plus_small.yaml --data "data/$d" \
     out="$out" epochs=1000 steps_per_epoch=150 max_steps="$STEPS" threads=1 valid_rollouts=4 \
     valid_rollout_steps=1000 pushforward_steps="${PUSH[$d]}" "${extra[@]}" "${resume[@]}" >> "$out.log" 2>&1
 }

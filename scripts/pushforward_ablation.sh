@@ -13,7 +13,7 @@ mkdir -p runs_pushforward
 for d in $DOMAINS; do
   out=runs_pushforward/${d}_tie_plus_small
   [ -f "$out/last.pt" ] && continue
-  $PY -m tie_ros.train --config config/models/tie_plus_small.yaml --data "data/$d" out="$out" \
+  $PY -m tie_ros.tools.train --config config/models/tie_plus_small.yaml --data "data/$d" out="$out" \
     max_minutes="$MINUTES" epochs=1000 steps_per_epoch=150 threads=1 pushforward_steps=3 > "$out.log" 2>&1 &
 done
 wait
@@ -27,7 +27,7 @@ doc=docs/pushforward.md
   echo "(60-step validation rollouts). Full-length rollouts, position M3SE in m²."
   for d in $DOMAINS; do
     for split in valid test; do
-      $PY -m tie_ros.evaluate -c "runs/${d}_tie_plus_small/best_rollout.pt" \
+      $PY -m tie_ros.tools.evaluate -c "runs/${d}_tie_plus_small/best_rollout.pt" \
         -c "runs_pushforward/${d}_tie_plus_small/best_rollout.pt" "data/$d" --split "$split" \
         --pictures 0 -o "out/pushforward/${d}_$split" > /dev/null
       echo; echo "## $d, $split split"; echo

@@ -51,7 +51,7 @@ jobs_list() {  # one line per job: domain split first_seed count
 
 record_one() {  # domain split first_seed count
   mkdir -p "data/bags/$1/$2"
-  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.record "$1" -n "$4" --seed "$3" -o "data/bags/$1/$2" 2>&1 \
+  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.data.record "$1" -n "$4" --seed "$3" -o "data/bags/$1/$2" 2>&1 \
     | grep -v "exists, skipped" || true
 }
 export -f record_one
@@ -59,7 +59,7 @@ export -f record_one
 echo "record_datasets: $(date -Is) start (${domains[*]}; jobs ${JOBS:-2})" | tee -a "$log"
 jobs_list | grep -v ' 0$' | xargs -P "${JOBS:-2}" -L 1 bash -c 'record_one "$@"' _ >> "$log" 2>&1
 for d in "${domains[@]}"; do
-  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.bag2data "data/bags/$d" -o "data/$d" --force --split-by-folder \
+  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.data.bag2data "data/bags/$d" -o "data/$d" --force --split-by-folder \
     2>&1 | tee -a "$log" | tail -n 3
   for s in train valid test; do echo "$d $s: $(ls "data/bags/$d/$s" 2>/dev/null | wc -l) episodes"; done | tee -a "$log"
 done

@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 export WARP_CACHE_PATH="$PWD/.cache/warp"
 tmp=$(mktemp -d)
 record() {  # scene [frames]
-  .venv/bin/python -m tie_ros.record "$1" --seed 9000 -o "$tmp" ${2:+--frames "$2"}
+  .venv/bin/python -m tie_ros.data.record "$1" --seed 9000 -o "$tmp" ${2:+--frames "$2"}
   rm -rf "bags/$1" && mv "$tmp/$1_09000" "bags/$1"
 }
 for scene in rice_grip fluid_fall box_bath fluid_shake; do record "$scene"; done

@@ -33,7 +33,7 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1 TQDM_MININTERVAL=
 mkdir -p .cache
 log=.cache/train_at_scale_${domain}_$name.log
 echo "train_at_scale: $(date -Is) ${resume[*]:-start} $out" >> "$log"
-nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.train --config config/models/tie_plus_small.yaml --data "$data" \
+nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config config/models/tie_plus_small.yaml --data "$data" \
   ema_decay=0.999 schedule=cosine warmup_steps=500 max_steps=50000 min_lr=1e-6 epochs=1000 steps_per_epoch=500 \
   valid_rollouts=8 valid_rollout_steps=1000 threads=1 log_every=100 out="$out" "${extra[@]}" "${resume[@]}" "$@" \
   >> "$log" 2>&1

@@ -12,7 +12,7 @@ run() {  # domain config
   local out="runs/$1_$2"
   until [ -f "data/$1/dataset.json" ]; do sleep 20; done
   if [ -f "$out/last.pt" ]; then echo "skip $out (exists)"; return; fi
-  .venv/bin/python -m tie_ros.train --config "config/models/$2.yaml" --data "data/$1" out="$out" \
+  .venv/bin/python -m tie_ros.tools.train --config "config/models/$2.yaml" --data "data/$1" out="$out" \
     max_minutes="$MINUTES" epochs=1000 steps_per_epoch=150 threads=1 > "$out.log" 2>&1 || echo "FAILED $out"
   grep -a "^trained" "$out.log" || true
 }

@@ -16,7 +16,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tie_ros.episode import BoxShape, Episode, Material
+from tie_ros.core.episode import BoxShape, Episode, Material
 
 
 def make_episode(frames: int = 6, particles: int = 40, grippers: int = 2, seed: int = 0,
@@ -69,7 +69,7 @@ def episode():
 
 def episode_items(episode, topics=None):
     """The episode's messages as a mutable list of [topic, msgtype, log_ns, decoded msg]."""
-    from tie_ros.bags import TopicNames, episode_messages, typestore
+    from tie_ros.data.bags import TopicNames, episode_messages, typestore
     ts = typestore()
     return [[t, mt, ns, ts.deserialize_cdr(raw, mt)] for t, mt, ns, raw in
             episode_messages(episode, topics or TopicNames())]
@@ -78,7 +78,7 @@ def episode_items(episode, topics=None):
 def write_raw_bag(path, items, custom=None):
     """A rosbag2 folder (rosbags Writer) from [topic, msgtype, log_ns, msg] items, in list order."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from tie_ros.bags import typestore
+    from tie_ros.data.bags import typestore
     ts = typestore()
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     for key, value in (custom or {}).items():
@@ -99,7 +99,7 @@ def write_bare_mcap(path, items):
     import types
 
     from mcap_ros2.writer import Writer
-    from tie_ros.bags import typestore
+    from tie_ros.data.bags import typestore
     ts = typestore()
     with open(path, "wb") as f:
         writer = Writer(f)
@@ -118,8 +118,8 @@ def write_bare_mcap(path, items):
 
 def cloud_msg(ns, positions, velocities=None, material=None, frame_id="world"):
     """A rosbags PointCloud2 of our layout."""
-    from tie_ros.bags import typestore
-    from tie_ros.cloud import make_cloud
+    from tie_ros.data.bags import typestore
+    from tie_ros.core.cloud import make_cloud
     T = typestore().types
     header = T["std_msgs/msg/Header"](
         stamp=T["builtin_interfaces/msg/Time"](sec=int(ns) // 10**9, nanosec=int(ns) % 10**9), frame_id=frame_id)
@@ -129,8 +129,8 @@ def cloud_msg(ns, positions, velocities=None, material=None, frame_id="world"):
 
 def make_dataset(root) -> Path:
     """Four small synthetic episodes written as real bags and converted by bag2data."""
-    from tie_ros import bag2data
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data import bag2data
+    from tie_ros.data.bags import write_episode_bag
     root = Path(root)
     (root / "bags").mkdir()
     for i in range(4):

@@ -264,7 +264,7 @@ def save_test_checkpoint(path: Path, episode, seed: int = 0, **model_overrides) 
     import numpy as np
     import torch
 
-    from tie_ros import checkpoint
+    from tie_ros.sim import checkpoint
     from tie_ros.models import ModelConfig, build_model
 
     torch.manual_seed(seed)
@@ -286,7 +286,7 @@ def small_scene(particles: int = 100, frames: int = 6):
     """conftest's synthetic episode with a compact container (few kinematic samples), so
     a random-weight model steps in milliseconds."""
     from conftest import make_episode
-    from tie_ros.episode import BoxShape
+    from tie_ros.core.episode import BoxShape
 
     episode = make_episode(frames=frames, particles=particles, grippers=2)
     episode.container_walls = [BoxShape("floor", [0.15, 0.15, 0.01], [0.0, 0.0, -0.12, 0.0, 0.0, 0.0, 1.0])]
@@ -332,7 +332,7 @@ def probe():
 
 def scene_files_in(folder):
     """A 100-particle test scene in `folder`: (folder, episode, test checkpoint, scene bag)."""
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data.bags import write_episode_bag
     episode = small_scene(particles=100)
     ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
     return folder, episode, ckpt, write_episode_bag(episode, folder / "scene_bag")

@@ -1,6 +1,6 @@
 """Accuracy regression tests: every shipped checkpoint on its bundled bag stays within a
 stated band of the errors docs/shipped_accuracy.md reports for it (written by
-`python -m tie_ros.accuracy`), and no particle leaves the container or enters a gripper.
+`python -m tie_ros.tools.accuracy`), and no particle leaves the container or enters a gripper.
 The bands are tight enough that the usual ways to break inference fail them; the
 perturbation tests below show that they do."""
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tie_ros import accuracy
+from tie_ros.tools import accuracy
 
 REPO = Path(__file__).resolve().parents[1]
 REPORTED = json.loads((REPO / "docs" / "shipped_accuracy.json").read_text())

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from conftest import make_episode
 
-from tie_ros import bag2data
-from tie_ros.bags import write_episode_bag
-from tie_ros.dataset import FORMAT_VERSION, DatasetError, assign_splits, load_dataset
-from tie_ros.episode import Material
+from tie_ros.data import bag2data
+from tie_ros.data.bags import write_episode_bag
+from tie_ros.data.dataset import FORMAT_VERSION, DatasetError, assign_splits, load_dataset
+from tie_ros.core.episode import Material
 
 REPO = Path(__file__).resolve().parents[1]
 ARRAYS = ("positions", "velocities", "container_poses", "gripper_poses", "particle_material")
@@ -38,7 +38,7 @@ def leftovers(parent: Path):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "tie_ros.bag2data", *map(str, args)], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "tie_ros.data.bag2data", *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
 
 
@@ -184,7 +184,7 @@ def test_split_by_folder_keeps_the_users_splits(tmp_path):
 
 
 def test_interrupted_run_leaves_nothing(tmp_path, bags, monkeypatch):
-    from tie_ros import dataset as dataset_mod
+    from tie_ros.data import dataset as dataset_mod
     folder, _ = bags
     calls = []
     real = dataset_mod.save_episode

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from conftest import cloud_msg, episode_items, make_episode, write_bare_mcap, write_raw_bag
 
-from tie_ros.bags import (SCENE_INFO_KEY, BagError, ReadOptions, TopicNames, read_episode, typestore,
+from tie_ros.data.bags import (SCENE_INFO_KEY, BagError, ReadOptions, TopicNames, read_episode, typestore,
                           write_episode_bag)
-from tie_ros.episode import info_to_json
+from tie_ros.core.episode import info_to_json
 
 VENV_BIN = Path(sys.executable).parent
 ARRAYS = ("positions", "velocities", "container_poses", "gripper_poses", "particle_material")
@@ -312,7 +312,7 @@ def test_bad_data_length(tmp_path, episode):
 
 
 def test_crash_while_writing_leaves_no_bag(tmp_path, episode, monkeypatch):
-    import tie_ros.bags.writer as writer_mod
+    import tie_ros.data.bags.writer as writer_mod
     real = writer_mod.episode_messages
 
     def crashing(ep, topics):
@@ -328,7 +328,7 @@ def test_crash_while_writing_leaves_no_bag(tmp_path, episode, monkeypatch):
 
 
 def test_find_bags(tmp_path, episode):
-    from tie_ros.bags import find_bags
+    from tie_ros.data.bags import find_bags
     folder = tmp_path / "bags"
     folder.mkdir()
     a = write_episode_bag(episode, folder / "a")

@@ -5,8 +5,8 @@ import os
 
 from conftest import make_episode
 
-from tie_ros import bench_busy, benchmark
-from tie_ros.bags import write_episode_bag
+from tie_ros.tools import bench_busy, benchmark
+from tie_ros.data.bags import write_episode_bag
 
 
 def test_busy_benchmark_path(tmp_path, capsys):

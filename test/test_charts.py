@@ -3,7 +3,7 @@ import numpy as np
 from PIL import Image
 
 from conftest import assert_picture
-from tie_ros import charts
+from tie_ros.tools import charts
 
 
 def _rollout(frames=12, n=60):

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from ros_helpers import save_test_checkpoint, small_scene
-from tie_ros import checkpoint
-from tie_ros.checkpoint import CheckpointError
+from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import CheckpointError
 
 REPO = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -37,7 +37,7 @@ def tiny(tmp_path_factory, scene) -> Path:
 
 @pytest.fixture(scope="module")
 def scene_bag(tmp_path_factory, scene) -> str:
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data.bags import write_episode_bag
     return str(write_episode_bag(scene, tmp_path_factory.mktemp("claims_bag") / "scene_bag"))
 
 
@@ -58,7 +58,7 @@ def cpu_flags() -> set[str]:
 def test_precision_auto_is_bf16_exactly_on_cpus_with_native_bf16(tiny, scene):
     """Checked against the flags read here, not through torch: on this CPU, whichever
     branch it has; test below covers the other one."""
-    from tie_ros.twin_build import twin_from_episode
+    from tie_ros.runtime.twin_build import twin_from_episode
     native = bool(cpu_flags() & NATIVE_BF16_FLAGS)
     expected = "bf16" if native else "fp32"
     assert checkpoint.native_bf16() is native
@@ -85,9 +85,9 @@ def test_precision_auto_takes_both_branches(tiny, monkeypatch, native):
 def test_bf16_rollout_stays_close_to_fp32_on_a_shipped_bag():
     """Shipped fluid_fall model on the shipped fluid_fall bag, 60 steps: bf16 GEMMs change
     the rollout (they are in use) but not its error (docs/precision.md: within a few %)."""
-    from tie_ros.metrics import m3se
-    from tie_ros.rollout import rollout
-    from tie_ros.twin_build import episode_for_scene
+    from tie_ros.core.metrics import m3se
+    from tie_ros.sim.rollout import rollout
+    from tie_ros.runtime.twin_build import episode_for_scene
     payload = checkpoint.load("fluid_fall_tie_plus")
     episode, _ = episode_for_scene("fluid_fall")
     pred, error = {}, {}
@@ -162,7 +162,7 @@ def test_checkpoint_format_errors_are_one_line_and_name_the_problem(kind, tiny, 
     assert re.search(expected, text), text
     assert target in text                               # which file (or name) it is about
     # the way the node and the tools load a model reports it the same way
-    from tie_ros.twin_build import build_twin
+    from tie_ros.runtime.twin_build import build_twin
     with pytest.raises(CheckpointError, match=expected):
         build_twin(target, scene_bag)
 
@@ -170,7 +170,7 @@ def test_checkpoint_format_errors_are_one_line_and_name_the_problem(kind, tiny, 
 # ---------------------------------------------------------------- benchmarks
 
 def benchmark(*args: str, timeout: float = 300) -> str:
-    proc = subprocess.run([sys.executable, "-m", "tie_ros.benchmark", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "tie_ros.tools.benchmark", *args], capture_output=True, text=True,
                           cwd=REPO, timeout=timeout)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
@@ -182,7 +182,7 @@ def numbers(text: str) -> list[float]:
 
 
 def test_benchmark_models_runs_and_prints_the_models_side_by_side():
-    from tie_ros.bench_models import configs
+    from tie_ros.tools.bench_models import configs
     out = benchmark("models", "--", "--threads", "1", "--repeats", "1", "--particles", "64", "--memory-sizes", "",
                     "--no-dense")
     assert "scene: 64 particles" in out, out
@@ -196,7 +196,7 @@ def test_benchmark_models_runs_and_prints_the_models_side_by_side():
 def test_benchmark_models_memory_child_measures_a_forward(capsys):
     """What `benchmark models` runs in a fresh process per memory cell (it prints `err`
     there when that process fails, so the run above would not notice)."""
-    from tie_ros.bench_models import _peak_child
+    from tie_ros.tools.bench_models import _peak_child
     for name in ("TIE+ (D) bf16", "GNS-4-128"):
         _peak_child(name, 64, 0.1, 1)
         (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("PEAK")]
@@ -229,8 +229,8 @@ def bag_payloads(bag: Path) -> list[tuple[str, int, bytes]]:
 
 
 def test_record_scenes_same_seed_same_bytes_other_seed_other_bag(tmp_path):
-    from tie_ros import record
-    from tie_ros.bags import read_episode
+    from tie_ros.data import record
+    from tie_ros.data.bags import read_episode
     assert record.main(["fluid_fall", "--frames", "3", "-n", "2", "--seed", "0", "-o", str(tmp_path / "a")]) == 0
     assert record.main(["fluid_fall", "--frames", "3", "--seed", "0", "-o", str(tmp_path / "b")]) == 0
     first, other, again = (tmp_path / "a" / "fluid_fall_00000", tmp_path / "a" / "fluid_fall_00001",

@@ -6,7 +6,7 @@ import types
 import numpy as np
 import pytest
 
-from tie_ros.cloud import (FLOAT32, FLOAT64, UINT8, UINT16, UINT32, CloudError, FieldSpec, make_cloud,
+from tie_ros.core.cloud import (FLOAT32, FLOAT64, UINT8, UINT16, UINT32, CloudError, FieldSpec, make_cloud,
                            pack_cloud_bytes, unpack_cloud)
 
 

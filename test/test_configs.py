@@ -1,9 +1,9 @@
 """Config dataclasses: overrides converted to the key's type and checked, every key listed."""
 import pytest
 
-from tie_ros import train
-from tie_ros.configs import ConfigError, describe, from_dict, parse_overrides
-from tie_ros.rollout import PhysicsConfig
+from tie_ros.tools import train
+from tie_ros.core.configs import ConfigError, describe, from_dict, parse_overrides
+from tie_ros.sim.rollout import PhysicsConfig
 
 
 def load(*overrides):

@@ -1,4 +1,4 @@
-"""Hard geometric constraints, leak counts and boundary features (tie_ros.constraints),
+"""Hard geometric constraints, leak counts and boundary features (tie_ros.core.constraints),
 and the one step function every caller goes through (rollout.Simulator.step)."""
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import torch
 
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint
-from tie_ros import checkpoint
-from tie_ros.constraints import SceneConstraints, container_inside
-from tie_ros.episode import BoxShape
-from tie_ros.rollout import PhysicsConfig, Simulator, TwinState
-from tie_ros.scenes.common import box_walls
+from tie_ros.sim import checkpoint
+from tie_ros.core.constraints import SceneConstraints, container_inside
+from tie_ros.core.episode import BoxShape
+from tie_ros.sim.rollout import PhysicsConfig, Simulator, TwinState
+from tie_ros.data.scenes.common import box_walls
 
 torch.set_num_threads(1)
 S = 0.025            # spacing
@@ -139,7 +139,7 @@ def test_surface_samples_are_dense_enough_for_the_radius():
     """Every point within R - (half the sample diagonal) of a face has a surface sample
     within R: with samples at most one spacing apart, up to 0.041 m for S = 0.025 and
     R = 0.045, well beyond the 0.5 S margin where constrained particles sit."""
-    from tie_ros.kinematics import sample_box_surface
+    from tie_ros.core.kinematics import sample_box_surface
     samples = sample_box_surface([0.2, 0.1, 0.15], S)
     rng = np.random.default_rng(0)
     reach = math.sqrt(0.045 ** 2 - (S * math.sqrt(2) / 2) ** 2)
@@ -185,9 +185,9 @@ def count_leaks(frames, episode):
 
 def callers(payload, episode, tmp_path):
     """Each entry point's predicted frames for the episode (what it publishes or scores)."""
-    from tie_ros import evaluate, report_jobs, stability, train
-    from tie_ros.twin import PlanPoint
-    from tie_ros.twin_build import twin_from_episode
+    from tie_ros.tools import evaluate, report_jobs, stability, train
+    from tie_ros.runtime.twin import PlanPoint
+    from tie_ros.runtime.twin_build import twin_from_episode
     out = {}
     source = evaluate.EpisodeSource("leaky", episode)
     out["evaluate"] = evaluate.evaluate_offline(payload, source, None)[1]
@@ -202,7 +202,7 @@ def callers(payload, episode, tmp_path):
     model, cfg = checkpoint.build(payload)
     sampler_sims = train.Pusher(model, _Sampler(episode), payload["stats"], cfg, episode.materials,
                                 checkpoint.physics(payload), "cpu")
-    from tie_ros.rollout import state_from_episode
+    from tie_ros.sim.rollout import state_from_episode
     out["train pushforward"] = [sampler_sims(0, state_from_episode(episode, 0, cfg.history), 0, 8).positions]
     twin = twin_from_episode(payload, episode, scene_name="leaky", model_name="leaky")
     live = []
@@ -237,10 +237,10 @@ def test_every_caller_steps_through_the_constraints(leaky, tmp_path):
 
 
 def test_the_preview_worker_steps_through_the_constraints(leaky, tmp_path):
-    from tie_ros.bags import write_episode_bag
-    from tie_ros.preview_worker import PreviewWorker
-    from tie_ros.twin import PlanPoint
-    from tie_ros.twin_build import twin_from_episode
+    from tie_ros.data.bags import write_episode_bag
+    from tie_ros.runtime.preview_worker import PreviewWorker
+    from tie_ros.runtime.twin import PlanPoint
+    from tie_ros.runtime.twin_build import twin_from_episode
     payload, episode = leaky
     bag = write_episode_bag(episode, tmp_path / "leaky_bag")
     worker = PreviewWorker(payload["path"], str(bag), precision="fp32")

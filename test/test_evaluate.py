@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from tie_ros import evaluate
-from tie_ros.bags import read_episode
+from tie_ros.tools import evaluate
+from tie_ros.data.bags import read_episode
 
 BAG = "bags/box_bath"
 

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tie_ros.dataset import load_dataset
+from tie_ros.data.dataset import load_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "flex_to_bags.py"
@@ -85,7 +85,7 @@ def test_recipe_end_to_end(flex_root, tmp_path):
     assert sorted(p.name for p in (bags / "train").iterdir()) == ["boxbath_0", "boxbath_1"]
     scene = bags / "scene.yaml"
     data = tmp_path / "data"
-    proc = run("-m", "tie_ros.bag2data", bags, "--split-by-folder", "--scene", scene, "-o", data, "--no-progress")
+    proc = run("-m", "tie_ros.data.bag2data", bags, "--split-by-folder", "--scene", scene, "-o", data, "--no-progress")
     assert proc.returncode == 0, proc.stderr
     ds = load_dataset(data)
     assert [(m.name, m.kind) for m in ds.materials] == [("water", "fluid"), ("rigid", "rigid")]
@@ -101,17 +101,17 @@ def test_recipe_end_to_end(flex_root, tmp_path):
     assert floor.offset[2] + floor.half_extents[2] == pytest.approx(0.0, abs=1e-9)
     assert ep.positions[..., 2].min() > 0
     # the shipped BoxBath checkpoint: the materials match now, the spacing does not, with numbers
-    proc = run("-m", "tie_ros.evaluate", "-c", "box_bath_tie_plus", data, "--split", "test", "-o", tmp_path / "e0",
+    proc = run("-m", "tie_ros.tools.evaluate", "-c", "box_bath_tie_plus", data, "--split", "test", "-o", tmp_path / "e0",
                "--pictures", "0")
     assert proc.returncode == 2
     assert "particle spacing 0.05 m is 2x checkpoint box_bath_tie_plus.pt's 0.025 m" in proc.stderr
     # train a few steps on it, evaluate the result
-    proc = run("-m", "tie_ros.train", "--config", "config/models/tie_plus_small.yaml", "--data", data,
+    proc = run("-m", "tie_ros.tools.train", "--config", "config/models/tie_plus_small.yaml", "--data", data,
                f"out={tmp_path / 'runs' / 'flex'}", "max_steps=3", "epochs=1", "valid_rollouts=1",
                "valid_rollout_steps=5", "model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=16")
     assert proc.returncode == 0, proc.stderr
     ckpt = tmp_path / "runs" / "flex" / "last.pt"
-    proc = run("-m", "tie_ros.evaluate", "-c", ckpt, data, "--split", "test", "-o", tmp_path / "eval",
+    proc = run("-m", "tie_ros.tools.evaluate", "-c", ckpt, data, "--split", "test", "-o", tmp_path / "eval",
                "--pictures", "0")
     assert proc.returncode == 0, proc.stderr
     row, = json.loads((tmp_path / "eval" / "metrics.json").read_text())
@@ -139,7 +139,7 @@ def test_shape_domains(tmp_path):
         out = tmp_path / f"bags_{domain}"
         assert module.main([str(tmp_path / domain), "--domain", domain, "-o", str(out)]) == 0
         data = tmp_path / f"data_{domain}"
-        from tie_ros import bag2data
+        from tie_ros.data import bag2data
         assert bag2data.main([str(out), "--scene", str(out / "scene.yaml"), "-o", str(data), "--no-progress"]) == 0
         ep = load_dataset(data).episode(f"{domain.lower()}_0")
         assert ep.num_particles == n and ep.gripper_poses.shape == (4, shapes, 7)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tie_ros.kinematics import (compose, invert, quat_to_matrix, rigid_point_velocities,
+from tie_ros.core.kinematics import (compose, invert, quat_to_matrix, rigid_point_velocities,
                                 sample_box_surface, transform_points)
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from tie_ros import metrics
+from tie_ros.core import metrics
 
 
 def test_m3se_by_hand_two_materials():
@@ -154,6 +154,6 @@ def test_failure_error_threshold(threshold, fails):
 
 
 def test_evaluate_names_checkpoints_apart_when_their_files_share_a_name():
-    from tie_ros.evaluate import model_names
+    from tie_ros.tools.evaluate import model_names
     assert model_names(["runs/a/best.pt", "runs/b/best.pt", "x/rice.pt"]) == ["a/best", "b/best", "rice"]
     assert model_names(["runs/a/best.pt", "pf/a/best.pt"]) == ["runs/a/best", "pf/a/best"]

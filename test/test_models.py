@@ -7,7 +7,7 @@ import torch
 from tie_ros.models import (ABSTRACT, KINEMATIC, ModelConfig, SceneInput, build_model,
                             count_parameters, denormalise, make_batch, normalise_target)
 from tie_ros.models.common import implicit_attention, segment_softmax
-from tie_ros.neighbours import dense_mask
+from tie_ros.core.neighbours import dense_mask
 
 torch.set_num_threads(1)  # small tensors; robust when the CPU is shared
 S = 0.05          # particle spacing

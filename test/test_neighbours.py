@@ -3,7 +3,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from tie_ros.neighbours import (dense_mask, edges_to_mask, radius_graph, radius_graph_batched,
+from tie_ros.core.neighbours import (dense_mask, edges_to_mask, radius_graph, radius_graph_batched,
                                 radius_graph_bipartite)
 
 
@@ -70,7 +70,7 @@ def test_bipartite():
 def test_grid_search_equals_kd_tree(monkeypatch):
     """The cell-grid search gives exactly the KD-tree's sorted edge lists: duplicate
     points, receivers outside the senders' box, exact-radius distances."""
-    import tie_ros.neighbours as nb
+    import tie_ros.core.neighbours as nb
     rng = np.random.default_rng(7)
     p = rng.random((400, 3)) * [1.0, 0.5, 0.3]
     p[10] = p[11]                               # a duplicate point
@@ -95,9 +95,9 @@ def test_grid_search_equals_kd_tree(monkeypatch):
 def test_kinematic_near_edges_equal_the_bipartite_search():
     """The particle <- kinematic edges kinematic_near hands make_batch (so it skips its own
     search) are exactly radius_graph_bipartite's over the tokens it kept."""
-    from tie_ros.episode import BoxShape
+    from tie_ros.core.episode import BoxShape
     from tie_ros.models import ModelConfig, SceneInput, make_batch
-    from tie_ros.rollout import KinematicGeometry, TwinState, kinematic_near
+    from tie_ros.sim.rollout import KinematicGeometry, TwinState, kinematic_near
     rng = np.random.default_rng(4)
     geometry = KinematicGeometry.from_shapes([BoxShape("floor", [0.3, 0.3, 0.01])],
                                              [BoxShape("finger", [0.02, 0.02, 0.05])], 0.02)

@@ -13,8 +13,8 @@ import pytest
 
 from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F401 (probe: a fixture)
                          save_test_checkpoint, scene_files_in, write_params)
-from tie_ros.cloud import unpack_cloud
-from tie_ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
+from tie_ros.core.cloud import unpack_cloud
+from tie_ros.ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
 
 DT = 1.0 / 60.0
 MAX_LAG_S = PARAMETERS["max_lag_s"][0]   # the node's default (base_params keeps it)
@@ -44,7 +44,7 @@ def gripper_msg(probe, poses, stamp=None, frame="world"):
 def cloud_msg(positions, material=None, velocities=None, stamp=None):
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
-    from tie_ros.cloud import make_cloud
+    from tie_ros.core.cloud import make_cloud
     header = Header(frame_id="world")
     if stamp is not None:
         header.stamp = stamp
@@ -223,7 +223,7 @@ def test_plans_roll_out_in_order_and_a_full_queue_refuses(predictor, probe):
     process is held (SIGSTOP) while the plans arrive, so the first plan stays running and
     what waits does not depend on how fast previews run."""
     wait_diag(probe, lambda v: v.get("preview_worker") == "ready", timeout=60)
-    (worker,) = predictor.children("tie_ros.preview_worker")
+    (worker,) = predictor.children("tie_ros.runtime.preview_worker")
     g0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
     before = len(probe.done)
 
@@ -284,7 +284,7 @@ def test_parameter_validation(predictor, probe, scene_files):
 
 def test_checkpoint_for_other_materials_is_refused(predictor, probe, scene_files, tmp_path):
     import copy
-    from tie_ros.episode import Material
+    from tie_ros.core.episode import Material
     episode = scene_files[1]
     other = copy.deepcopy(episode)
     other.materials = [Material("dough", "plastic"), Material("honey", "fluid")]

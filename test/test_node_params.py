@@ -1,10 +1,10 @@
-"""The node's rclpy-free interface (tie_ros.node_params): config/predictor.yaml states every
+"""The node's rclpy-free interface (tie_ros.ros.node_params): config/predictor.yaml states every
 parameter at its default; validation, log throttling and the diagnostics summary."""
 from pathlib import Path
 
 import yaml
 
-from tie_ros.node_params import PARAMETERS, USAGE, LogThrottle, diagnostics_summary, tracking_config, validate_value
+from tie_ros.ros.node_params import PARAMETERS, USAGE, LogThrottle, diagnostics_summary, tracking_config, validate_value
 
 YAML = Path(__file__).resolve().parent.parent / "config" / "predictor.yaml"
 
@@ -54,9 +54,9 @@ def test_diagnostics_summary_levels():
 
 def test_live_settings_are_applied_all_or_none(tmp_path):
     from ros_helpers import save_test_checkpoint, small_scene
-    from tie_ros import checkpoint
-    from tie_ros.node_params import apply_live_settings
-    from tie_ros.twin_build import twin_from_episode
+    from tie_ros.sim import checkpoint
+    from tie_ros.ros.node_params import apply_live_settings
+    from tie_ros.runtime.twin_build import twin_from_episode
     scene = small_scene(particles=20)
     twin = twin_from_episode(checkpoint.load(save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.04)), scene)
     defaults = {name: default for name, (default, _h, _r) in PARAMETERS.items()}

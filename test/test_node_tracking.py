@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from ros_helpers import NodeProcess, Probe, base_params, save_test_checkpoint, scene_files_in, write_params
-from tie_ros import checkpoint
-from tie_ros.cloud import unpack_cloud
-from tie_ros.tracking import Observation, Tracker, TrackingConfig
-from tie_ros.twin_build import twin_from_episode
+from tie_ros.sim import checkpoint
+from tie_ros.core.cloud import unpack_cloud
+from tie_ros.sim.tracking import Observation, Tracker, TrackingConfig
+from tie_ros.runtime.twin_build import twin_from_episode
 
 DT = 1.0 / 60.0
 NODE = "predictor_track"
@@ -66,7 +66,7 @@ def play(probe, frames: int = 1):
 def observation(positions, material=None, frame="world"):
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
-    from tie_ros.cloud import make_cloud
+    from tie_ros.core.cloud import make_cloud
     return make_cloud(PointCloud2, PointField, Header(frame_id=frame), np.asarray(positions, np.float32), None,
                       material)
 

@@ -21,7 +21,7 @@ from ros_helpers import (NodeProcess, base_params, plan_msg, probe,  # noqa: F40
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 1.0 / 60.0
-MARKER = "tie_ros.preview_worker"
+MARKER = "tie_ros.runtime.preview_worker"
 
 
 # ---------------------------------------------------------------- processes
@@ -69,7 +69,7 @@ def scene_files(tmp_path_factory):
 
 PARENT = """
 import sys, time
-from tie_ros.preview_worker import PreviewWorker
+from tie_ros.runtime.preview_worker import PreviewWorker
 checkpoint, scene, wait = sys.argv[1:]
 worker = PreviewWorker(checkpoint, scene, precision="fp32", torch_threads=1)
 print("worker", worker._proc.pid, flush=True)
@@ -143,7 +143,7 @@ def find_worker(node: NodeProcess, timeout: float = 60.0) -> int:
 
 def run_preview(probe, msg, steps: int):
     """Publish a plan; -> (its done summary, the positions of its `steps` preview clouds)."""
-    from tie_ros.cloud import unpack_cloud
+    from tie_ros.core.cloud import unpack_cloud
     done_before, clouds_before = len(probe.done), len(probe.preview)
     probe.plan.publish(msg)
     assert probe.spin_until(lambda: len(probe.done) > done_before, 60), "no ~/preview/done"

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 
 from ros_helpers import NodeProcess, Probe, claim_domain_id
-from tie_ros import checkpoint
-from tie_ros.bags import read_episode
-from tie_ros.cloud import unpack_cloud
-from tie_ros.evaluate import EpisodeSource, evaluate_offline, evaluate_live
+from tie_ros.sim import checkpoint
+from tie_ros.data.bags import read_episode
+from tie_ros.core.cloud import unpack_cloud
+from tie_ros.tools.evaluate import EpisodeSource, evaluate_offline, evaluate_live
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_BAG = REPO / "bags" / "rice_grip"
@@ -56,7 +56,7 @@ def test_offline_and_live_replay_agree_on_a_shipped_bag():
 def test_node_benchmark_measures_every_preview_against_real_time():
     # the benchmark's own path end to end (real predictor process over DDS), small and short
     claim_domain_id()
-    from tie_ros import bench_node
+    from tie_ros.tools import bench_node
     rows = bench_node.run([64], seconds=1.0, preview_steps=20, previews=2)
     (row,) = rows
     assert row["achieved_rate_hz"] > 0 and row["latency_ms_median"] > 0

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tie_ros import bag2data, record, scenes
-from tie_ros.bags import read_episode
-from tie_ros.dataset import load_dataset
+from tie_ros.data import bag2data, record, scenes
+from tie_ros.data.bags import read_episode
+from tie_ros.data.dataset import load_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = sorted(p for p in (REPO / "bags").iterdir() if (p / "metadata.yaml").is_file())

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from conftest import assert_picture, make_dataset
-from tie_ros import bench_scaling, benchmark, report, report_checkpoints, report_figures, report_text, train
+from tie_ros.tools import bench_scaling, benchmark, report, report_checkpoints, report_figures, report_text, train
 
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
         "steps_per_epoch=3", "valid_samples=8", "threads=1", "epochs=1"]
@@ -34,7 +34,7 @@ def test_report_on_a_tiny_run(runs, tmp_path):
                         "--cases", "variant,pose_noise,dropped_inputs", "--no-shipped"])
     assert code == 0
     text = (out / "RESULTS.md").read_text()
-    assert text.startswith("# Results") and "python -m tie_ros.report --out" in text
+    assert text.startswith("# Results") and "python -m tie_ros.tools.report --out" in text
     for heading in ("Table 1", "Table 2", "Table 3", "Table 4", "Checkpoints and training budgets"):
         assert f"## {heading}" in text, heading
     assert "TIE+ (tiny)" in text and "GNS (tiny)" in text
@@ -119,9 +119,10 @@ def test_bench_scaling_tiny(tmp_path):
 
 def test_safe_rollout_equals_the_node_rollout(runs):
     """The suite's stepping loop is rollout.rollout's (same Simulator.step) while finite."""
-    from tie_ros import checkpoint, stability
-    from tie_ros.bags import read_episode
-    from tie_ros.rollout import rollout
+    from tie_ros.sim import checkpoint
+    from tie_ros.tools import stability
+    from tie_ros.data.bags import read_episode
+    from tie_ros.sim.rollout import rollout
     ep, _ = read_episode(report_checkpoints.REPO / "bags" / "rice_grip")
     payload = checkpoint.load(runs / "runs" / "rice_grip_tie_plus_tiny" / "best.pt")
     a, va = rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, steps=5)

@@ -10,13 +10,15 @@ import pytest
 import yaml
 from conftest import episode_items, make_episode, write_raw_bag
 
-from tie_ros import bag2data, checkpoint, evaluate
-from tie_ros.bags import BagError, ReadOptions, read_episode, typestore
-from tie_ros.cloud import make_cloud
-from tie_ros.dataset import load_dataset
-from tie_ros.episode import Material
-from tie_ros.kinematics import quat_multiply, transform_points
-from tie_ros.scene_file import (TEMPLATE, SceneError, convert_poses, convert_vectors, load_scene_file, parse_scene,
+from tie_ros.data import bag2data
+from tie_ros.sim import checkpoint
+from tie_ros.tools import evaluate
+from tie_ros.data.bags import BagError, ReadOptions, read_episode, typestore
+from tie_ros.core.cloud import make_cloud
+from tie_ros.data.dataset import load_dataset
+from tie_ros.core.episode import Material
+from tie_ros.core.kinematics import quat_multiply, transform_points
+from tie_ros.data.scene_file import (TEMPLATE, SceneError, convert_poses, convert_vectors, load_scene_file, parse_scene,
                                 scene_from_text)
 
 MM = 0.001   # the foreign recorder writes millimetres, y up

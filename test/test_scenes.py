@@ -1,4 +1,4 @@
-"""Teacher simulator (tie_ros.scenes): real newton SolverImplicitMPM runs on the CPU,
+"""Teacher simulator (tie_ros.data.scenes): real newton SolverImplicitMPM runs on the CPU,
 kept short (a few frames) so the file stays within a few minutes on 2 cores."""
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tie_ros.configs import ConfigError
-from tie_ros.episode import info_to_json
-from tie_ros.scenes import load_scene, scene_names, simulate
-from tie_ros.scenes import box_bath, fluid_fall, fluid_shake, rice_grip
+from tie_ros.core.configs import ConfigError
+from tie_ros.core.episode import info_to_json
+from tie_ros.data.scenes import load_scene, scene_names, simulate
+from tie_ros.data.scenes import box_bath, fluid_fall, fluid_shake, rice_grip
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = ["fluid_fall", "fluid_shake", "rice_grip", "box_bath"]
@@ -57,7 +57,7 @@ def test_unknown_keys_rejected():
 
 
 def test_import_is_cheap():
-    code = "import sys, tie_ros.scenes; print('warp' in sys.modules, 'newton' in sys.modules)"
+    code = "import sys, tie_ros.data.scenes; print('warp' in sys.modules, 'newton' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import make_episode
-from tie_ros import stability
-from tie_ros.rollout import TwinState
-from tie_ros.scenes import fluid_shake, load_scene, rice_grip
+from tie_ros.tools import stability
+from tie_ros.sim.rollout import TwinState
+from tie_ros.data.scenes import fluid_shake, load_scene, rice_grip
 
 
 def _angle(q0, q1):
@@ -140,7 +140,7 @@ class _Exploding:
     def set_rest_shapes(self, state):
         pass
 
-    from tie_ros.rollout import Simulator
+    from tie_ros.sim.rollout import Simulator
     material_names = ["dough", "water"]            # conftest's episode
     unroll = Simulator.unroll                      # the real rollout loop around this step
     initial_state, material_index = Simulator.initial_state, Simulator.material_index

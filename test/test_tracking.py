@@ -1,4 +1,4 @@
-"""Tracking observed clouds (tie_ros.tracking): plain logic on a real Simulator (a
+"""Tracking observed clouds (tie_ros.sim.tracking): plain logic on a real Simulator (a
 random-weight TIE+ model through checkpoint.save/load) in a closed box."""
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ import torch
 
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint
-from tie_ros import checkpoint
-from tie_ros.episode import Material
-from tie_ros.evaluate import main as evaluate_main
-from tie_ros.scenes.common import box_walls
-from tie_ros.tracking import (ObserveOptions, Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
+from tie_ros.sim import checkpoint
+from tie_ros.core.episode import Material
+from tie_ros.tools.evaluate import main as evaluate_main
+from tie_ros.data.scenes.common import box_walls
+from tie_ros.sim.tracking import (ObserveOptions, Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
                               synthetic_observation, voxel_resample)
-from tie_ros.twin import InputRejected
-from tie_ros.twin_build import twin_from_episode
+from tie_ros.runtime.twin import InputRejected
+from tie_ros.runtime.twin_build import twin_from_episode
 
 torch.set_num_threads(1)
 S = 0.025   # spacing
@@ -212,7 +212,7 @@ def test_initial_state_from_a_dense_sensor_cloud_is_voxelised(scene, tmp_path):
 
 
 def test_evaluate_observe_writes_tracked_rows(scene, tmp_path):
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data.bags import write_episode_bag
     bag = tmp_path / "bag"
     longer = dataclasses.replace(scene, positions=np.repeat(scene.positions[:1], 13, 0),
                                  velocities=np.zeros((13, *scene.positions.shape[1:]), np.float32),

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from conftest import make_dataset
-from tie_ros import checkpoint, train
-from tie_ros.configs import ConfigError
+from tie_ros.sim import checkpoint
+from tie_ros.tools import train
+from tie_ros.core.configs import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
@@ -115,7 +116,7 @@ def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
         checkpoint.load(broken)
     with pytest.raises(checkpoint.CheckpointError, match="not found"):
         checkpoint.load(tmp_path / "missing.pt")
-    result = subprocess.run([sys.executable, "-m", "tie_ros.train", "--data", str(dataset), "bogus=1"],
+    result = subprocess.run([sys.executable, "-m", "tie_ros.tools.train", "--data", str(dataset), "bogus=1"],
                             capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 2 and "unknown config key 'bogus'" in result.stderr
     assert "Traceback" not in result.stderr
@@ -129,7 +130,7 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", train.CHECK_ENV: str(check)}
     result = subprocess.run(   # --standalone: the rendezvous takes a free port itself
         [str(torchrun), "--standalone", "--nproc-per-node", "2",
-         "-m", "tie_ros.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
+         "-m", "tie_ros.tools.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
         capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     payload = checkpoint.load(tmp_path / "ddp" / "last.pt")
@@ -146,7 +147,7 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
 def test_targets_are_normalised_to_unit_scale(dataset):
     """The acceleration target (velocity change per frame) must be normalised with
     statistics in the same units: on the training frames its std is about 1."""
-    from tie_ros.dataset import load_dataset
+    from tie_ros.data.dataset import load_dataset
     data = load_dataset(dataset)
     cfg = train.load_config(None, str(dataset), TINY)
     stats = train.model_stats(data.stats, data.info["dt"])
@@ -163,7 +164,7 @@ def test_targets_are_normalised_to_unit_scale(dataset):
 def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
     """Pushed samples start from the model's rollout of the earlier frames (not the true
     state) and their target steers back onto the true next frame."""
-    from tie_ros.dataset import load_dataset
+    from tie_ros.data.dataset import load_dataset
     from tie_ros.models import build_model
     data = load_dataset(dataset)
     cfg = train.load_config(None, str(dataset), TINY)

@@ -11,10 +11,10 @@ import torch
 
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint, small_scene
-from tie_ros import checkpoint
-from tie_ros.twin import Twin
-from tie_ros.twin_build import build_twin, twin_from_episode
-from tie_ros.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule, slerp
+from tie_ros.sim import checkpoint
+from tie_ros.runtime.twin import Twin
+from tie_ros.runtime.twin_build import build_twin, twin_from_episode
+from tie_ros.runtime.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule, slerp
 
 DT = 1.0 / 60.0
 torch.set_num_threads(1)  # as the node's default torch_threads: 2 threads on a busy 2-core CPU are ~10x slower
@@ -307,7 +307,7 @@ def test_preview_does_not_disturb_the_twin(twin):
 # ---------------------------------------------------------------- building from checkpoint + scene
 
 def test_build_twin_from_bag_and_mismatches(tmp_path, payload, scene):
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data.bags import write_episode_bag
     bag = write_episode_bag(scene, tmp_path / "scene_bag")
     twin = build_twin(payload["path"], str(bag))
     assert twin.num_particles == 100 and twin.gripper_names == ["finger_0", "finger_1"]
@@ -326,7 +326,7 @@ def test_build_twin_from_bag_and_mismatches(tmp_path, payload, scene):
 
 @pytest.fixture(scope="module")
 def scene_bag(tmp_path_factory, scene):
-    from tie_ros.bags import write_episode_bag
+    from tie_ros.data.bags import write_episode_bag
     return str(write_episode_bag(scene, tmp_path_factory.mktemp("bag") / "scene_bag"))
 
 
@@ -339,7 +339,7 @@ def wait_ready(worker, seconds=60.0):
 
 
 def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
-    from tie_ros.preview_worker import PreviewWorker
+    from tie_ros.runtime.preview_worker import PreviewWorker
     twin = build_twin(payload["path"], scene_bag, precision="fp32")
     worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
     try:
@@ -364,7 +364,7 @@ def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
 
 
 def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
-    from tie_ros.preview_worker import PreviewWorker
+    from tie_ros.runtime.preview_worker import PreviewWorker
     twin = build_twin(payload["path"], scene_bag, precision="fp32")
     worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
     assert wait_ready(worker), worker.state
@@ -387,7 +387,7 @@ def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
 
 
 def test_run_preview_gives_the_done_fields_and_refusals(twin):
-    from tie_ros.previews import run_preview
+    from tie_ros.runtime.previews import run_preview
     twin.tick(1.0)
     clouds = []
     done, refused = run_preview(twin, [PlanPoint(0.05, grippers_at(0.02))], 1.0, 100, None,

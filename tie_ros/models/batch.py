@@ -15,8 +15,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from tie_ros.constraints import BOUNDARY_FEATURES
-from tie_ros.neighbours import radius_graph, radius_graph_bipartite
+from tie_ros.core.constraints import BOUNDARY_FEATURES
+from tie_ros.core.neighbours import radius_graph, radius_graph_bipartite
 from .config import ModelConfig
 
 try:

@@ -34,7 +34,7 @@ class ModelConfig:
     # spacings). A checkpoint always stores the radius it was trained with.
     radius: float | None = None       # interaction radius in m (None: the dataset's)
     # give each particle the vector from the nearest wall/gripper surface point and a
-    # closeness, zero beyond R (tie_ros.constraints.boundary_features)
+    # closeness, zero beyond R (tie_ros.core.constraints.boundary_features)
     boundary_features: bool = False   # nearest-wall vector and closeness as inputs
     max_neighbours: int | None = None  # cap on neighbours per particle (None: all within R)
     eps: float = 1e-5                 # sigma^2 epsilon (authors: 1e-5)
@@ -80,5 +80,5 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelConfig":
-        from tie_ros.configs import from_dict
+        from tie_ros.core.configs import from_dict
         return from_dict(cls, data)

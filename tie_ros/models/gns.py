@@ -14,7 +14,7 @@ import contextlib
 import torch
 from torch import nn
 
-from tie_ros.constraints import BOUNDARY_FEATURES
+from tie_ros.core.constraints import BOUNDARY_FEATURES
 
 from .batch import StepBatch
 from .common import mlp

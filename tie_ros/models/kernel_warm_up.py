@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from tie_ros.constraints import SceneConstraints
-from tie_ros.episode import BoxShape
+from tie_ros.core.constraints import SceneConstraints
+from tie_ros.core.episode import BoxShape
 from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch
 
 

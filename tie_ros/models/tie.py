@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from tie_ros.constraints import BOUNDARY_FEATURES
+from tie_ros.core.constraints import BOUNDARY_FEATURES
 
 from . import fast_buffers, kernels
 from .batch import ABSTRACT, KINEMATIC, StepBatch

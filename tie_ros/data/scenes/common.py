@@ -1,0 +1,425 @@
+"""Shared machinery of the teacher scenes: warp/newton setup, particle lattices,
+kinematic boxes, the MPM stepping loop, rigid projection and Episode assembly.
+
+A domain module builds a `Setup` (initial particles, their materials, the
+container walls and grippers with pose functions of time, randomised params);
+`run_setup` simulates it with newton's SolverImplicitMPM on the CPU and records
+an Episode.
+
+Per substep (h = dt / substeps), at sim time t:
+  1. every kinematic box gets its pose at t and the velocity (pose(t+h)-pose(t))/h
+     written into state.body_q / body_qd (one newton body per box: several boxes on
+     one body merge into one leaky collider);
+  2. solver.step(state, state) in place, then solver.project_outside (which pushes
+     particles out of the colliders at their t+h poses). Colliders carry a margin of
+     half a spacing, so particle centres keep that distance from box surfaces;
+  3. particles are clamped into the container's inner box shrunk by the collider
+     margin m = 0.5 spacing (floor z >= m and, for boxed scenes, |x| <= hx - m,
+     |y| <= hy - m in the container frame), the clamped normal
+     velocity made non-penetrating relative to the container — a safety net against
+     seam leaks, as in newton's dam-break example (the x-y clamp also applies above
+     the wall tops; walls are tall enough that water never gets there);
+  4. rigid particles (BoxBath) are replaced by the best rigid fit of their rest
+     shape (Kabsch), velocities by the fitted rigid motion (shape matching).
+Frames are recorded every `substeps` substeps; velocities are backward
+differences of the recorded positions.
+
+Solver choice (measured): with newton's defaults for water (P0 strain, APIC
+transfer) a resting column in a box loses ~35-50 % of its height within a few
+seconds (particles compact at the bottom; colliders without margin also let
+centres reach wall surfaces). P1d strain + PIC transfer + a half-spacing collider
+margin keep it (height within ~1 %, mean height ~10 % lower after 200 frames), at
+the cost of some numerical viscosity and ~1.5-2x the step time.
+Container motion is translation-only (the clamp ignores container rotation).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from tie_ros.core.episode import BoxShape, Episode, Material
+from tie_ros.core.kinematics import quat_multiply as quat_mul
+from tie_ros.core.rigid import fit_rigid
+
+PACKAGE_DIR = Path(__file__).resolve().parents[2]
+REPO_ROOT = PACKAGE_DIR.parent
+IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+
+_WARP = None
+
+
+def cache_dir() -> Path:
+    """Project-local kernel cache: <repo>/.cache/warp in a source tree, else ./.cache/warp."""
+    if (REPO_ROOT / "package.xml").is_file() or (REPO_ROOT / ".git").exists():
+        return REPO_ROOT / ".cache" / "warp"
+    return Path.cwd() / ".cache" / "warp"
+
+
+def init_warp():
+    """Import warp and newton lazily, quietly, on the CPU. Returns (wp, newton, SolverImplicitMPM)."""
+    global _WARP
+    if _WARP is None:
+        os.environ.setdefault("WARP_CACHE_PATH", str(cache_dir()))
+        import warp as wp
+
+        wp.config.log_level = wp.LOG_ERROR
+        wp.config.quiet = True  # older warp spelling; harmless otherwise
+        _quiet_init(wp)
+        import newton
+        from newton.solvers import SolverImplicitMPM
+
+        wp.set_device("cpu")
+        _WARP = (wp, newton, SolverImplicitMPM)
+    return _WARP
+
+
+def _quiet_init(wp) -> None:
+    """wp.init() with the native library's stderr banner (e.g. "CUDA driver not
+    found" on CPU-only machines) captured; re-emitted only if init fails."""
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        wp.init()
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            wp.init()
+        except Exception:
+            os.dup2(saved, 2)
+            tmp.seek(0)
+            sys.stderr.write(tmp.read().decode(errors="replace"))
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+# ----------------------------------------------------------------- geometry
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, float)
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose a * b for [x, y, z, qx, qy, qz, qw] poses."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return np.concatenate([a[..., :3] + quat_rotate(a[..., 3:], b[..., :3]), quat_mul(a[..., 3:], b[..., 3:])], axis=-1)
+
+
+def yaw_quat(theta: float) -> list[float]:
+    return [0.0, 0.0, float(np.sin(0.5 * theta)), float(np.cos(0.5 * theta))]
+
+
+def rotation_from_quat(q) -> np.ndarray:
+    return quat_rotate(np.asarray(q, float)[None, :], np.eye(3)).T
+
+
+def lattice(dims, spacing: float) -> np.ndarray:
+    """(nx*ny*nz, 3) cell-centred lattice points in [0, n*s]^3, x slowest."""
+    nx, ny, nz = (int(d) for d in dims)
+    idx = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    return (idx + 0.5) * spacing
+
+
+def sample_dims(rng: np.random.Generator, lo, hi, count_range, tries: int = 1000) -> list[int]:
+    """Random block dims in [lo, hi] (inclusive, per axis) with a product in count_range."""
+    for _ in range(tries):
+        dims = [int(rng.integers(int(a), int(b) + 1)) for a, b in zip(lo, hi)]
+        if count_range[0] <= int(np.prod(dims)) <= count_range[1]:
+            return dims
+    raise ValueError(f"no block dims in {lo}..{hi} give a particle count in {count_range}")
+
+
+def uniform(rng: np.random.Generator, r) -> float:
+    return float(rng.uniform(float(r[0]), float(r[1])))
+
+
+def box_walls(hx: float, hy: float, height: float, t: float) -> list[BoxShape]:
+    """Open-top box, container frame at the inner floor centre (floor top at z=0).
+    The side walls reach below the floor top and the floor spans under them, so
+    the pieces overlap (no seam); each wall is its own kinematic body."""
+    hz = 0.5 * (height + t)
+    zc = 0.5 * (height - t)
+    return [
+        BoxShape("floor", [hx + t, hy + t, 0.5 * t], [0.0, 0.0, -0.5 * t, 0.0, 0.0, 0.0, 1.0]),
+        BoxShape("wall_x_neg", [0.5 * t, hy + t, hz], [-hx - 0.5 * t, 0.0, zc, 0.0, 0.0, 0.0, 1.0]),
+        BoxShape("wall_x_pos", [0.5 * t, hy + t, hz], [hx + 0.5 * t, 0.0, zc, 0.0, 0.0, 0.0, 1.0]),
+        BoxShape("wall_y_neg", [hx + t, 0.5 * t, hz], [0.0, -hy - 0.5 * t, zc, 0.0, 0.0, 0.0, 1.0]),
+        BoxShape("wall_y_pos", [hx + t, 0.5 * t, hz], [0.0, hy + 0.5 * t, zc, 0.0, 0.0, 0.0, 1.0]),
+    ]
+
+
+# -------------------------------------------------------------------- setup
+
+
+def _static_pose(t: float) -> np.ndarray:
+    return IDENTITY_POSE.copy()
+
+
+@dataclass
+class Setup:
+    """What a domain module hands to run_setup."""
+
+    positions: np.ndarray                    # (N, 3) initial positions, world
+    labels: np.ndarray                       # (N,) int32 index into materials
+    materials: list[Material]
+    mpm_materials: list                      # MPMMaterial per material index
+    container_walls: list[BoxShape]
+    params: dict
+    container_pose: Callable[[float], np.ndarray] = _static_pose     # t -> (7,), translation-only motion
+    gripper_shapes: list[BoxShape] = field(default_factory=list)
+    gripper_pose: Callable[[float], np.ndarray] | None = None          # t -> (G, 7)
+    inner_half_xy: tuple[float, float] | None = None                   # clamp box, container frame
+    rigid_label: int | None = None
+    wall_friction: float = 0.0
+    gripper_friction: float = 0.0
+
+
+def water_in_box(pos: np.ndarray, cfg, hx: float, hy: float, params: dict, **extra) -> Setup:
+    """The Setup of a water-only scene in an open box of inner half extents hx, hy
+    (FluidFall, FluidShake); `extra` e.g. container_pose."""
+    return Setup(positions=pos, labels=np.zeros(len(pos), np.int32), materials=[Material("water", "fluid")],
+                 mpm_materials=[cfg.water],
+                 container_walls=box_walls(hx, hy, float(cfg.box_height), float(cfg.wall_thickness)),
+                 inner_half_xy=(hx, hy), params=params, wall_friction=float(cfg.wall_friction), **extra)
+
+
+def _gripper_poses(setup: Setup, t: float) -> np.ndarray:
+    if setup.gripper_pose is None or not setup.gripper_shapes:
+        return np.zeros((0, 7))
+    return np.asarray(setup.gripper_pose(t), float).reshape(len(setup.gripper_shapes), 7)
+
+
+def _body_poses(setup: Setup, t: float) -> np.ndarray:
+    """World poses of all kinematic boxes (walls first, then grippers) at time t."""
+    c = np.asarray(setup.container_pose(t), float)
+    walls = [compose(c, np.asarray(w.offset, float)) for w in setup.container_walls]
+    g = _gripper_poses(setup, t)
+    grips = [compose(g[i], np.asarray(s.offset, float)) for i, s in enumerate(setup.gripper_shapes)]
+    return np.array(walls + grips, dtype=float).reshape(-1, 7)
+
+
+def _body_twists(p0: np.ndarray, p1: np.ndarray, h: float) -> np.ndarray:
+    """(B, 6) [linear, angular] velocity taking poses p0 to p1 in time h."""
+    lin = (p1[:, :3] - p0[:, :3]) / h
+    q0 = p0[:, 3:].copy()
+    q0[:, :3] *= -1.0
+    dq = quat_mul(p1[:, 3:], q0)
+    dq *= np.where(dq[:, 3:4] < 0.0, -1.0, 1.0)
+    ang = 2.0 * dq[:, :3] / h
+    return np.concatenate([lin, ang], axis=1)
+
+
+def _rigid_fit_velocity(rel: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid velocity (v, w) with vel ~ v + w x rel (rel centred)."""
+    v = vel.mean(axis=0)
+    dv = vel - v
+    inertia = (rel * rel).sum() * np.eye(3) - rel.T @ rel
+    torque = np.cross(rel, dv).sum(axis=0)
+    w = np.linalg.lstsq(inertia, torque, rcond=None)[0]
+    return v, w
+
+
+def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progress=None) -> Episode:
+    wp, newton, SolverImplicitMPM = init_warp()
+    num_frames = int(cfg.num_frames if num_frames is None else num_frames)
+    if num_frames < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    s = float(cfg.spacing)
+    sub = int(cfg.substeps)
+    h = float(cfg.dt) / sub
+    n = len(setup.positions)
+    labels = np.asarray(setup.labels, np.int32)
+
+    builder = newton.ModelBuilder()
+    SolverImplicitMPM.register_custom_attributes(builder)
+    density = np.array([setup.mpm_materials[k].density for k in labels], float)
+    builder.add_particles(
+        pos=[tuple(map(float, p)) for p in setup.positions],
+        vel=[(0.0, 0.0, 0.0)] * n,
+        mass=list(map(float, density * s**3)),
+        radius=[0.5 * s] * n,
+    )
+    poses0 = _body_poses(setup, 0.0)
+    margin = float(cfg.solver.collider_margin) * s
+    num_walls = len(setup.container_walls)
+    shapes = list(setup.container_walls) + list(setup.gripper_shapes)
+    for i, shape in enumerate(shapes):
+        mu = setup.wall_friction if i < num_walls else setup.gripper_friction
+        body = builder.add_body(
+            xform=wp.transform(wp.vec3(*poses0[i, :3]), wp.quat(*poses0[i, 3:])), is_kinematic=True, label=shape.name)
+        hx, hy, hz = (float(v) for v in shape.half_extents)
+        shape_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, mu=float(mu), margin=margin)
+        builder.add_shape_box(body, hx=hx, hy=hy, hz=hz, cfg=shape_cfg)
+    model = builder.finalize(device="cpu")
+    model.set_gravity((0.0, 0.0, float(cfg.gravity)))
+
+    for name in ("young_modulus", "poisson_ratio", "friction", "yield_pressure", "yield_stress",
+                 "tensile_yield_ratio", "hardening", "viscosity", "damping", "dilatancy"):
+        values = np.array([getattr(setup.mpm_materials[k], name) for k in labels], np.float32)
+        getattr(model.mpm, name).assign(values)
+
+    sc = cfg.solver
+    config = SolverImplicitMPM.Config()
+    config.voxel_size = float(sc.voxel_factor) * s
+    config.max_iterations = int(sc.max_iterations)
+    config.tolerance = float(sc.tolerance)
+    config.strain_basis = sc.strain_basis
+    config.collider_basis = sc.collider_basis
+    config.velocity_basis = sc.velocity_basis
+    config.warmstart_mode = sc.warmstart_mode
+    config.transfer_scheme = sc.transfer_scheme
+    config.integration_scheme = sc.integration_scheme
+    config.carry_residual_strain = sc.carry_residual_strain
+    config.solver = sc.solver
+    config.air_drag = float(sc.air_drag)
+    solver = SolverImplicitMPM(model, config=config)
+
+    state = model.state()
+    if hasattr(state, "mpm") and hasattr(state.mpm, "particle_Jp"):
+        state.mpm.particle_Jp.fill_(1.0)
+    q = state.particle_q.numpy()     # CPU arrays: numpy views share the memory
+    qd = state.particle_qd.numpy()
+    rigid = np.flatnonzero(labels == setup.rigid_label) if setup.rigid_label is not None else np.zeros(0, int)
+    rest = None
+    if len(rigid):
+        rest = setup.positions[rigid].astype(float)
+        rest = rest - rest.mean(axis=0)
+
+    def set_bodies(t: float):
+        if not shapes:
+            return
+        tk0, tk1 = max(t, 0.0), max(t + h, 0.0)
+        p0, p1 = _body_poses(setup, tk0), _body_poses(setup, tk1)
+        state.body_q.assign(p0.astype(np.float32))
+        state.body_qd.assign(_body_twists(p0, p1, h).astype(np.float32))
+
+    def clamp(t: float):
+        """Clamp into the container as it is at t + h (the end of the substep from t)."""
+        c0 = np.asarray(setup.container_pose(max(t, 0.0)), float)
+        c = np.asarray(setup.container_pose(max(t + h, 0.0)), float)
+        cv = (c[:3] - c0[:3]) / h
+        local = q.astype(float) - c[:3]
+        vel = qd.astype(float) - cv
+        changed = False
+        lo = local[:, 2] < margin
+        if lo.any():
+            local[lo, 2] = margin
+            vel[lo, 2] = np.maximum(vel[lo, 2], 0.0)
+            changed = True
+        if setup.inner_half_xy is not None:
+            for axis, half in enumerate(setup.inner_half_xy):
+                half = half - margin
+                over, under = local[:, axis] > half, local[:, axis] < -half
+                if over.any() or under.any():
+                    local[over, axis] = half
+                    vel[over, axis] = np.minimum(vel[over, axis], 0.0)
+                    local[under, axis] = -half
+                    vel[under, axis] = np.maximum(vel[under, axis], 0.0)
+                    changed = True
+        if changed:
+            q[:] = (local + c[:3]).astype(np.float32)
+            qd[:] = (vel + cv).astype(np.float32)
+
+    def make_rigid():
+        cur = q[rigid].astype(float)
+        r, c = fit_rigid(rest, cur)
+        rel = rest @ r.T
+        v, w = _rigid_fit_velocity(rel, qd[rigid].astype(float))
+        q[rigid] = (rel + c).astype(np.float32)
+        qd[rigid] = (v + np.cross(w, rel)).astype(np.float32)
+
+    def substep(t: float):
+        set_bodies(t)
+        solver.step(state, state, None, None, h)
+        if sc.project_outside:
+            solver.project_outside(state, state, h)
+        clamp(t)
+        if len(rigid) and cfg_rigid_writeback:
+            make_rigid()
+
+    cfg_rigid_writeback = bool(getattr(cfg, "rigid_writeback", True))
+    set_bodies(-float(cfg.settle_frames) * cfg.dt)
+    if sc.project_outside:
+        solver.project_outside(state, state, h)
+    clamp(-h - float(cfg.settle_frames) * cfg.dt)
+    t = -float(cfg.settle_frames) * cfg.dt
+    for _ in range(int(cfg.settle_frames) * sub):
+        substep(t)
+        t += h
+    t = 0.0
+
+    positions = np.zeros((num_frames, n, 3), np.float32)
+    v0 = np.zeros((n, 3), np.float32)
+
+    def record(k: int):
+        p = q.copy()
+        if len(rigid):
+            r, c = fit_rigid(rest, p[rigid].astype(float))
+            p[rigid] = (rest @ r.T + c).astype(np.float32)
+        positions[k] = p
+
+    record(0)
+    v0[:] = qd
+    if len(rigid):
+        v, w = _rigid_fit_velocity(positions[0, rigid].astype(float) - positions[0, rigid].astype(float).mean(0),
+                                   qd[rigid].astype(float))
+        rel = positions[0, rigid].astype(float) - positions[0, rigid].astype(float).mean(0)
+        v0[rigid] = (v + np.cross(w, rel)).astype(np.float32)
+    if progress is not None:
+        progress(0)
+    for k in range(1, num_frames):
+        for j in range(sub):
+            substep((k - 1) * cfg.dt + j * h)
+        record(k)
+        if progress is not None:
+            progress(k)
+
+    velocities = np.empty_like(positions)
+    velocities[0] = v0
+    velocities[1:] = (positions[1:] - positions[:-1]) / np.float32(cfg.dt)
+    stamps = [k * cfg.dt for k in range(num_frames)]
+    container = np.array([setup.container_pose(tk) for tk in stamps], np.float64).reshape(num_frames, 7)
+    grippers = np.array([_gripper_poses(setup, tk) for tk in stamps], np.float64).reshape(
+        num_frames, len(setup.gripper_shapes), 7)
+    episode = Episode(
+        domain=cfg.domain,
+        dt=float(cfg.dt),
+        materials=list(setup.materials),
+        particle_material=labels,
+        positions=positions,
+        velocities=velocities,
+        container_poses=container,
+        container_walls=list(setup.container_walls),
+        gripper_poses=grippers,
+        gripper_shapes=list(setup.gripper_shapes),
+        spacing=s,
+        start_time=float(cfg.start_time),
+        meta={
+            "seed": int(seed),
+            "scene": dataclasses.asdict(cfg),
+            "simulator": "newton",
+            "solver": "SolverImplicitMPM",
+            "device": "cpu",
+            "newton_version": str(newton.__version__),
+            "warp_version": str(wp.config.version),
+            "radius": float(cfg.radius),
+            "params": setup.params,
+        },
+    )
+    episode.validate()
+    return episode

@@ -1,0 +1,1 @@
+"""runtime: the live twin (rclpy-free) and its preview worker process."""

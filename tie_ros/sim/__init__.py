@@ -1,0 +1,1 @@
+"""sim: the one step function (model, rigid projection, constraint projection), rollouts, tracking corrections and checkpoints."""

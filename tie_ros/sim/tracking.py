@@ -1,0 +1,358 @@
+"""Observed point clouds pull the twin's particles toward the scene (rclpy-free).
+
+An observation is what a perception pipeline gives: a partial, noisy cloud with any
+number of points and no correspondence to the particles, optionally labelled by
+material. `Tracker.correct` turns it into a correction of one TwinState:
+
+1. Registration, per material, a few iterations on a working copy of the positions:
+   * every observed point spreads a unit of mass over the particles within two length
+     scales (Gaussian weights, normalised per point, so an observed surface is claimed
+     by the particles nearest to it rather than pulling the whole neighbourhood), and
+     a point with no particle that near pulls its nearest particle from up to `reach`
+     (the water is where the prediction has not got to yet);
+   * each particle's target is the mass-weighted mean of its points, less what the same
+     estimate gives with the (supported) particles themselves as the observation: at the
+     edge of the observed region points lie on one side only and pull inward whether the
+     prediction is right or not; that bias goes;
+   * the displacements are smoothed over neighbouring particles with a prior of zero
+     displacement, so a particle moves with its well-observed neighbours, and only
+     particles within `support` of an observed point move: an occluded region keeps
+     its prediction.
+   The length scale goes from `coarse_spacings` to one spacing over the iterations
+   (coarse first catches moves larger than a spacing).
+2. The prediction is blended toward the registered positions with `gain`, each
+   particle's move clipped to `max_correction`; a rigid body moves as a whole (the
+   best rigid fit of its particles' moves).
+3. Velocities take `velocity_gain` of the move spread over the time since the last
+   correction (a twin that lags its observations also moves too slowly), then the
+   scene's constraints put every particle back where it may be, with no velocity into
+   the surface it was pushed out of.
+
+When the observation is far from the prediction (mean distance from an observed point
+to its nearest particle above `reinit_spacings` for `reinit_after` observations in a
+row) the twin is re-initialised from it instead: each material's points voxelised at
+the model's spacing and resampled to that material's particle count.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.spatial import cKDTree
+
+from tie_ros.core.neighbours import grid_neighbours
+from tie_ros.core.rigid import project_rigid
+
+PRIOR_MASS = 0.3     # zero-displacement prior in the smoothing, in units of one observed point's mass
+MIN_RIGID_POINTS = 3  # a rigid body needs this many observed particles for a rigid fit
+KERNEL_REACH = 2.0    # Gaussian weights are cut off at this many sigmas (exp(-2) = 0.14 there)
+
+
+@dataclass
+class TrackingConfig:
+    """How observations correct the twin (lengths in model particle spacings)."""
+
+    gain: float = 1.0                    # fraction of the registered move applied, (0, 1]
+    iterations: int = 4                  # registration iterations per observation, coarse to fine
+    coarse_spacings: float = 3.0         # length scale of the first iteration (the last one's is 1)
+    support_spacings: float = 2.0        # only particles this near an observed point move
+    reach_spacings: float = 8.0          # an unexplained point pulls its nearest particle from this far
+    max_correction_spacings: float = 2.0  # largest move of one particle per observation
+    velocity_gain: float = 0.3           # fraction of move / time-since-last-correction added to velocities
+    reinit_spacings: float = 4.0         # discrepancy that counts toward a re-initialisation
+    reinit_after: int = 3                # that many observations in a row -> re-initialise (0: never)
+
+    RANGES = {"gain": (1e-6, 1.0), "iterations": (1, 20), "coarse_spacings": (1.0, 10.0),
+              "support_spacings": (0.5, 100.0),
+              "reach_spacings": (0.0, 100.0), "max_correction_spacings": (0.0, 100.0),
+              "velocity_gain": (0.0, 1.0), "reinit_spacings": (0.1, 1000.0), "reinit_after": (0, 1000)}
+
+    def __post_init__(self):
+        for name, (lo, hi) in self.RANGES.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+                raise ValueError(f"tracking.{name} = {value!r}: must be a number in [{lo}, {hi}]")
+        if not float(self.iterations).is_integer() or not float(self.reinit_after).is_integer():
+            raise ValueError("tracking.iterations and tracking.reinit_after must be integers")
+
+
+@dataclass
+class Observation:
+    """An observed cloud: positions (M, 3) in the twin's frame, material (M,) as the
+    model's material indices or None (any material), stamp in seconds."""
+
+    positions: np.ndarray
+    material: np.ndarray | None = None
+    stamp: float = 0.0
+
+
+@dataclass
+class Correction:
+    """What one observation did (distances in metres)."""
+
+    discrepancy_before: float    # mean distance observed point -> nearest particle, before
+    discrepancy_after: float     # the same after the correction
+    moved: int                   # particles moved
+    reinitialised: bool = False
+
+
+def _groups(state_material: np.ndarray, observed_material):
+    """(particle mask, observed-point mask) per material that the observation labels
+    (one group of everything when it carries no labels)."""
+    if observed_material is None:
+        yield np.ones(len(state_material), bool), slice(None)
+        return
+    for k in np.unique(observed_material):
+        particles = state_material == k
+        if particles.any():
+            yield particles, observed_material == k
+
+
+def discrepancy(positions: np.ndarray, material: np.ndarray, obs: Observation) -> float:
+    """Mean distance from each observed point to the nearest particle of its material
+    (one-sided: occluded particles are not counted against the prediction)."""
+    total, count = 0.0, 0
+    for particles, points in _groups(material, obs.material):
+        q = obs.positions[points]
+        if len(q):
+            distance, _ = cKDTree(positions[particles]).query(q, k=1)
+            total, count = total + float(distance.sum()), count + len(q)
+    return total / count if count else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _csr_sums(indptr, members, recv, src, values, weights, sigma):
+    """For each receiver r: W[r] = sum of w(r, s) and V[r] = sum of w(r, s) values[s] over
+    its CSR row of sources s, w = weights[s] exp(-|r - s|^2 / 2 sigma^2)."""
+    total, acc = np.zeros(recv.shape[0]), np.zeros((recv.shape[0], values.shape[1]))
+    inv = -0.5 / sigma ** 2
+    for r in range(recv.shape[0]):
+        for e in range(indptr[r], indptr[r + 1]):
+            s = members[e]
+            d2 = (recv[r, 0] - src[s, 0]) ** 2 + (recv[r, 1] - src[s, 1]) ** 2 + (recv[r, 2] - src[s, 2]) ** 2
+            w = weights[s] * np.exp(inv * d2)
+            total[r] += w
+            for k in range(values.shape[1]):
+                acc[r, k] += w * values[s, k]
+    return total, acc
+
+
+def _kernel_sums(recv, src, values, weights, sigma, radius):
+    """(W, V) of _csr_sums over the sources within `radius` of each receiver, found by
+    the project's grid search (neighbours.grid_neighbours), or by a KD-tree where the
+    grid does not fit (an outlier point far from the rest)."""
+    if len(recv) == 0 or len(src) == 0:
+        return np.zeros(len(recv)), np.zeros((len(recv), values.shape[1]))
+    csr = grid_neighbours(recv, src, radius)
+    if csr is None:
+        rows = cKDTree(src).query_ball_point(recv, radius)
+        indptr = np.zeros(len(recv) + 1, np.int64)
+        indptr[1:] = np.cumsum([len(row) for row in rows])
+        csr = indptr, np.fromiter((s for row in rows for s in row), np.int64, int(indptr[-1]))
+    return _csr_sums(*csr, recv, src, np.ascontiguousarray(values), np.ascontiguousarray(weights, np.float64), sigma)
+
+
+def _spread(p: np.ndarray, q: np.ndarray, sigma: float, radius: float):
+    """Each observed point q[j] spreads a unit of mass over the particles within
+    `radius` (Gaussian weights normalised per point) -> (mass (n,), mass-weighted sum
+    of the points (n, 3), has-a-particle per point (m,))."""
+    per_point, _ = _kernel_sums(q, p, q[:, :1], np.ones(len(p)), sigma, radius)
+    found = per_point > 0
+    mass, pull = _kernel_sums(p, q, q, np.where(found, 1.0 / np.maximum(per_point, 1e-300), 0.0), sigma, radius)
+    return mass, pull, found
+
+
+def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float, sigma: float,
+              config: TrackingConfig) -> np.ndarray:
+    """One registration pass of particles p (n, 3) to observed points q (m, 3) at length
+    scale sigma -> displacement (n, 3), zero where `movable` (n,) is False."""
+    p, q, support = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64), KERNEL_REACH * sigma
+    mass, pull, found = _spread(p, q, sigma, support)
+    lonely = np.flatnonzero(~found)
+    if len(lonely) and config.reach_spacings > 0:
+        distance, nearest = cKDTree(p).query(q[lonely], k=1, distance_upper_bound=config.reach_spacings * spacing)
+        hit = np.isfinite(distance)
+        np.add.at(mass, nearest[hit], 1.0)
+        np.add.at(pull, nearest[hit], q[lonely[hit]])
+    held = np.flatnonzero(mass > 0)   # only particles with observed mass carry a move to smooth
+    own = pull[held] / mass[held, None] - p[held]
+    # the same estimate with the movable particles as the observation is what the shape of
+    # the observed region alone pulls (inward at its edges, where points lie on one side only;
+    # measured against the particles within one spacing instead: 4.2x better M3SE on BoxBath
+    # with 30 % of the points seen, not 9.2x)
+    mass0, pull0, _ = _spread(p, np.ascontiguousarray(p[movable]), sigma, support)
+    own -= np.where(mass0[held, None] > 0, pull0[held] / np.maximum(mass0[held, None], 1e-12) - p[held], 0.0)
+    # smooth over neighbouring particles, each weighted by its observed mass, with a prior of no move
+    move = np.zeros_like(p)
+    rows = np.flatnonzero(movable)
+    if len(held) and len(rows):
+        weight, moved = _kernel_sums(np.ascontiguousarray(p[rows]), np.ascontiguousarray(p[held]),
+                                     np.ascontiguousarray(own), mass[held], sigma, support)
+        move[rows] = moved / (weight + PRIOR_MASS)[:, None]
+    return move
+
+
+def voxel_resample(points: np.ndarray, spacing: float, count: int | None = None, seed: int = 0) -> np.ndarray:
+    """Points voxelised at `spacing` (one centroid per occupied voxel); with `count`,
+    resampled to exactly that many (a random subset, or the voxels plus jittered copies)."""
+    points = np.asarray(points, dtype=np.float64)
+    keys = np.floor(points / spacing).astype(np.int64)
+    _, voxel, sizes = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    voxel = voxel.reshape(-1)
+    centres = np.stack([np.bincount(voxel, points[:, a]) for a in range(3)], axis=1) / sizes[:, None]
+    if count is None or count == len(centres):
+        return centres
+    rng = np.random.default_rng(seed)
+    if count < len(centres):
+        return centres[np.sort(rng.choice(len(centres), count, replace=False))]
+    extra = centres[rng.integers(0, len(centres), count - len(centres))]
+    return np.concatenate([centres, extra + rng.uniform(-0.3, 0.3, extra.shape) * spacing])
+
+
+class Tracker:
+    """Corrects a Simulator's states with observations; counts what it did."""
+
+    def __init__(self, config: TrackingConfig, spacing: float):
+        self.config, self.spacing = config, float(spacing)
+        self.far_in_a_row = 0
+        self.last_time: float | None = None
+        self.corrections = 0
+        self.reinits = 0
+        self.last: Correction | None = None
+
+    def reset(self) -> None:
+        self.far_in_a_row, self.last_time, self.last = 0, None, None
+
+    def correct(self, sim, state, obs: Observation):
+        """-> (corrected TwinState, Correction). `sim`: the twin's Simulator (its rigid rest
+        shapes, constraints and dt)."""
+        before = discrepancy(state.positions, state.material, obs)
+        far = before > self.config.reinit_spacings * self.spacing
+        self.far_in_a_row = self.far_in_a_row + 1 if far else 0
+        if self.config.reinit_after and self.far_in_a_row >= self.config.reinit_after:
+            new = self._reinitialised(sim, state, obs)
+            self.far_in_a_row, self.reinits = 0, self.reinits + 1
+            report = Correction(before, discrepancy(new.positions, new.material, obs), len(new.positions), True)
+        else:
+            new = self._pulled(sim, state, obs)
+            moved = int((new.positions != state.positions).any(axis=1).sum())
+            report = Correction(before, discrepancy(new.positions, new.material, obs), moved)
+        self.corrections += 1
+        self.last_time, self.last = state.time, report
+        return new, report
+
+    def _pulled(self, sim, state, obs: Observation):
+        cfg, work = self.config, state.positions.copy()
+        for particles, points in _groups(state.material, obs.material):
+            q = obs.positions[points]
+            if len(q) == 0:
+                continue
+            near, _ = cKDTree(q).query(work[particles], k=1)
+            movable = near <= cfg.support_spacings * self.spacing
+            for sigma in np.geomspace(cfg.coarse_spacings, 1.0, cfg.iterations) * self.spacing:
+                work[particles] += _register(work[particles], q, movable, self.spacing, sigma, cfg)
+        delta = cfg.gain * (work - state.positions)
+        length = np.linalg.norm(delta, axis=1, keepdims=True)
+        limit = cfg.max_correction_spacings * self.spacing
+        delta *= np.minimum(1.0, limit / np.maximum(length, 1e-12))
+        positions = state.positions + delta
+        for k, rest in sim.rigid_rest.items():   # a rigid body moves as a whole
+            members = state.material == k
+            if np.count_nonzero(delta[members].any(axis=1)) >= MIN_RIGID_POINTS:
+                positions[members] = project_rigid(rest, positions[members])
+            else:
+                positions[members] = state.positions[members]
+        return self._consistent(sim, state, positions)
+
+    def _consistent(self, sim, state, positions):
+        """Velocities that follow the move, then the scene's constraints."""
+        history = state.velocity_history.copy()
+        elapsed = sim.dt if self.last_time is None else float(np.clip(state.time - self.last_time, sim.dt, 0.5))
+        history += self.config.velocity_gain * (positions - state.positions) / elapsed
+        if sim.physics.constraints == "project":
+            projected, pushed = sim.geometry.solids.project(positions, state.material, list(sim.rigid_rest),
+                                                            state.container_pose, state.gripper_poses)
+            normal = projected[pushed] - positions[pushed]
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+            into = np.minimum(np.einsum("hnk,nk->hn", history[:, pushed], normal), 0.0)
+            history[:, pushed] -= into[..., None] * normal[None]
+            positions = projected
+        return dataclasses.replace(state, positions=positions, velocity_history=history)
+
+    def _reinitialised(self, sim, state, obs: Observation):
+        """The observation, per material resampled to that material's particle count; a
+        material the observation does not show keeps its particles."""
+        positions = state.positions.copy()
+        for particles, points in _groups(state.material, obs.material):
+            q = obs.positions[points]
+            if len(q):
+                positions[particles] = voxel_resample(q, self.spacing, int(particles.sum()))
+        new = dataclasses.replace(state, positions=positions, velocity_history=np.zeros_like(state.velocity_history))
+        sim.set_rest_shapes(new)
+        if sim.physics.constraints == "project":
+            new.positions, _ = sim.geometry.solids.project(positions, state.material, list(sim.rigid_rest),
+                                                           state.container_pose, state.gripper_poses)
+        return new
+
+
+def synthetic_observation(truth: np.ndarray, material: np.ndarray, rng: np.random.Generator,
+                          fraction: float = 0.3, noise: float = 0.002, hidden_above_y: float | None = None,
+                          stamp: float = 0.0) -> Observation:
+    """What a camera might give of a true frame: `fraction` of the particles at random,
+    Gaussian noise of `noise` m, points with y above `hidden_above_y` occluded."""
+    keep = rng.random(len(truth)) < fraction
+    if hidden_above_y is not None:
+        keep &= truth[:, 1] <= hidden_above_y
+    points = truth[keep] + rng.normal(0.0, noise, (int(keep.sum()), 3))
+    return Observation(points, np.asarray(material)[keep].astype(np.int64), stamp)
+
+
+@dataclass
+class ObserveOptions:
+    """How evaluate --observe sees the truth: rate, fraction of the particles, noise, occlusion."""
+
+    rate_hz: float = 10.0
+    fraction: float = 0.3
+    noise_m: float = 0.002
+    occlude: bool = True
+
+    def every(self, dt: float) -> int:
+        return max(1, int(round(1.0 / (self.rate_hz * dt))))
+
+
+class SyntheticCamera:
+    """Observations of an episode's true frames for offline evaluation: every `every`
+    frames a fraction of the particles with noise; the half with y above the frame-0
+    median is hidden (a camera looking along +y sees the near half)."""
+
+    def __init__(self, truth: np.ndarray, material: np.ndarray, every: int, fraction: float = 0.3,
+                 noise: float = 0.002, occlude: bool = True, seed: int = 0):
+        self.truth, self.material, self.every = truth, np.asarray(material, np.int64), int(every)
+        self.fraction, self.noise = float(fraction), float(noise)
+        self.hidden_above_y = float(np.median(truth[0][:, 1])) if occlude else None
+        self.rng = np.random.default_rng(seed)
+
+    def observe(self, frame: int) -> Observation | None:
+        if frame % self.every or frame >= len(self.truth):
+            return None
+        return synthetic_observation(self.truth[frame], self.material, self.rng, self.fraction, self.noise,
+                                     self.hidden_above_y)
+
+
+class TrackedSteps:
+    """A rollout's `correct` hook: after each step, the camera's observation of that
+    frame (if any) corrects the state (rollout(..., correct=TrackedSteps(...)))."""
+
+    def __init__(self, sim, tracker: Tracker, camera: SyntheticCamera, start: int = 0):
+        self.sim, self.tracker, self.camera, self.start = sim, tracker, camera, start
+        self.reports: list[Correction] = []
+
+    def __call__(self, k: int, state):
+        obs = self.camera.observe(self.start + k)
+        if obs is None:
+            return state
+        state, report = self.tracker.correct(self.sim, state, obs)
+        self.reports.append(report)
+        return state

@@ -1,0 +1,1 @@
+"""tools: offline commands: train, evaluate, report, stability, charts and the benchmarks."""

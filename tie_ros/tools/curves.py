@@ -1,0 +1,89 @@
+"""curves: learning curves of training runs from their train_log.csv.
+
+    python -m tie_ros.tools.curves runs_physics/box_bath_* --out docs/learning_curves_box_bath.png
+
+One figure, three panels against training samples seen (optimiser steps x batch size):
+the full-length (or valid_rollout_steps) validation rollout M3SE, the validation and
+training one-step losses, and the learning rate; one colour per run, the epoch that
+best_rollout.pt keeps marked. Whether a run had flattened when it stopped shows here.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+
+def read_log(run: Path) -> dict:
+    rows = list(csv.DictReader((run / "train_log.csv").open()))
+    if not rows:
+        raise ValueError(f"{run}/train_log.csv has no epochs yet")
+    cols = {k: [float(r[k]) if r[k] not in ("", "nan") else float("nan") for r in rows] for k in rows[0]}
+    return cols
+
+
+def batch_size(run: Path) -> int:
+    import torch
+    for name in ("last.pt", "best.pt"):
+        if (run / name).is_file():
+            payload = torch.load(run / name, map_location="cpu", weights_only=True)
+            return int((payload.get("train_config") or {}).get("batch_size") or 4)
+    return 4
+
+
+def plot(runs: list[Path], out: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for k, run in enumerate(runs):
+        log, colour = read_log(run), f"C{k % 10}"
+        samples = np.asarray(log["step"]) * batch_size(run)
+        rollout = np.asarray(log["valid_rollout_m3se"])
+        axes[0].plot(samples, rollout, "o-", ms=3, color=colour, label=run.name)
+        if np.isfinite(rollout).any():
+            best = int(np.nanargmin(rollout))
+            axes[0].plot(samples[best], rollout[best], "*", ms=14, color=colour)
+        axes[1].plot(samples, log["valid_loss"], "-", color=colour, label=f"{run.name} valid")
+        axes[1].plot(samples, log["train_loss"], ":", color=colour)
+        axes[2].plot(samples, log["lr"], "-", color=colour)
+    axes[0].set(yscale="log", ylabel="validation rollout M3SE (m²)", title="rollouts (★ kept as best_rollout.pt)")
+    axes[1].set(yscale="log", ylabel="one-step loss (normalised)", title="one-step: valid (solid), train (dotted)")
+    axes[2].set(yscale="log", ylabel="learning rate", title="schedule")
+    for ax in axes:
+        ax.set_xlabel("training samples seen")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="curves", description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (each with train_log.csv)")
+    parser.add_argument("--out", type=Path, required=True, help="PNG to write")
+    parser.add_argument("--title", default="Learning curves")
+    args = parser.parse_args(argv)
+    runs = [r for r in args.runs if (r / "train_log.csv").is_file()]
+    missing = [str(r) for r in args.runs if r not in runs]
+    if missing:
+        print(f"curves: no train_log.csv in {', '.join(missing)} (skipped)", file=sys.stderr)
+    if not runs:
+        print("curves: no run to plot", file=sys.stderr)
+        return 2
+    try:
+        plot(runs, args.out, args.title)
+    except ValueError as err:
+        print(f"curves: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
