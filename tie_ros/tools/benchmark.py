@@ -17,6 +17,8 @@
                         vs with one core kept busy by a niced background process, at 1 torch
                         thread and at torch's default: the busy/idle ratios side by side
                         (options: benchmark busy --help)
+    benchmark training  training throughput (samples/s, TIE+ small, 1024-particle BoxBath): one process
+                        at 1 and 2 threads, two runs at once, DDP over 2 ranks (options: benchmark training --help)
     benchmark tracking  the live twin (shipped BoxBath, 1024 particles) plain vs with a synthetic
                         10 Hz observation: ms/step, correction ms, the rate that leaves, the ratio
                         (options: benchmark tracking --help)
@@ -48,7 +50,8 @@ while True:
 
 
 SUBTOOLS = {"models": "bench_models", "scaling": "bench_scaling", "precision": "bench_precision",
-            "busy": "bench_busy", "constraints": "bench_constraints", "tracking": "bench_tracking"}
+            "busy": "bench_busy", "constraints": "bench_constraints", "tracking": "bench_tracking",
+            "training": "bench_training"}
 
 
 def main(argv=None) -> int:
@@ -65,6 +68,8 @@ def main(argv=None) -> int:
                                        "(options: benchmark constraints --help)", add_help=False)
     sub.add_parser("tracking", help="live twin ms/step plain vs with 10 Hz observations "
                                     "(options: benchmark tracking --help)", add_help=False)
+    sub.add_parser("training", help="training samples/s: 1 vs 2 threads, two runs at once, DDP "
+                                    "(options: benchmark training --help)", add_help=False)
     sub.add_parser("busy", help="idle vs one busy core, 1 thread vs torch's default (options: benchmark busy --help)",
                    add_help=False)
     node = sub.add_parser("node", help="predictor node end to end over DDS")
