@@ -78,93 +78,154 @@ def rollout_alone_ms(sim, start, steps: int, threads: int = 1, repeats: int = 1)
         torch.set_num_threads(before)
 
 
-def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path,
-            params: dict | None = None, previews: int = 3) -> dict:
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Pose, PoseArray, Transform
-    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-    from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import Header, String
-    from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+class _NodeProbe:
+    """The benchmark's end of the DDS link: subscriptions that stamp every cloud,
+    preview answer and diagnostic with its arrival time, and the pose and plan
+    publishers the node listens to."""
 
-    from tie_ros.data.bags import read_episode
-    from tie_ros.ros.live import PredictorSession, _pose
-    from tie_ros.ros.ros_convert import seconds_to_stamp, stamp_to_seconds
+    def __init__(self, session):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray
+        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import String
+        from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-    episode, _ = read_episode(bag)
-    sim, start_state = alone_rollout(bag, checkpoint, (params or {}).get("precision", "auto"))
-    threads = int((params or {}).get("torch_threads", 1))
-    alone_ms = rollout_alone_ms(sim, start_state, preview_steps, threads, previews)
-    session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **(params or {})}, log, "tie_ros_bench")
-    node = session.node
-    clouds, done, diag = [], [], {}
-    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-    node.create_subscription(PointCloud2, "/particles",
-                             lambda m: clouds.append((time.perf_counter(), stamp_to_seconds(m.header.stamp))), reliable)
-    node.create_subscription(String, "/predictor/preview/done", lambda m: done.append((time.perf_counter(), m.data)),
-                             reliable)
-    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.update(
-        {kv.key: kv.value for st in m.status for kv in st.values}), reliable)
-    grippers = node.create_publisher(PoseArray, "/gripper_poses", qos_profile_sensor_data)
-    plan_pub = node.create_publisher(MultiDOFJointTrajectory, "/predictor/preview/plan", reliable)
+        from tie_ros.ros.ros_convert import stamp_to_seconds
 
-    def spin(seconds_, until=None):
-        return session.spin_until(until, seconds_)
+        self.session = session
+        self.node = node = session.node
+        self.clouds: list[tuple[float, float]] = []     # (arrival wall time, cloud stamp)
+        self.done: list[tuple[float, str]] = []         # (arrival wall time, preview result JSON)
+        self.diag: dict[str, str] = {}                  # latest value of every diagnostic key
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(PointCloud2, "/particles", lambda m: self.clouds.append(
+            (time.perf_counter(), stamp_to_seconds(m.header.stamp))), reliable)
+        node.create_subscription(String, "/predictor/preview/done",
+                                 lambda m: self.done.append((time.perf_counter(), m.data)), reliable)
+        node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.diag.update(
+            {kv.key: kv.value for st in m.status for kv in st.values}), reliable)
+        self.grippers = node.create_publisher(PoseArray, "/gripper_poses", qos_profile_sensor_data)
+        self.plan_pub = node.create_publisher(MultiDOFJointTrajectory, "/predictor/preview/plan", reliable)
 
-    sent = []
-    try:
-        spin(60, lambda: grippers.get_subscription_count() > 0 and plan_pub.get_subscription_count() > 0
-             and len(clouds) > 3)
-        # the preview worker builds its model in the first second or so: measure after that
-        spin(60, lambda: diag.get("preview_worker", "starting") != "starting")
-        base = episode.gripper_poses[0]
+    def spin(self, seconds: float, until=None):
+        return self.session.spin_until(until, seconds)
+
+    def wait_ready(self) -> None:
+        """Until the node is connected both ways and streaming, and its preview worker is
+        built (that takes the first second or so: measuring before would time the build)."""
+        self.spin(60, lambda: self.grippers.get_subscription_count() > 0
+                  and self.plan_pub.get_subscription_count() > 0 and len(self.clouds) > 3)
+        self.spin(60, lambda: self.diag.get("preview_worker", "starting") != "starting")
+
+    def stream_poses(self, base: np.ndarray, period: float, seconds: float):
+        """Publish gripper poses (`base` swaying in x) every `period` s for `seconds` s.
+        Returns (clouds received meanwhile, pose -> cloud latencies in s)."""
+        from geometry_msgs.msg import Pose, PoseArray
+        from std_msgs.msg import Header
+
+        from tie_ros.ros.live import _pose
+
+        sent = []
         start = time.perf_counter()
-        period = episode.dt
         k = 0
         while time.perf_counter() - start < seconds:
-            now = node.get_clock().now()
+            now = self.node.get_clock().now()
             poses = base.copy()
             poses[:, 0] += 0.01 * np.sin(k * period) * np.array([1, -1])[: len(poses)]
             header = Header(stamp=now.to_msg(), frame_id="world")
-            grippers.publish(PoseArray(header=header, poses=[_pose(Pose, p) for p in poses]))
+            self.grippers.publish(PoseArray(header=header, poses=[_pose(Pose, p) for p in poses]))
             sent.append((time.perf_counter(), now.nanoseconds * 1e-9))
             k += 1
-            spin(max(0.0, start + k * period - time.perf_counter()))
-        window = [c for c in clouds if c[0] >= start]
-        latency = []
-        for wall, stamp in sent[5:]:
-            later = [c[0] for c in window if c[1] >= stamp - 1e-6 and c[0] >= wall]
-            if later:
-                latency.append(later[0] - wall)
-        points = [MultiDOFJointTrajectoryPoint(
-            transforms=[Transform() for _ in base], time_from_start=seconds_to_stamp((i + 1) * episode.dt))
-            for i in range(preview_steps)]
-        for point in points:
-            for tf, pose in zip(point.transforms, base):
-                tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3])
-                tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in pose[3:])
+            self.spin(max(0.0, start + k * period - time.perf_counter()))   # keep to the schedule, not drift
+        window = [c for c in self.clouds if c[0] >= start]
+        return window, _latencies(sent[5:], window)     # the first few poses meet a stream still settling
+
+    def run_previews(self, base: np.ndarray, dt: float, steps: int, previews: int):
+        """Send `previews` plans holding the grippers at `base` for `steps` steps, each after
+        the last one's answer. Returns (the node's results, round trips in ms); stops at
+        the first plan unanswered within 300 s."""
+        from std_msgs.msg import Header
+        from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+        points = _hold_plan(base, dt, steps)
         results, round_trips = [], []
         for _ in range(previews):
-            done.clear()
+            self.done.clear()
             sent_plan = time.perf_counter()
-            plan_pub.publish(MultiDOFJointTrajectory(header=Header(frame_id="world"), points=points))
-            spin(300, lambda: bool(done))
-            if not done:
+            self.plan_pub.publish(MultiDOFJointTrajectory(header=Header(frame_id="world"), points=points))
+            self.spin(300, lambda: bool(self.done))
+            if not self.done:
                 break
-            results.append(json.loads(done[0][1]))
-            round_trips.append(1000 * (done[0][0] - sent_plan))
-        spin(1.5)
+            results.append(json.loads(self.done[0][1]))
+            round_trips.append(1000 * (self.done[0][0] - sent_plan))
+        return results, round_trips
+
+
+def _latencies(sent: list[tuple[float, float]], clouds: list[tuple[float, float]]) -> list[float]:
+    """For each (publish wall time, stamp) pose: seconds until the first cloud stamped at
+    or after it arrived after it was sent; poses no such cloud answered are left out."""
+    latency = []
+    for wall, stamp in sent:
+        later = [c[0] for c in clouds if c[1] >= stamp - 1e-6 and c[0] >= wall]
+        if later:
+            latency.append(later[0] - wall)
+    return latency
+
+
+def _hold_plan(base: np.ndarray, dt: float, steps: int) -> list:
+    """`steps` MultiDOFJointTrajectory points dt apart, every gripper held at its `base` pose."""
+    from geometry_msgs.msg import Transform
+    from trajectory_msgs.msg import MultiDOFJointTrajectoryPoint
+
+    from tie_ros.ros.ros_convert import seconds_to_stamp
+
+    points = [MultiDOFJointTrajectoryPoint(
+        transforms=[Transform() for _ in base], time_from_start=seconds_to_stamp((i + 1) * dt))
+        for i in range(steps)]
+    for point in points:
+        for tf, pose in zip(point.transforms, base):
+            tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3])
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in pose[3:])
+    return points
+
+
+def _diag_float(diag: dict, key: str) -> float | None:
+    return float(diag[key]) if key in diag else None
+
+
+def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log: Path,
+            params: dict | None = None, previews: int = 3) -> dict:
+    """One row of the benchmark: stream poses to a predictor node on `bag`, then send it
+    `previews` plans; the same rollout alone in this process before and after."""
+    from tie_ros.data.bags import read_episode
+    from tie_ros.ros.live import PredictorSession
+
+    params = params or {}
+    episode, _ = read_episode(bag)
+    sim, start_state = alone_rollout(bag, checkpoint, params.get("precision", "auto"))
+    threads = int(params.get("torch_threads", 1))
+    alone_ms = rollout_alone_ms(sim, start_state, preview_steps, threads, previews)
+    session = PredictorSession({"checkpoint": checkpoint, "scene": str(bag), **params}, log, "tie_ros_bench")
+    probe = _NodeProbe(session)
+    base = episode.gripper_poses[0]
+    try:
+        probe.wait_ready()
+        window, latency = probe.stream_poses(base, episode.dt, seconds)
+        results, round_trips = probe.run_previews(base, episode.dt, preview_steps, previews)
+        probe.spin(1.5)
     finally:
         session.close()
     # before and after the node: the VM's drift shows in the spread
     alone_ms += rollout_alone_ms(sim, start_state, preview_steps, threads, previews)
+    diag = probe.diag
     return {
         "particles": episode.num_particles,
         "latency_ms_median": 1000 * statistics.median(latency) if latency else None,
         "latency_ms_p95": 1000 * float(np.percentile(latency, 95)) if latency else None,
         "achieved_rate_hz": len(window) / seconds,
-        "step_time_ms_mean": float(diag["step_time_ms_mean"]) if "step_time_ms_mean" in diag else None,
-        "step_time_ms_median": float(diag["step_time_ms_median"]) if "step_time_ms_median" in diag else None,
+        "step_time_ms_mean": _diag_float(diag, "step_time_ms_mean"),
+        "step_time_ms_median": _diag_float(diag, "step_time_ms_median"),
         "precision": diag.get("precision"),
         "preview_steps": results[0].get("steps") if results else None,
         "preview_ms": [r.get("elapsed_ms") for r in results],
