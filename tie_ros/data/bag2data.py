@@ -146,91 +146,127 @@ def _common(values):
     return values[0] if values and all(v == values[0] for v in values) else None
 
 
-def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
-    """Convert into `work`; returns (episodes written, bad lines, summary lines)."""
-    from tqdm import tqdm
+class _Converter:
+    """Saves bags one by one as episodes under `work`, each checked against what the
+    first good bag fixed for the whole dataset (materials and dt)."""
 
-    import tie_ros
-    from tie_ros.data.bags import BagError, ReadOptions, TopicNames, find_bags, read_episode
-    from tie_ros.data.dataset import FORMAT, FORMAT_VERSION, EpisodeStats, assign_splits, save_episode
+    def __init__(self, args, work: Path, topics):
+        from tie_ros.data.bags import ReadOptions
+        self.args, self.work, self.topics = args, work, topics
+        self.options = ReadOptions(domain=args.domain, material_kind=args.material_kind or "fluid",
+                                   spacing=args.spacing, scene=args.scene_parsed)
+        self.entries: dict[str, dict] = {}
+        self.materials = self.dt = None
+        self.taken: set[str] = set()
+        self.frames_total, self.seconds = 0, 0.0
 
-    topics = TopicNames(gt=args.gt_topic, grippers=args.gripper_topic, container=args.container_topic,
-                        clock=args.clock_topic, scene_info=args.scene_info_topic)
-    options = ReadOptions(domain=args.domain, material_kind=args.material_kind or "fluid", spacing=args.spacing,
-                          scene=args.scene_parsed)
-    bad: list[str] = []
-    bags = find_bags(args.inputs, problems=bad)
-    (work / "episodes").mkdir(parents=True)
-    entries: dict[str, dict] = {}
-    materials = dt = None
-    taken: set[str] = set()
-    frames_total, seconds = 0, 0.0
-    bar = tqdm(bags, desc="bag2data", unit="bag", file=sys.stderr, disable=args.no_progress or not bags,
-               dynamic_ncols=True)
-    for bag in bar:
-        started = time.perf_counter()
-        try:
-            episode, report = read_episode(bag, topics=topics, options=options)
-            if report.scene_info == "absent" and args.material_kind is None:
-                raise BagError(f"{bag}: no scene info, so material names, kinds and walls are unknown; write a "
-                               f"scene file (bag2data --scene-template > scene.yaml) and pass --scene scene.yaml, "
-                               f"or pass --material-kind to accept material_<k> of one kind and no walls")
-            if materials is None:
-                materials, dt = _materials(episode), episode.dt
-            elif _materials(episode) != materials:
-                raise BagError(f"{bag}: materials {_materials(episode)} differ from the dataset's {materials} "
-                               f"(set by the first bag); convert these bags into separate datasets")
-            elif abs(episode.dt - dt) > 1e-9 * dt:
-                raise BagError(f"{bag}: dt {episode.dt} differs from the dataset's {dt}; "
-                               f"convert these bags into separate datasets")
-            folder_split = split_folder(bag) if args.split_by_folder else None
-            if args.split_by_folder and folder_split is None:
-                raise BagError(f"{bag}: --split-by-folder: no train/, valid/ or test/ folder above this bag; "
-                               f"move it into one or drop --split-by-folder")
-            name = episode_name(bag, taken)
-            file = f"episodes/{name}.npz"
-            save_episode(episode, work / file)
-            entries[name] = {
-                "file": file, "domain": episode.domain, "frames": episode.num_frames,
-                "particles": episode.num_particles, "grippers": int(episode.gripper_poses.shape[1]),
-                "spacing": episode.spacing, "radius": episode.meta.get("radius"),
-                "source": str(bag), "source_sha256": sha256_of_bag(bag),
-                "report": report.summary(), "clean": report.clean, "split": folder_split,
-            }
-            frames_total += episode.num_frames
-            del episode
-        except KeyboardInterrupt:
-            raise
-        except BagError as err:
-            bad.append(_line(bag, err))
-        except Exception as err:  # never a traceback for a bad bag
-            bad.append(_line(bag, f"{bag}: unexpected {type(err).__name__}: {err}"))
-        seconds += time.perf_counter() - started
-        bar.set_postfix(frames=frames_total, refresh=False)
-    bar.close()
-    if not entries:
-        return 0, bad, []
+    def add_all(self, bags: list, bad: list[str]) -> None:
+        """Convert every bag; a bad one becomes a line in `bad`, never a traceback."""
+        from tqdm import tqdm
 
-    # splits and train statistics (a second pass over the written episodes)
-    from tie_ros.data.dataset import load_episode
+        from tie_ros.data.bags import BagError
+        bar = tqdm(bags, desc="bag2data", unit="bag", file=sys.stderr, disable=self.args.no_progress or not bags,
+                   dynamic_ncols=True)
+        for bag in bar:
+            started = time.perf_counter()
+            try:
+                self.add(bag)
+            except KeyboardInterrupt:
+                raise
+            except BagError as err:
+                bad.append(_line(bag, err))
+            except Exception as err:  # never a traceback for a bad bag
+                bad.append(_line(bag, f"{bag}: unexpected {type(err).__name__}: {err}"))
+            self.seconds += time.perf_counter() - started
+            bar.set_postfix(frames=self.frames_total, refresh=False)
+        bar.close()
+
+    def add(self, bag: Path) -> None:
+        from tie_ros.data.bags import read_episode
+        from tie_ros.data.dataset import save_episode
+        episode, report = read_episode(bag, topics=self.topics, options=self.options)
+        self._check_scene_known(bag, report)
+        self._check_matches_dataset(bag, episode)
+        folder_split = self._folder_split(bag)
+        name = episode_name(bag, self.taken)
+        file = f"episodes/{name}.npz"
+        save_episode(episode, self.work / file)
+        self.entries[name] = {
+            "file": file, "domain": episode.domain, "frames": episode.num_frames,
+            "particles": episode.num_particles, "grippers": int(episode.gripper_poses.shape[1]),
+            "spacing": episode.spacing, "radius": episode.meta.get("radius"),
+            "source": str(bag), "source_sha256": sha256_of_bag(bag),
+            "report": report.summary(), "clean": report.clean, "split": folder_split,
+        }
+        self.frames_total += episode.num_frames
+
+    def _check_scene_known(self, bag: Path, report) -> None:
+        from tie_ros.data.bags import BagError
+        if report.scene_info == "absent" and self.args.material_kind is None:
+            raise BagError(f"{bag}: no scene info, so material names, kinds and walls are unknown; write a "
+                           f"scene file (bag2data --scene-template > scene.yaml) and pass --scene scene.yaml, "
+                           f"or pass --material-kind to accept material_<k> of one kind and no walls")
+
+    def _check_matches_dataset(self, bag: Path, episode) -> None:
+        """The first bag that gets this far sets the dataset's materials and dt (even if it
+        fails a later check); every other one must match them."""
+        from tie_ros.data.bags import BagError
+        if self.materials is None:
+            self.materials, self.dt = _materials(episode), episode.dt
+        elif _materials(episode) != self.materials:
+            raise BagError(f"{bag}: materials {_materials(episode)} differ from the dataset's {self.materials} "
+                           f"(set by the first bag); convert these bags into separate datasets")
+        elif abs(episode.dt - self.dt) > 1e-9 * self.dt:
+            raise BagError(f"{bag}: dt {episode.dt} differs from the dataset's {self.dt}; "
+                           f"convert these bags into separate datasets")
+
+    def _folder_split(self, bag: Path) -> str | None:
+        from tie_ros.data.bags import BagError
+        if not self.args.split_by_folder:
+            return None
+        split = split_folder(bag)
+        if split is None:
+            raise BagError(f"{bag}: --split-by-folder: no train/, valid/ or test/ folder above this bag; "
+                           f"move it into one or drop --split-by-folder")
+        return split
+
+
+def _assign_splits(args, entries: dict[str, dict]) -> dict[str, list[str]]:
+    """{split: sorted episode names}, by folder or drawn with --seed; each entry's "split"
+    is set to its own."""
+    from tie_ros.data.dataset import assign_splits
     if args.split_by_folder:
         splits_of = {name: entry["split"] for name, entry in entries.items()}
     else:
         splits_of = assign_splits(list(entries), args.split, args.seed)
-    splits = {s: sorted(n for n, v in splits_of.items() if v == s) for s in ("train", "valid", "test")}
-    stats = EpisodeStats()
-    for name in splits["train"]:
-        stats.add(load_episode(work / entries[name]["file"]))
     for name, entry in entries.items():
         entry["split"] = splits_of[name]
+    return {s: sorted(n for n, v in splits_of.items() if v == s) for s in ("train", "valid", "test")}
+
+
+def _train_stats(work: Path, entries: dict[str, dict], train: list[str]):
+    """Normalisation statistics of the train split: a second pass over the written episodes
+    (the first pass keeps one episode in memory at a time)."""
+    from tie_ros.data.dataset import EpisodeStats, load_episode
+    stats = EpisodeStats()
+    for name in train:
+        stats.add(load_episode(work / entries[name]["file"]))
+    return stats
+
+
+def _dataset_meta(args, conv: _Converter, splits: dict[str, list[str]], stats) -> dict:
+    """The contents of dataset.json."""
+    import tie_ros
+    from tie_ros.data.dataset import FORMAT, FORMAT_VERSION
+    entries, topics = conv.entries, conv.topics
     spacings = [e["spacing"] for e in entries.values()]
-    meta = {
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "created_by": f"tie_ros {tie_ros.__version__} bag2data",
         "domains": sorted({e["domain"] for e in entries.values()}),
-        "materials": materials,
-        "dt": dt,
+        "materials": conv.materials,
+        "dt": conv.dt,
         "spacing": _common(spacings) if _common(spacings) is not None else float(np.median(spacings)),
         "spacing_varies": _common(spacings) is None,
         "radius": _common([e["radius"] for e in entries.values()]),
@@ -245,14 +281,38 @@ def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
         "stats": stats.result(),
         "stats_info": {"split": "train", "episodes": len(splits["train"]), "samples": stats.counts()},
     }
-    (work / "dataset.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+
+
+def _summary(args, conv: _Converter, splits: dict[str, list[str]], num_bad: int) -> list[str]:
+    entries, frames_total, seconds = conv.entries, conv.frames_total, conv.seconds
     rate = frames_total / seconds if seconds > 0 else float("inf")
-    summary = [f"bag2data: converted {len(entries)} of {len(entries) + len(bad)} input(s): {frames_total} frames "
-          f"in {seconds:.2f} s ({rate:.0f} frames/s)",
-               f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/{len(splits['test'])} "
-          f"episodes ({'by folder' if args.split_by_folder else f'seed {args.seed}'}); materials {', '.join(m['name'] for m in materials)}; dt {dt:.6g} s"]
+    how = "by folder" if args.split_by_folder else f"seed {args.seed}"
+    summary = [f"bag2data: converted {len(entries)} of {len(entries) + num_bad} input(s): {frames_total} frames "
+               f"in {seconds:.2f} s ({rate:.0f} frames/s)",
+               f"bag2data: split train/valid/test = {len(splits['train'])}/{len(splits['valid'])}/"
+               f"{len(splits['test'])} episodes ({how}); materials {', '.join(m['name'] for m in conv.materials)}; "
+               f"dt {conv.dt:.6g} s"]
     summary += [f"bag2data: note: {e['source']}: {e['report']}" for e in entries.values() if not e["clean"]]
-    return len(entries), bad, summary
+    return summary
+
+
+def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
+    """Convert into `work`; returns (episodes written, bad lines, summary lines)."""
+    from tie_ros.data.bags import TopicNames, find_bags
+    topics = TopicNames(gt=args.gt_topic, grippers=args.gripper_topic, container=args.container_topic,
+                        clock=args.clock_topic, scene_info=args.scene_info_topic)
+    bad: list[str] = []
+    bags = find_bags(args.inputs, problems=bad)
+    (work / "episodes").mkdir(parents=True)
+    conv = _Converter(args, work, topics)
+    conv.add_all(bags, bad)
+    if not conv.entries:
+        return 0, bad, []
+    splits = _assign_splits(args, conv.entries)
+    stats = _train_stats(work, conv.entries, splits["train"])
+    meta = _dataset_meta(args, conv, splits, stats)
+    (work / "dataset.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    return len(conv.entries), bad, _summary(args, conv, splits, len(bad))
 
 
 def _check_args(args) -> str | None:
