@@ -55,6 +55,8 @@ def how_to_check(command: str) -> tuple[str, str]:
         return "python", f".venv/bin/python -c {shlex.quote('import ast, sys; ast.parse(sys.argv[1])')} " \
                          f"{shlex.quote(words[2])}"
     if head in (".venv/bin/python", "python") and words[1] == "-m":
+        if "--check" in words:       # a check changes nothing and is quick: run as printed
+            return "tool", command
         return "tool", f"{head} -m {words[2]} --help"
     if head.startswith("install/tie_ros/lib/tie_ros/"):
         return "tool", f"{head} --help"
@@ -85,3 +87,13 @@ def test_readme_command_runs(command):
                           timeout=300)
     assert done.returncode == 0, f"{line}\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
     assert "Traceback" not in done.stderr, done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/history.md"])
+def test_every_file_the_manual_names_exists(page):
+    """The README (and the history it links) point to files for what they no longer say themselves."""
+    text = (REPO / page).read_text()   # paths from the checkout's root, not src/tie_ros/... or topics
+    named = set(re.findall(r"(?<![/\w])((?:docs|scripts|config|tie_ros)/[\w./-]*\w)", text))
+    missing = sorted(n for n in named if not (REPO / n).exists())
+    assert missing == []
+    assert page != "README.md" or "docs/history.md" in named
