@@ -4,7 +4,8 @@ kinematic boxes, the MPM stepping loop, rigid projection and Episode assembly.
 A domain module builds a `Setup` (initial particles, their materials, the
 container walls and grippers with pose functions of time, randomised params);
 `run_setup` simulates it with newton's SolverImplicitMPM on the CPU and records
-an Episode.
+an Episode (this module builds the newton model; the substep loop is
+tie_ros.data.scenes.mpm_stepping).
 
 Per substep (h = dt / substeps), at sim time t:
   1. every kinematic box gets its pose at t and the velocity (pose(t+h)-pose(t))/h
@@ -35,6 +36,7 @@ Container motion is translation-only (the clamp ignores container rotation).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,11 +46,14 @@ import numpy as np
 
 from tie_ros.core.episode import BoxShape, Episode, Material
 from tie_ros.core.kinematics import quat_multiply as quat_mul
-from tie_ros.core.rigid import fit_rigid
+from tie_ros.data.scenes.mpm_stepping import RigidShape, Substepper, solver_config
 
 PACKAGE_DIR = Path(__file__).resolve().parents[2]
 REPO_ROOT = PACKAGE_DIR.parent
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+# MPMMaterial fields set per particle on newton's model.mpm
+_MPM_FIELDS = ("young_modulus", "poisson_ratio", "friction", "yield_pressure", "yield_stress",
+               "tensile_yield_ratio", "hardening", "viscosity", "damping", "dilatancy")
 
 _WARP = None
 
@@ -213,40 +218,12 @@ def _body_poses(setup: Setup, t: float) -> np.ndarray:
     return np.array(walls + grips, dtype=float).reshape(-1, 7)
 
 
-def _body_twists(p0: np.ndarray, p1: np.ndarray, h: float) -> np.ndarray:
-    """(B, 6) [linear, angular] velocity taking poses p0 to p1 in time h."""
-    lin = (p1[:, :3] - p0[:, :3]) / h
-    q0 = p0[:, 3:].copy()
-    q0[:, :3] *= -1.0
-    dq = quat_mul(p1[:, 3:], q0)
-    dq *= np.where(dq[:, 3:4] < 0.0, -1.0, 1.0)
-    ang = 2.0 * dq[:, :3] / h
-    return np.concatenate([lin, ang], axis=1)
+# ---------------------------------------------------------------------- run
 
 
-def _rigid_fit_velocity(rel: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rigid velocity (v, w) with vel ~ v + w x rel (rel centred)."""
-    v = vel.mean(axis=0)
-    dv = vel - v
-    inertia = (rel * rel).sum() * np.eye(3) - rel.T @ rel
-    torque = np.cross(rel, dv).sum(axis=0)
-    w = np.linalg.lstsq(inertia, torque, rcond=None)[0]
-    return v, w
-
-
-def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progress=None) -> Episode:
-    wp, newton, SolverImplicitMPM = init_warp()
-    num_frames = int(cfg.num_frames if num_frames is None else num_frames)
-    if num_frames < 1:
-        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
-    s = float(cfg.spacing)
-    sub = int(cfg.substeps)
-    h = float(cfg.dt) / sub
+def _add_particles(builder, setup: Setup, labels: np.ndarray, s: float) -> None:
+    """One particle per initial position, at rest, with the mass of its s^3 cube of material."""
     n = len(setup.positions)
-    labels = np.asarray(setup.labels, np.int32)
-
-    builder = newton.ModelBuilder()
-    SolverImplicitMPM.register_custom_attributes(builder)
     density = np.array([setup.mpm_materials[k].density for k in labels], float)
     builder.add_particles(
         pos=[tuple(map(float, p)) for p in setup.positions],
@@ -254,141 +231,51 @@ def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progr
         mass=list(map(float, density * s**3)),
         radius=[0.5 * s] * n,
     )
+
+
+def _add_kinematic_boxes(wp, newton, builder, setup: Setup, margin: float) -> None:
+    """One kinematic body per wall and gripper box (walls first), at its t = 0 pose;
+    the collider margin keeps particle centres that far from the box surface."""
     poses0 = _body_poses(setup, 0.0)
-    margin = float(cfg.solver.collider_margin) * s
     num_walls = len(setup.container_walls)
-    shapes = list(setup.container_walls) + list(setup.gripper_shapes)
-    for i, shape in enumerate(shapes):
+    for i, shape in enumerate(_boxes(setup)):
         mu = setup.wall_friction if i < num_walls else setup.gripper_friction
         body = builder.add_body(
             xform=wp.transform(wp.vec3(*poses0[i, :3]), wp.quat(*poses0[i, 3:])), is_kinematic=True, label=shape.name)
         hx, hy, hz = (float(v) for v in shape.half_extents)
         shape_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, mu=float(mu), margin=margin)
         builder.add_shape_box(body, hx=hx, hy=hy, hz=hz, cfg=shape_cfg)
-    model = builder.finalize(device="cpu")
-    model.set_gravity((0.0, 0.0, float(cfg.gravity)))
 
-    for name in ("young_modulus", "poisson_ratio", "friction", "yield_pressure", "yield_stress",
-                 "tensile_yield_ratio", "hardening", "viscosity", "damping", "dilatancy"):
+
+def _assign_materials(model, setup: Setup, labels: np.ndarray) -> None:
+    """Per-particle MPM parameters from each particle's material."""
+    for name in _MPM_FIELDS:
         values = np.array([getattr(setup.mpm_materials[k], name) for k in labels], np.float32)
         getattr(model.mpm, name).assign(values)
 
-    sc = cfg.solver
-    config = SolverImplicitMPM.Config()
-    config.voxel_size = float(sc.voxel_factor) * s
-    config.max_iterations = int(sc.max_iterations)
-    config.tolerance = float(sc.tolerance)
-    config.strain_basis = sc.strain_basis
-    config.collider_basis = sc.collider_basis
-    config.velocity_basis = sc.velocity_basis
-    config.warmstart_mode = sc.warmstart_mode
-    config.transfer_scheme = sc.transfer_scheme
-    config.integration_scheme = sc.integration_scheme
-    config.carry_residual_strain = sc.carry_residual_strain
-    config.solver = sc.solver
-    config.air_drag = float(sc.air_drag)
-    solver = SolverImplicitMPM(model, config=config)
 
-    state = model.state()
-    if hasattr(state, "mpm") and hasattr(state.mpm, "particle_Jp"):
-        state.mpm.particle_Jp.fill_(1.0)
-    q = state.particle_q.numpy()     # CPU arrays: numpy views share the memory
-    qd = state.particle_qd.numpy()
-    rigid = np.flatnonzero(labels == setup.rigid_label) if setup.rigid_label is not None else np.zeros(0, int)
-    rest = None
-    if len(rigid):
-        rest = setup.positions[rigid].astype(float)
-        rest = rest - rest.mean(axis=0)
+def _build_model(cfg, setup: Setup, labels: np.ndarray, margin: float):
+    """The finalised newton model of the setup: particles, kinematic boxes, gravity, materials."""
+    wp, newton, SolverImplicitMPM = init_warp()
+    builder = newton.ModelBuilder()
+    SolverImplicitMPM.register_custom_attributes(builder)
+    _add_particles(builder, setup, labels, float(cfg.spacing))
+    _add_kinematic_boxes(wp, newton, builder, setup, margin)
+    model = builder.finalize(device="cpu")
+    model.set_gravity((0.0, 0.0, float(cfg.gravity)))
+    _assign_materials(model, setup, labels)
+    return model
 
-    def set_bodies(t: float):
-        if not shapes:
-            return
-        tk0, tk1 = max(t, 0.0), max(t + h, 0.0)
-        p0, p1 = _body_poses(setup, tk0), _body_poses(setup, tk1)
-        state.body_q.assign(p0.astype(np.float32))
-        state.body_qd.assign(_body_twists(p0, p1, h).astype(np.float32))
 
-    def clamp(t: float):
-        """Clamp into the container as it is at t + h (the end of the substep from t)."""
-        c0 = np.asarray(setup.container_pose(max(t, 0.0)), float)
-        c = np.asarray(setup.container_pose(max(t + h, 0.0)), float)
-        cv = (c[:3] - c0[:3]) / h
-        local = q.astype(float) - c[:3]
-        vel = qd.astype(float) - cv
-        changed = False
-        lo = local[:, 2] < margin
-        if lo.any():
-            local[lo, 2] = margin
-            vel[lo, 2] = np.maximum(vel[lo, 2], 0.0)
-            changed = True
-        if setup.inner_half_xy is not None:
-            for axis, half in enumerate(setup.inner_half_xy):
-                half = half - margin
-                over, under = local[:, axis] > half, local[:, axis] < -half
-                if over.any() or under.any():
-                    local[over, axis] = half
-                    vel[over, axis] = np.minimum(vel[over, axis], 0.0)
-                    local[under, axis] = -half
-                    vel[under, axis] = np.maximum(vel[under, axis], 0.0)
-                    changed = True
-        if changed:
-            q[:] = (local + c[:3]).astype(np.float32)
-            qd[:] = (vel + cv).astype(np.float32)
+def _boxes(setup: Setup) -> list[BoxShape]:
+    """Every kinematic box in body order: container walls, then grippers."""
+    return list(setup.container_walls) + list(setup.gripper_shapes)
 
-    def make_rigid():
-        cur = q[rigid].astype(float)
-        r, c = fit_rigid(rest, cur)
-        rel = rest @ r.T
-        v, w = _rigid_fit_velocity(rel, qd[rigid].astype(float))
-        q[rigid] = (rel + c).astype(np.float32)
-        qd[rigid] = (v + np.cross(w, rel)).astype(np.float32)
 
-    def substep(t: float):
-        set_bodies(t)
-        solver.step(state, state, None, None, h)
-        if sc.project_outside:
-            solver.project_outside(state, state, h)
-        clamp(t)
-        if len(rigid) and cfg_rigid_writeback:
-            make_rigid()
-
-    cfg_rigid_writeback = bool(getattr(cfg, "rigid_writeback", True))
-    set_bodies(-float(cfg.settle_frames) * cfg.dt)
-    if sc.project_outside:
-        solver.project_outside(state, state, h)
-    clamp(-h - float(cfg.settle_frames) * cfg.dt)
-    t = -float(cfg.settle_frames) * cfg.dt
-    for _ in range(int(cfg.settle_frames) * sub):
-        substep(t)
-        t += h
-    t = 0.0
-
-    positions = np.zeros((num_frames, n, 3), np.float32)
-    v0 = np.zeros((n, 3), np.float32)
-
-    def record(k: int):
-        p = q.copy()
-        if len(rigid):
-            r, c = fit_rigid(rest, p[rigid].astype(float))
-            p[rigid] = (rest @ r.T + c).astype(np.float32)
-        positions[k] = p
-
-    record(0)
-    v0[:] = qd
-    if len(rigid):
-        v, w = _rigid_fit_velocity(positions[0, rigid].astype(float) - positions[0, rigid].astype(float).mean(0),
-                                   qd[rigid].astype(float))
-        rel = positions[0, rigid].astype(float) - positions[0, rigid].astype(float).mean(0)
-        v0[rigid] = (v + np.cross(w, rel)).astype(np.float32)
-    if progress is not None:
-        progress(0)
-    for k in range(1, num_frames):
-        for j in range(sub):
-            substep((k - 1) * cfg.dt + j * h)
-        record(k)
-        if progress is not None:
-            progress(k)
-
+def _episode(cfg, setup: Setup, seed: int, labels: np.ndarray, positions: np.ndarray, v0: np.ndarray) -> Episode:
+    """The recorded frames as an Episode: velocities are backward differences of the
+    positions (frame 0 keeps the solver's), container and gripper poses at the frame times."""
+    num_frames = len(positions)
     velocities = np.empty_like(positions)
     velocities[0] = v0
     velocities[1:] = (positions[1:] - positions[:-1]) / np.float32(cfg.dt)
@@ -396,7 +283,7 @@ def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progr
     container = np.array([setup.container_pose(tk) for tk in stamps], np.float64).reshape(num_frames, 7)
     grippers = np.array([_gripper_poses(setup, tk) for tk in stamps], np.float64).reshape(
         num_frames, len(setup.gripper_shapes), 7)
-    episode = Episode(
+    return Episode(
         domain=cfg.domain,
         dt=float(cfg.dt),
         materials=list(setup.materials),
@@ -407,19 +294,50 @@ def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progr
         container_walls=list(setup.container_walls),
         gripper_poses=grippers,
         gripper_shapes=list(setup.gripper_shapes),
-        spacing=s,
+        spacing=float(cfg.spacing),
         start_time=float(cfg.start_time),
-        meta={
-            "seed": int(seed),
-            "scene": dataclasses.asdict(cfg),
-            "simulator": "newton",
-            "solver": "SolverImplicitMPM",
-            "device": "cpu",
-            "newton_version": str(newton.__version__),
-            "warp_version": str(wp.config.version),
-            "radius": float(cfg.radius),
-            "params": setup.params,
-        },
+        meta=_episode_meta(cfg, setup, seed),
     )
+
+
+def _episode_meta(cfg, setup: Setup, seed: int) -> dict:
+    """How the episode was made: seed, the whole scene config, simulator and versions."""
+    wp, newton, _ = init_warp()
+    return {
+        "seed": int(seed),
+        "scene": dataclasses.asdict(cfg),
+        "simulator": "newton",
+        "solver": "SolverImplicitMPM",
+        "device": "cpu",
+        "newton_version": str(newton.__version__),
+        "warp_version": str(wp.config.version),
+        "radius": float(cfg.radius),
+        "params": setup.params,
+    }
+
+
+def run_setup(cfg, setup: Setup, seed: int, num_frames: int | None = None, progress=None) -> Episode:
+    """Simulate `setup` (substeps as in the module docstring): cfg.settle_frames unrecorded
+    frames, then `num_frames` recorded ones (default cfg.num_frames); `progress(k)` after
+    each recorded frame k."""
+    _, _, SolverImplicitMPM = init_warp()
+    num_frames = int(cfg.num_frames if num_frames is None else num_frames)
+    if num_frames < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    sub = int(cfg.substeps)
+    h = float(cfg.dt) / sub
+    labels = np.asarray(setup.labels, np.int32)
+    margin = float(cfg.solver.collider_margin) * float(cfg.spacing)
+    model = _build_model(cfg, setup, labels, margin)
+    solver = SolverImplicitMPM(model, config=solver_config(SolverImplicitMPM, cfg.solver, float(cfg.spacing)))
+    stepper = Substepper(
+        model, solver, h, margin,
+        body_poses=functools.partial(_body_poses, setup) if _boxes(setup) else None,
+        container_pose=setup.container_pose, inner_half_xy=setup.inner_half_xy,
+        rigid=RigidShape.of(labels, setup.rigid_label, setup.positions),
+        project_outside=cfg.solver.project_outside, rigid_writeback=bool(getattr(cfg, "rigid_writeback", True)))
+    stepper.settle(cfg.settle_frames, cfg.dt, sub)
+    positions, v0 = stepper.record(num_frames, cfg.dt, sub, progress)
+    episode = _episode(cfg, setup, seed, labels, positions, v0)
     episode.validate()
     return episode
