@@ -1,0 +1,1 @@
+"""data: recordings in, datasets out: bag reading and writing, scene files, the synthetic scenes, recording, bag2data, datasets."""
