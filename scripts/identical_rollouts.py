@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
-from tie_ros.sim import checkpoint  # noqa: E402
+from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions, shipped_names  # noqa: E402
 from tie_ros.sim.rollout import rollout  # noqa: E402
 from tie_ros.runtime.twin_build import episode_for_scene  # noqa: E402
 
@@ -37,16 +37,16 @@ def array_digest(array: np.ndarray) -> str:
     return digest.hexdigest()
 
 
-def scene_of(payload: dict) -> str:
+def scene_of(ckpt: Checkpoint) -> str:
     """The shipped bag a checkpoint comes with: its domain in snake case (RiceGrip -> rice_grip)."""
-    return re.sub(r"(?<!^)(?=[A-Z])", "_", payload["domain"]).lower()
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", ckpt.domain).lower()
 
 
 def hashes_for(name: str, precision: str) -> dict:
-    payload = checkpoint.load(name)
-    scene = scene_of(payload)
+    ckpt = Checkpoint.load(name)
+    scene = scene_of(ckpt)
     episode, label = episode_for_scene(scene)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision)
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision))
     positions, velocities = rollout(sim, episode, steps=STEPS)
     return {"scene": Path(label).name, "steps": int(positions.shape[0] - 1),
             "positions": array_digest(positions), "velocities": array_digest(velocities)}
@@ -54,7 +54,7 @@ def hashes_for(name: str, precision: str) -> dict:
 
 def collect(precision: str = "fp32") -> dict:
     torch.set_num_threads(1)
-    return {name: hashes_for(name, precision) for name in checkpoint.shipped_names()}
+    return {name: hashes_for(name, precision) for name in shipped_names()}
 
 
 def differences(before: dict, after: dict) -> list[str]:

@@ -6,6 +6,7 @@ perturbation tests below show that they do."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -39,32 +40,28 @@ def shipped(request):
 
 
 def test_accuracy_of_each_shipped_checkpoint_on_its_bundled_bag(shipped):
-    domain, payload, episode = shipped
-    measured = accuracy.measure(payload, episode)
+    domain, ckpt, episode = shipped
+    measured = accuracy.measure(ckpt, episode)
     assert within(measured, REPORTED[domain]) == [], (domain, measured)
 
 
-def identity_stats(payload):
-    bad = copy.deepcopy(payload)
-    bad["stats"] = {k: [0.0] * 3 if k.endswith("_mean") else [1.0] * 3 for k in bad["stats"]}
-    return bad
+def identity_stats(ckpt):
+    return dataclasses.replace(ckpt, stats={k: [0.0] * 3 if k.endswith("_mean") else [1.0] * 3 for k in ckpt.stats})
 
 
-def doubled_dt(payload):
-    bad = copy.deepcopy(payload)
-    bad["dt"] = 2 * payload["dt"]
-    return bad
+def doubled_dt(ckpt):
+    return dataclasses.replace(ckpt, dt=2 * ckpt.dt)
 
 
 @pytest.mark.parametrize("perturb", [identity_stats, doubled_dt])
 def test_accuracy_bands_catch_a_broken_normalisation_or_time_step(shipped, perturb):
-    domain, payload, episode = shipped
-    assert within(accuracy.measure(perturb(payload), episode, one_step_frames=10), REPORTED[domain]), domain
+    domain, ckpt, episode = shipped
+    assert within(accuracy.measure(perturb(ckpt), episode, one_step_frames=10), REPORTED[domain]), domain
 
 
 def test_accuracy_bands_catch_swapped_materials():
-    payload, episode = accuracy.shipped("box_bath")
-    bad = copy.deepcopy(payload)
-    (a, b) = bad["materials"]
-    a["name"], b["name"] = b["name"], a["name"]          # water labelled rigid and the cube fluid
+    ckpt, episode = accuracy.shipped("box_bath")
+    bad = copy.deepcopy(ckpt)
+    (a, b) = bad.materials
+    a.name, b.name = b.name, a.name          # water labelled rigid and the cube fluid
     assert within(accuracy.measure(bad, episode, one_step_frames=10), REPORTED["box_bath"])

@@ -17,7 +17,7 @@ import torch
 
 from ros_helpers import save_test_checkpoint, small_scene
 from tie_ros.sim import checkpoint
-from tie_ros.sim.checkpoint import CheckpointError
+from tie_ros.sim.checkpoint import Checkpoint, CheckpointError, RuntimeOptions
 
 REPO = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -63,9 +63,10 @@ def test_precision_auto_is_bf16_exactly_on_cpus_with_native_bf16(tiny, scene):
     expected = "bf16" if native else "fp32"
     assert checkpoint.native_bf16() is native
     assert checkpoint.resolve_precision("auto") == expected
-    payload = checkpoint.load(tiny)
-    assert checkpoint.build(payload, precision="auto")[1].bf16 is native
-    twin = twin_from_episode(payload, scene, precision="auto")        # the node's default
+    ckpt = Checkpoint.load(tiny)
+    assert ckpt.build_model(RuntimeOptions(precision="auto")).bf16 is native
+    assert RuntimeOptions(precision="auto").resolved().precision == expected
+    twin = twin_from_episode(ckpt, scene, precision="auto")        # the node's default
     assert twin.status(0.0)["precision"] == expected
     assert checkpoint.resolve_precision("auto", "cuda") == "fp32"     # native_bf16 is about CPUs
     assert [checkpoint.resolve_precision(p) for p in ("fp32", "bf16")] == ["fp32", "bf16"]
@@ -79,7 +80,7 @@ def test_precision_auto_takes_both_branches(tiny, monkeypatch, native):
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native, raising=False)
     assert checkpoint.native_bf16() is native
     assert checkpoint.resolve_precision("auto") == ("bf16" if native else "fp32")
-    assert checkpoint.build(checkpoint.load(tiny), precision="auto")[1].bf16 is native
+    assert Checkpoint.load(tiny).build_model(RuntimeOptions(precision="auto")).bf16 is native
 
 
 def test_bf16_rollout_stays_close_to_fp32_on_a_shipped_bag():
@@ -88,12 +89,12 @@ def test_bf16_rollout_stays_close_to_fp32_on_a_shipped_bag():
     from tie_ros.core.metrics import m3se
     from tie_ros.sim.rollout import rollout
     from tie_ros.runtime.twin_build import episode_for_scene
-    payload = checkpoint.load("fluid_fall_tie_plus")
+    ckpt = Checkpoint.load("fluid_fall_tie_plus")
     episode, _ = episode_for_scene("fluid_fall")
     pred, error = {}, {}
     for precision in ("fp32", "bf16"):
-        sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision)
-        assert sim.model_config.bf16 is (precision == "bf16")
+        sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision))
+        assert sim.model.bf16 is (precision == "bf16")
         pred[precision], _ = rollout(sim, episode, steps=60)
         truth = episode.positions[:len(pred[precision])]
         error[precision] = float(m3se(pred[precision][1:], truth[1:], episode.particle_material))
@@ -156,7 +157,7 @@ def broken(kind: str, tiny: Path, folder: Path) -> tuple[str, str]:
 def test_checkpoint_format_errors_are_one_line_and_name_the_problem(kind, tiny, scene_bag, tmp_path):
     target, expected = broken(kind, tiny, tmp_path)
     with pytest.raises(CheckpointError) as info:
-        checkpoint.build(checkpoint.load(target))      # load (resolve) or build: whichever finds it
+        Checkpoint.load(target).build_model()      # load (resolve, parse) or build: whichever finds it
     text = str(info.value)
     assert "\n" not in text, f"more than one line:\n{text}"
     assert re.search(expected, text), text

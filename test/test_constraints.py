@@ -2,6 +2,7 @@
 and the one step function every caller goes through (rollout.Simulator.step)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -12,6 +13,7 @@ import torch
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint
 from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
 from tie_ros.core.constraints import SceneConstraints, container_inside
 from tie_ros.core.episode import BoxShape
 from tie_ros.sim.rollout import PhysicsConfig, Simulator, TwinState
@@ -171,10 +173,10 @@ def leaky_scene(frames=12):
 def leaky(tmp_path_factory):
     episode = leaky_scene()
     path = save_test_checkpoint(tmp_path_factory.mktemp("ckpt") / "leaky.pt", episode, radius=0.05)
-    payload = checkpoint.load(path)
-    payload["stats"]["acceleration_std"] = [30.0] * 3      # model outputs of order 1 -> tens of cm a step
-    torch.save({k: v for k, v in payload.items() if k != "path"}, path)   # the preview worker reads the file
-    return checkpoint.load(path), episode
+    ckpt = Checkpoint.load(path)
+    ckpt.stats["acceleration_std"] = [30.0] * 3      # model outputs of order 1 -> tens of cm a step
+    ckpt.save(path)                                  # the preview worker reads the file
+    return Checkpoint.load(path), episode
 
 
 def count_leaks(frames, episode):
@@ -183,28 +185,27 @@ def count_leaks(frames, episode):
                for t, p in enumerate(frames))
 
 
-def callers(payload, episode, tmp_path):
+def callers(ckpt, episode, tmp_path):
     """Each entry point's predicted frames for the episode (what it publishes or scores)."""
     from tie_ros.tools import evaluate, report_jobs, stability, train
     from tie_ros.runtime.twin import PlanPoint
     from tie_ros.runtime.twin_build import twin_from_episode
     out = {}
     source = evaluate.EpisodeSource("leaky", episode)
-    out["evaluate"] = evaluate.evaluate_offline(payload, source, None)[1]
+    out["evaluate"] = evaluate.evaluate_offline(ckpt, source, None)[1]
     out["stability"] = stability.safe_rollout(
-        checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes), episode)[0]
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes)
+        ckpt.simulator(episode.container_walls, episode.gripper_shapes), episode)[0]
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes)
     stepped = []
     real = sim.step
     sim.step = lambda *a: stepped.append(real(*a)) or stepped[-1]
     report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=5)
     out["report one-step"] = [s.positions for s in stepped]
-    model, cfg = checkpoint.build(payload)
-    sampler_sims = train.Pusher(model, _Sampler(episode), payload["stats"], cfg, episode.materials,
-                                checkpoint.physics(payload), "cpu")
+    model, cfg = ckpt.build_model(), ckpt.model_config
+    sampler_sims = train.Pusher(model, _Sampler(episode), ckpt.stats, cfg, episode.materials, ckpt.physics, "cpu")
     from tie_ros.sim.rollout import state_from_episode
     out["train pushforward"] = [sampler_sims(0, state_from_episode(episode, 0, cfg.history), 0, 8).positions]
-    twin = twin_from_episode(payload, episode, scene_name="leaky", model_name="leaky")
+    twin = twin_from_episode(ckpt, episode, scene_name="leaky", model_name="leaky")
     live = []
     for k in range(1, 8):
         t = float(episode.stamps()[k])
@@ -227,11 +228,11 @@ def test_every_caller_steps_through_the_constraints(leaky, tmp_path):
     """The random-weight model flings particles out of the box; with the checkpoint's
     default constraints no caller's frames leak, with constraints none they all do: a
     caller that stepped the model itself would show up here."""
-    payload, episode = leaky
-    assert checkpoint.physics(payload).constraints == "project"
-    for name, frames in callers(payload, episode, tmp_path).items():
+    ckpt, episode = leaky
+    assert ckpt.physics.constraints == "project"
+    for name, frames in callers(ckpt, episode, tmp_path).items():
         assert len(frames) and count_leaks(frames, episode) == 0, name
-    loose = {**payload, "physics": {"constraints": "none"}}
+    loose = dataclasses.replace(ckpt, physics=PhysicsConfig(constraints="none"))
     for name, frames in callers(loose, episode, tmp_path).items():
         assert count_leaks(frames, episode) > 0, name
 
@@ -241,15 +242,15 @@ def test_the_preview_worker_steps_through_the_constraints(leaky, tmp_path):
     from tie_ros.runtime.preview_worker import PreviewWorker
     from tie_ros.runtime.twin import PlanPoint
     from tie_ros.runtime.twin_build import twin_from_episode
-    payload, episode = leaky
+    ckpt, episode = leaky
     bag = write_episode_bag(episode, tmp_path / "leaky_bag")
-    worker = PreviewWorker(payload["path"], str(bag), precision="fp32")
+    worker = PreviewWorker(ckpt.path, str(bag), options=RuntimeOptions(precision="fp32", threads=1))
     try:
         deadline = time.monotonic() + 60
         while not worker.ready() and worker.state == "starting" and time.monotonic() < deadline:
             time.sleep(0.05)
         assert worker.ready(), worker.state
-        twin = twin_from_episode(payload, episode, scene_name="leaky", model_name="leaky", precision="fp32")
+        twin = twin_from_episode(ckpt, episode, scene_name="leaky", model_name="leaky", precision="fp32")
         plan = [PlanPoint(10 * episode.dt, episode.gripper_poses[-1])]
         there = twin.preview(plan, 20, worker=worker)
         assert twin.events["preview_worker_lost"] == 0      # the worker rolled it out
@@ -264,8 +265,8 @@ def test_the_preview_worker_steps_through_the_constraints(leaky, tmp_path):
 def test_the_step_keeps_tangential_velocity_and_drops_the_normal_one_into_a_wall(leaky):
     """Model velocities replaced by a hand-made field (the constraint stage is under test):
     straight down at 1 m/s plus 0.3 m/s along x, from 1 cm above the floor."""
-    payload, episode = leaky
-    sim = checkpoint.simulator(payload, episode.container_walls, [], precision="fp32")
+    ckpt, episode = leaky
+    sim = ckpt.simulator(episode.container_walls, [], RuntimeOptions(precision="fp32"))
     state = TwinState(np.array([[0.0, 0.0, 0.01]]), np.zeros((3, 1, 3)), np.zeros(1, np.int64), IDENTITY.copy(),
                       np.zeros((0, 7)))
     sim.predict_velocities = lambda *a: np.array([[0.3, 0.0, -1.0]])
@@ -283,9 +284,12 @@ def test_the_step_keeps_tangential_velocity_and_drops_the_normal_one_into_a_wall
 def test_physics_config_is_validated_and_stored(tmp_path, leaky):
     with pytest.raises(ValueError, match="constraints must be one of"):
         PhysicsConfig(constraints="clamp")
-    payload, _ = leaky
-    assert checkpoint.physics(payload, "none").constraints == "none"
+    ckpt, _ = leaky
+    assert ckpt.physics_with("none").constraints == "none" and ckpt.physics.constraints == "project"
+    assert ckpt.simulator([], [], constraints="none").physics.constraints == "none"
     with pytest.raises(checkpoint.CheckpointError, match="constraints must be one of"):
-        checkpoint.physics({**payload, "physics": {"constraints": "soft"}})
+        ckpt.physics_with("soft")
+    with pytest.raises(checkpoint.CheckpointError, match="constraints must be one of"):
+        Checkpoint.from_payload({**ckpt.to_payload(), "physics": {"constraints": "soft"}}, ckpt.path)
     with pytest.raises(checkpoint.CheckpointError, match="unknown config key"):
-        checkpoint.physics({**payload, "physics": {"walls": 1}})
+        Checkpoint.from_payload({**ckpt.to_payload(), "physics": {"walls": 1}}, ckpt.path)

@@ -69,9 +69,9 @@ CONFIGS = {
     "A": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer"),
     "A-absolute": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer",
                               translation_invariant=False),
-    "A-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer", bf16=True),
+    "A-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer"),
     "paper": ModelConfig.paper(radius=0.05, hidden=64, heads=4, ffn=96),
-    "D-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, bf16=True),
+    "D-bf16": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96),
     "D-boundary": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, boundary_features=True),
     "A-boundary": ModelConfig(radius=0.05, hidden=64, heads=4, ffn=96, attention="transformer",
                               boundary_features=True),
@@ -79,10 +79,13 @@ CONFIGS = {
 }
 
 
-def perturbed_model(cfg):
+BF16 = {"A-bf16", "D-bf16"}   # built with bf16=True: GEMMs in bfloat16 (a run-time setting, not in the config)
+
+
+def perturbed_model(cfg, bf16: bool = False):
     """A model of cfg moved off its (partly zero) init, so every term matters."""
     torch.manual_seed(0)
-    model = build_model(cfg, ["a", "b"])
+    model = build_model(cfg, ["a", "b"], bf16=bf16)
     with torch.no_grad():
         for prm in model.parameters():
             prm.add_(torch.randn_like(prm) * 0.1)
@@ -92,14 +95,14 @@ def perturbed_model(cfg):
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_fused_model_equals_torch_path(name, monkeypatch):
     cfg = CONFIGS[name]
-    model = perturbed_model(cfg).eval()
+    model = perturbed_model(cfg, name in BF16).eval()
     batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
     with torch.inference_mode():
         fused = model(batch)
         monkeypatch.setenv("TIE_ROS_NO_KERNELS", "1")
         ref = model(batch)
     # bf16: both paths round the GEMM operands, at slightly different points
-    tol = 3e-2 if cfg.bf16 else 2e-5
+    tol = 3e-2 if name in BF16 else 2e-5
     assert torch.allclose(fused, ref, atol=tol * ref.abs().max(), rtol=0), (fused - ref).abs().max()
 
 
@@ -124,7 +127,7 @@ def test_attention_backward_equals_autograd_of_torch_ops(kind, heads):
 @pytest.mark.parametrize("name", ["D", "A", "paper", "D-boundary"])
 def test_training_gradients_equal_torch_path(name, monkeypatch):
     cfg = CONFIGS[name]
-    model = perturbed_model(cfg)
+    model = perturbed_model(cfg, name in BF16)
     batch = make_batch([scene(), scene(120, 2)], cfg, STATS, 2)
     assert model.use_kernels(batch.receivers)
 
@@ -146,7 +149,7 @@ def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
     from tie_ros.models import shared_kinematics
     from tie_ros.models.batch import KINEMATIC
     cfg = CONFIGS[name]
-    model = perturbed_model(cfg).eval()
+    model = perturbed_model(cfg, name in BF16).eval()
     batch = make_batch([scene(), scene(150, 1)], cfg, STATS, 2)
     plan = shared_kinematics.SharedKinematics.find(batch, model._abstract_rows(), model.num_materials, model.in_dim)
     assert plan is not None and plan.num_compact - plan.n_other == 1      # every wall point: one group
@@ -154,7 +157,7 @@ def test_kinematic_tokens_with_one_input_row_run_once(name, monkeypatch):
         shared = model(batch)
         monkeypatch.setattr(shared_kinematics, "MIN_SHARED", 10 ** 9)
         alone = model(batch)
-    tol = 2e-2 if cfg.bf16 else 1e-5
+    tol = 2e-2 if name in BF16 else 1e-5
     assert torch.allclose(shared, alone, atol=tol * alone.abs().max(), rtol=0), (shared - alone).abs().max()
 
 
@@ -173,7 +176,7 @@ def test_reused_forward_buffers_leave_no_trace(name):
     import threading
     from tie_ros.models import fast_buffers
     cfg = CONFIGS[name]
-    model = perturbed_model(cfg).eval()
+    model = perturbed_model(cfg, name in BF16).eval()
     small, large = make_batch([scene(150, 1)], cfg, STATS, 2), make_batch([scene(156, 1)], cfg, STATS, 2)
     with torch.inference_mode():
         first = model(small)

@@ -350,7 +350,7 @@ def test_bf16_close_to_fp32():
     b = make_batch([scene(seed=10)], cfg, STATS, 2)
     with torch.no_grad():
         o = model(b)
-        model.cfg.bf16 = True
+        model.bf16 = True    # a run-time setting of the built model (build_model(..., bf16=True))
         o16 = model(b)
     assert (o - o16).abs().max() < 0.1 * o.abs().max() + 1e-2
 

@@ -19,9 +19,9 @@ def test_every_base_domain_has_a_shipped_checkpoint():
     names = checkpoint.shipped_names()
     for domain in ("fluid_fall", "fluid_shake", "rice_grip", "box_bath"):
         assert f"{domain}_tie_plus" in names
-        payload = checkpoint.load(f"{domain}_tie_plus")
-        assert payload["model_config"]["abstract_particles"] and "optimizer" not in payload
-        checkpoint.build(payload)
+        ckpt = checkpoint.Checkpoint.load(f"{domain}_tie_plus")
+        assert ckpt.model_config.abstract_particles and "optimizer" not in ckpt.training
+        ckpt.build_model()
 
 
 def test_predictor_runs_with_no_parameters(tmp_path):
@@ -42,11 +42,11 @@ def test_predictor_runs_with_no_parameters(tmp_path):
 
 def test_offline_and_live_replay_agree_on_a_shipped_bag():
     claim_domain_id()
-    payload = checkpoint.load("rice_grip_tie_plus")
+    ckpt = checkpoint.Checkpoint.load("rice_grip_tie_plus")
     episode, _ = read_episode(SHIPPED_BAG)
     source = EpisodeSource("rice_grip", episode, str(SHIPPED_BAG))
-    offline, offline_p, _ = evaluate_offline(payload, source, steps=8)
-    live, live_p, _ = evaluate_live(payload, source, steps=8)
+    offline, offline_p, _ = evaluate_offline(ckpt, source, steps=8)
+    live, live_p, _ = evaluate_live(ckpt, source, steps=8)
     assert live_p.shape == offline_p.shape == (9, episode.num_particles, 3)
     np.testing.assert_allclose(live_p, offline_p, atol=1e-4)  # float32 clouds vs float64 in-process
     assert abs(live["position_m3se"] - offline["position_m3se"]) <= 1e-3 * offline["position_m3se"] + 1e-9

@@ -124,7 +124,7 @@ def test_safe_rollout_equals_the_node_rollout(runs):
     from tie_ros.data.bags import read_episode
     from tie_ros.sim.rollout import rollout
     ep, _ = read_episode(report_checkpoints.REPO / "bags" / "rice_grip")
-    payload = checkpoint.load(runs / "runs" / "rice_grip_tie_plus_tiny" / "best.pt")
-    a, va = rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, steps=5)
-    b, vb, why = stability.safe_rollout(checkpoint.simulator(payload, ep.container_walls, ep.gripper_shapes), ep, 5)
+    ckpt = checkpoint.Checkpoint.load(runs / "runs" / "rice_grip_tie_plus_tiny" / "best.pt")
+    a, va = rollout(ckpt.simulator(ep.container_walls, ep.gripper_shapes), ep, steps=5)
+    b, vb, why = stability.safe_rollout(ckpt.simulator(ep.container_walls, ep.gripper_shapes), ep, 5)
     assert why == "" and np.array_equal(a, b) and np.array_equal(va, vb)

@@ -11,6 +11,7 @@ import torch
 
 from conftest import make_dataset
 from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.tools import train
 from tie_ros.core.configs import ConfigError
 
@@ -32,25 +33,30 @@ def run_train(data, out, *extra):
 def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     _, result = run_train(dataset, tmp_path / "run", "epochs=2")
     assert result["epochs"] == 2 and result["steps"] == 6
-    payload = checkpoint.load(tmp_path / "run" / "best.pt")
+    raw = torch.load(tmp_path / "run" / "best.pt", weights_only=True)   # the file: a plain dict
     for key in ("model_config", "train_config", "state_dict", "stats", "materials", "domain", "dt",
-                "radius", "spacing", "data_summary", "metrics", "tie_ros_version"):
-        assert key in payload, key
-    assert [m["name"] for m in payload["materials"]] == ["dough", "water"]   # the dataset's order
-    model, cfg = checkpoint.build(payload)  # rebuilt from the file alone
-    assert cfg.hidden == 16
-    assert any("abstract" in k for k in payload["state_dict"])
+                "radius", "spacing", "data_summary", "metrics", "tie_ros_version", "physics",
+                "optimizer", "scheduler", "epoch", "step", "best_valid", "best_rollout", "train_seconds"):
+        assert key in raw, key
+    assert "bf16" not in raw["model_config"]       # precision is a run-time option, not stored
+    ckpt = Checkpoint.load(tmp_path / "run" / "best.pt")
+    assert ckpt.material_names == ["dough", "water"]   # the dataset's order
+    assert ckpt.model_config.hidden == 16 and ckpt.train_config["batch_size"] == 2
+    assert sorted(ckpt.training) == ["best_rollout", "best_valid", "epoch", "optimizer", "scheduler", "step",
+                                     "train_seconds"]
+    ckpt.build_model()  # rebuilt from the file alone
+    assert any("abstract" in k for k in ckpt.state_dict)
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("epoch,") and len(log) == 3
     assert log[0].endswith("valid_rollout_m3se")
     rollout_errors = [float(row.split(",")[-1]) for row in log[1:]]
     assert all(0 < e < math.inf for e in rollout_errors), rollout_errors   # a random model drifts: never 0
-    ranked = checkpoint.load(tmp_path / "run" / "best_rollout.pt")  # checkpoints ranked by validation rollouts too
-    assert ranked["metrics"]["valid_rollout_m3se"] == pytest.approx(min(rollout_errors), rel=1e-5)
+    ranked = Checkpoint.load(tmp_path / "run" / "best_rollout.pt")  # checkpoints ranked by validation rollouts too
+    assert ranked.metrics["valid_rollout_m3se"] == pytest.approx(min(rollout_errors), rel=1e-5)
 
 
 def assert_equal_weights(path_a, path_b):
-    a, b = (checkpoint.load(p)["state_dict"] for p in (path_a, path_b))
+    a, b = (Checkpoint.load(p).state_dict for p in (path_a, path_b))
     assert a and sorted(a) == sorted(b)
     for key in a:
         assert torch.equal(a[key], b[key]), key
@@ -80,29 +86,36 @@ def assert_same_tensors(a, b, what):
 
 def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     """Two epochs in one go, or one epoch and then a resume from last.pt for the second:
-    the same weights, optimiser and scheduler state, and the same best.pt."""
+    the same weights, optimiser and scheduler state, and the same best.pt. The last.pt
+    resumed from is rewritten in the layout written before checkpoint.Checkpoint (the
+    run-time flag bf16 in model_config): runs in progress resume from such files."""
     extra = ("pushforward_steps=2",)       # the noise and pushforward draws must resume too
     run_train(dataset, tmp_path / "whole", "epochs=2", *extra)
     run_train(dataset, tmp_path / "split", "epochs=1", *extra)
+    old = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert {"optimizer", "scheduler", "epoch", "step", "best_valid", "best_rollout", "train_seconds"} <= set(old)
+    old["model_config"]["bf16"] = False
+    torch.save(old, tmp_path / "split" / "last.pt")
     _, result = run_train(dataset, tmp_path / "split", "epochs=2", *extra,
                           f"resume={tmp_path / 'split' / 'last.pt'}")
     assert result["epochs"] == 2 and result["steps"] == 6
     for name in ("last.pt", "best.pt"):
-        whole, split = (checkpoint.load(tmp_path / run / name) for run in ("whole", "split"))
-        assert whole["epoch"] == split["epoch"] and whole["step"] == split["step"], name
-        for key in ("state_dict", "optimizer", "scheduler", "best_valid", "best_rollout"):
-            assert_same_tensors(whole[key], split[key], f"{name}:{key}")
+        whole, split = (Checkpoint.load(tmp_path / run / name) for run in ("whole", "split"))
+        assert whole.training["epoch"] == split.training["epoch"] and whole.training["step"] == split.training["step"]
+        assert_same_tensors(whole.state_dict, split.state_dict, f"{name}:state_dict")
+        for key in ("optimizer", "scheduler", "best_valid", "best_rollout"):
+            assert_same_tensors(whole.training[key], split.training[key], f"{name}:{key}")
     log = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
     assert [row.split(",")[1] for row in log[1:]] == ["3", "6"]   # one log, both epochs
     # the bests carry over: with stored bests no loss can beat, a resumed epoch leaves
     # best.pt and best_rollout.pt as they were
-    last = checkpoint.load(tmp_path / "split" / "last.pt")
-    last.pop("path")
-    torch.save({**last, "best_valid": 0.0, "best_rollout": 0.0}, tmp_path / "unbeatable.pt")
+    last = Checkpoint.load(tmp_path / "split" / "last.pt")
+    last.training.update(best_valid=0.0, best_rollout=0.0)
+    last.save(tmp_path / "unbeatable.pt")
     run_train(dataset, tmp_path / "split", "epochs=3", *extra, f"resume={tmp_path / 'unbeatable.pt'}")
-    assert checkpoint.load(tmp_path / "split" / "last.pt")["epoch"] == 3
+    assert Checkpoint.load(tmp_path / "split" / "last.pt").training["epoch"] == 3
     for name in ("best.pt", "best_rollout.pt"):
-        assert checkpoint.load(tmp_path / "split" / name)["epoch"] <= 2, name
+        assert Checkpoint.load(tmp_path / "split" / name).training["epoch"] <= 2, name
 
 
 def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
@@ -113,9 +126,9 @@ def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
     broken = tmp_path / "broken.pt"
     broken.write_bytes(b"not a checkpoint")
     with pytest.raises(checkpoint.CheckpointError, match="not readable"):
-        checkpoint.load(broken)
+        Checkpoint.load(broken)
     with pytest.raises(checkpoint.CheckpointError, match="not found"):
-        checkpoint.load(tmp_path / "missing.pt")
+        Checkpoint.load(tmp_path / "missing.pt")
     result = subprocess.run([sys.executable, "-m", "tie_ros.tools.train", "--data", str(dataset), "bogus=1"],
                             capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 2 and "unknown config key 'bogus'" in result.stderr
@@ -133,10 +146,10 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
          "-m", "tie_ros.tools.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
         capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
-    payload = checkpoint.load(tmp_path / "ddp" / "last.pt")
-    assert payload["metrics"]["step"] == 3
+    ckpt = Checkpoint.load(tmp_path / "ddp" / "last.pt")
+    assert ckpt.metrics["step"] == 3
     ranks = [torch.load(check / f"rank{k}.pt", weights_only=True) for k in (0, 1)]
-    for key, value in payload["state_dict"].items():
+    for key, value in ckpt.state_dict.items():
         assert torch.equal(ranks[0]["state_dict"][key], value), key
         assert torch.equal(ranks[1]["state_dict"][key], value), key
     seen = [[k for step in r["samples"] for k in step] for r in ranks]
@@ -205,10 +218,10 @@ def test_cosine_schedule_warms_up_decays_to_min_lr_and_resumes(dataset, tmp_path
     run_train(dataset, tmp_path / "half", *options, f"resume={tmp_path / 'half' / 'last.pt'}")
     lrs = [line.split(",")[5] for line in (tmp_path / "whole" / "train_log.csv").read_text().splitlines()[1:]]
     assert [float(x) for x in lrs] == pytest.approx([1e-3 * train.cosine_factor(3, 2, 6, 0.01), 1e-5], rel=1e-2)
-    a = checkpoint.load(tmp_path / "whole" / "last.pt")
-    b = checkpoint.load(tmp_path / "half" / "last.pt")
-    assert a["scheduler"] == b["scheduler"] and a["step"] == b["step"] == 6
-    assert all(torch.allclose(a["state_dict"][k], b["state_dict"][k], atol=1e-6) for k in a["state_dict"])
+    a = Checkpoint.load(tmp_path / "whole" / "last.pt")
+    b = Checkpoint.load(tmp_path / "half" / "last.pt")
+    assert a.training["scheduler"] == b.training["scheduler"] and a.training["step"] == b.training["step"] == 6
+    assert all(torch.allclose(a.state_dict[k], b.state_dict[k], atol=1e-6) for k in a.state_dict)
     with pytest.raises(ConfigError, match="set max_steps"):
         run_train(dataset, tmp_path / "x", "schedule=cosine")
     with pytest.raises(ConfigError, match="plateau or cosine"):
@@ -221,10 +234,11 @@ def test_weight_average_is_validated_saved_and_resumed(dataset, tmp_path):
     run_train(dataset, tmp_path / "whole", "epochs=2", "ema_decay=0.9")
     run_train(dataset, tmp_path / "split", "epochs=1", "ema_decay=0.9")
     run_train(dataset, tmp_path / "split", "epochs=2", "ema_decay=0.9", f"resume={tmp_path / 'split' / 'last.pt'}")
-    whole, split = (checkpoint.load(tmp_path / run / "last.pt") for run in ("whole", "split"))
-    for key in ("state_dict", "trained_state_dict", "optimizer"):
-        assert_same_tensors(whole[key], split[key], key)
-    averaged, trained = whole["state_dict"], whole["trained_state_dict"]
+    whole, split = (Checkpoint.load(tmp_path / run / "last.pt") for run in ("whole", "split"))
+    assert_same_tensors(whole.state_dict, split.state_dict, "state_dict")
+    for key in ("trained_state_dict", "optimizer"):
+        assert_same_tensors(whole.training[key], split.training[key], key)
+    averaged, trained = whole.state_dict, whole.training["trained_state_dict"]
     assert any(not torch.equal(averaged[k], trained[k]) for k in averaged)
     with pytest.raises(ConfigError, match="ema_decay"):
         run_train(dataset, tmp_path / "bad", "ema_decay=1.0")

@@ -26,14 +26,14 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def payload(tmp_path_factory, scene):
+def ckpt(tmp_path_factory, scene):
     path = save_test_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", scene, radius=0.04)
-    return checkpoint.load(path)
+    return checkpoint.Checkpoint.load(path)
 
 
 @pytest.fixture
-def twin(payload, scene) -> Twin:
-    return twin_from_episode(payload, scene, scene_name="synthetic", model_name="tiny", input_timeout_s=0.5)
+def twin(ckpt, scene) -> Twin:
+    return twin_from_episode(ckpt, scene, scene_name="synthetic", model_name="tiny", input_timeout_s=0.5)
 
 
 def quat_z(angle):
@@ -306,18 +306,18 @@ def test_preview_does_not_disturb_the_twin(twin):
 
 # ---------------------------------------------------------------- building from checkpoint + scene
 
-def test_build_twin_from_bag_and_mismatches(tmp_path, payload, scene):
+def test_build_twin_from_bag_and_mismatches(tmp_path, ckpt, scene):
     from tie_ros.data.bags import write_episode_bag
     bag = write_episode_bag(scene, tmp_path / "scene_bag")
-    twin = build_twin(payload["path"], str(bag))
+    twin = build_twin(ckpt.path, str(bag))
     assert twin.num_particles == 100 and twin.gripper_names == ["finger_0", "finger_1"]
     np.testing.assert_allclose(twin.state.positions, scene.positions[0], atol=1e-7)
     with pytest.raises(SceneError, match="not found"):
-        build_twin(payload["path"], str(tmp_path / "no_such_bag"))
+        build_twin(ckpt.path, str(tmp_path / "no_such_bag"))
     other = make_episode(frames=3, particles=20)
     other.materials[1].name = "honey"
     with pytest.raises(SceneError, match="honey"):
-        twin_from_episode(payload, other)
+        twin_from_episode(ckpt, other)
     with pytest.raises(checkpoint.CheckpointError):
         build_twin(str(tmp_path / "missing.pt"), str(bag))
 
@@ -338,10 +338,10 @@ def wait_ready(worker, seconds=60.0):
     return worker.ready()
 
 
-def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
+def test_preview_in_worker_process_equals_preview_here(ckpt, scene_bag):
     from tie_ros.runtime.preview_worker import PreviewWorker
-    twin = build_twin(payload["path"], scene_bag, precision="fp32")
-    worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
+    twin = build_twin(ckpt.path, scene_bag, precision="fp32")
+    worker = PreviewWorker(ckpt.path, scene_bag, precision="fp32")
     try:
         assert wait_ready(worker), worker.state
         import tie_ros   # the child runs the same copy of the package as this process
@@ -363,10 +363,10 @@ def test_preview_in_worker_process_equals_preview_here(payload, scene_bag):
     assert worker.state == "closed" and worker._proc.poll() is not None
 
 
-def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
+def test_preview_goes_on_here_when_the_worker_dies(ckpt, scene_bag):
     from tie_ros.runtime.preview_worker import PreviewWorker
-    twin = build_twin(payload["path"], scene_bag, precision="fp32")
-    worker = PreviewWorker(payload["path"], scene_bag, precision="fp32")
+    twin = build_twin(ckpt.path, scene_bag, precision="fp32")
+    worker = PreviewWorker(ckpt.path, scene_bag, precision="fp32")
     assert wait_ready(worker), worker.state
     twin.tick(1.0)
     plan = [PlanPoint(300 * DT, grippers_at(0.03))]   # more states than the socket buffers: the worker is mid-plan
@@ -381,7 +381,7 @@ def test_preview_goes_on_here_when_the_worker_dies(payload, scene_bag):
     assert worker.state.startswith("failed")
     np.testing.assert_allclose(result.states[-1].positions, here.states[-1].positions, atol=1e-9)
     # a worker that cannot start says why and is never used
-    bad = PreviewWorker(payload["path"] + ".missing", scene_bag)
+    bad = PreviewWorker(ckpt.path + ".missing", scene_bag)
     assert not wait_ready(bad) and "not found" in bad.state.lower(), bad.state
     bad.close()
 

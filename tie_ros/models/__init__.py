@@ -17,13 +17,15 @@ from .gns import GNS
 from .tie import TIE
 
 
-def build_model(cfg: ModelConfig, materials: list[str]) -> nn.Module:
+def build_model(cfg: ModelConfig, materials: list[str], bf16: bool = False) -> nn.Module:
+    """The model for `cfg`; bf16=True runs its GEMMs in bfloat16 (model.bf16, a run-time
+    setting: it changes no parameter and is not part of the config)."""
     if not materials:
         raise ValueError("materials must name at least one material")
     if cfg.kind == "tie":
-        return TIE(cfg, materials)
+        return TIE(cfg, materials, bf16=bf16)
     if cfg.kind == "gns":
-        return GNS(cfg, materials)
+        return GNS(cfg, materials, bf16=bf16)
     raise ValueError(f"unknown model kind {cfg.kind!r}")
 
 

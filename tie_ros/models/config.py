@@ -1,4 +1,6 @@
-"""ModelConfig: every model default lives here. Stored inside checkpoints (to_dict)."""
+"""ModelConfig: every model default lives here. Stored inside checkpoints (to_dict).
+The architecture only: how a built model runs (GEMM precision, device) is given to
+build_model and never stored (sim.checkpoint.RuntimeOptions)."""
 from __future__ import annotations
 
 import dataclasses
@@ -38,7 +40,6 @@ class ModelConfig:
     boundary_features: bool = False   # nearest-wall vector and closeness as inputs
     max_neighbours: int | None = None  # cap on neighbours per particle (None: all within R)
     eps: float = 1e-5                 # sigma^2 epsilon (authors: 1e-5)
-    bf16: bool = False                # bfloat16 autocast of the linear layers (CPU AMX)
     gns_steps: int = 4                # GNS message-passing steps
     gns_latent: int = 128             # GNS latent width
     gns_mlp_layers: int = 2           # hidden layers per GNS MLP

@@ -34,9 +34,10 @@ class EdgeUpdate(nn.Module):
 
 
 class GNS(nn.Module):
-    def __init__(self, cfg: ModelConfig, materials: list[str]):
+    def __init__(self, cfg: ModelConfig, materials: list[str], bf16: bool = False):
         super().__init__()
         self.cfg = cfg
+        self.bf16 = bool(bf16)   # bfloat16 autocast (run-time setting, not in cfg or the weights)
         self.materials = list(materials)
         self.num_materials = len(self.materials)
         L, n = cfg.gns_latent, cfg.gns_mlp_layers
@@ -53,7 +54,7 @@ class GNS(nn.Module):
         recv, send = batch.receivers, batch.senders
         vh = batch.velocity_history
         M = vh.shape[1]
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.bf16 else contextlib.nullcontext()
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
         with ctx:
             parts = [vh.permute(1, 0, 2).reshape(M, -1), self.embed(batch.token_type.clamp_max(self.num_materials))]
             if not self.cfg.translation_invariant:

@@ -30,8 +30,8 @@ def warm_up() -> None:
     box.boundary_features(scene.positions, pose, fingers, 0.05)
     for attention in ("tie", "implicit", "transformer"):
         for bf16 in (False, True):
-            cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention, bf16=bf16)
-            model = build_model(cfg, ["m"]).eval()
+            cfg = ModelConfig(radius=0.05, hidden=32, heads=2, ffn=32, attention=attention)
+            model = build_model(cfg, ["m"], bf16=bf16).eval()
             with torch.inference_mode():
                 for sc in (scene, walled):
                     model(make_batch([sc], cfg, stats, 1))

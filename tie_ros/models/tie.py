@@ -73,9 +73,9 @@ class TIEBlock(nn.Module):
         self.ln2 = nn.LayerNorm(D)
         self.ffn = nn.Sequential(nn.Linear(D, Fh), nn.ReLU(), nn.Linear(Fh, D))
 
-    def forward(self, v, r, s, graph, has_edges, pos, mask=None):
+    def forward(self, v, r, s, graph, has_edges, pos, mask=None, bf16: bool = False):
         M, D = v.shape
-        lp = self.cfg.bf16
+        lp = bf16
         H = self.heads
         d = D // H
         if self.mode == "transformer":
@@ -198,11 +198,12 @@ class TIEBlock(nn.Module):
 
 
 class TIE(nn.Module):
-    def __init__(self, cfg: ModelConfig, materials: list[str]):
+    def __init__(self, cfg: ModelConfig, materials: list[str], bf16: bool = False):
         super().__init__()
         if cfg.kind != "tie":
             raise ValueError("TIE needs cfg.kind == 'tie'")
         self.cfg = cfg
+        self.bf16 = bool(bf16)   # GEMMs in bfloat16 (run-time setting, not in cfg or the weights)
         self.materials = list(materials)
         self.num_materials = len(self.materials)
         D = cfg.hidden
@@ -295,7 +296,7 @@ class TIE(nn.Module):
     def _blocks_fast(self, x, pos, graph, M: int, Mp: int, shared):
         """-> this thread's reused forward buffers (fast_buffers) after the blocks, v and
         vg of the M real rows first; valid until its next forward."""
-        dt = torch.bfloat16 if self.cfg.bf16 else torch.float32
+        dt = torch.bfloat16 if self.bf16 else torch.float32
         D = self.cfg.hidden
         K = 0 if shared is None else shared.num_kinematic
         buf = fast_buffers.buffers(Mp, K, D, self.cfg.ffn, dt, self.implicit)
@@ -364,7 +365,7 @@ class TIE(nn.Module):
             mask[recv, send] = True
         has_edges = torch.zeros(M, device=recv.device).index_fill_(0, recv, 1.0)
         # bf16: pre-cast weights without autograd (inference), autocast with autograd
-        auto = self.cfg.bf16 and torch.is_grad_enabled()
+        auto = self.bf16 and torch.is_grad_enabled()
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if auto else contextlib.nullcontext()
         with ctx:
             x = self.input_tokens(batch)
@@ -377,6 +378,6 @@ class TIE(nn.Module):
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
             for blk in self.blocks:
-                v, r, s = blk(v, r, s, graph, has_edges, pos, mask)
+                v, r, s = blk(v, r, s, graph, has_edges, pos, mask, self.bf16)
             out = self.head(v[batch.dynamic])
         return out.float()

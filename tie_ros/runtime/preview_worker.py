@@ -36,7 +36,11 @@ class PreviewWorker:
     imports, kernels, model).  Until `ready()` the caller rolls previews out itself."""
 
     def __init__(self, checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto",
-                 torch_threads: int = 1):
+                 torch_threads: int = 1, *, options=None):
+        """`options` (a checkpoint.RuntimeOptions: device, precision, threads) replaces
+        device, precision and torch_threads when given."""
+        from tie_ros.sim.checkpoint import RuntimeOptions
+        options = options or RuntimeOptions(device=device, precision=precision, threads=int(torch_threads))
         parent, child = socket.socketpair()
         self._conn = Connection(os.dup(parent.fileno()))
         parent.close()
@@ -47,8 +51,8 @@ class PreviewWorker:
         root = str(Path(tie_ros.__file__).resolve().parent.parent)
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "")
                                                                     .split(os.pathsep) if p]))
-        cmd = [sys.executable, "-P", "-m", "tie_ros.runtime.preview_worker", str(fd), checkpoint, scene, device, precision,
-               str(int(torch_threads))]
+        cmd = [sys.executable, "-P", "-m", "tie_ros.runtime.preview_worker", str(fd), checkpoint, scene,
+               options.to_json()]
         self._proc = subprocess.Popen(cmd, pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env)
         child.close()
         self.state = "starting"       # starting | ready | failed: <reason> | closed
@@ -143,14 +147,12 @@ class PreviewWorker:
 
 # ---------------------------------------------------------------- the child
 
-def _serve(conn: Connection, checkpoint: str, scene: str, device: str, precision: str, threads: int) -> None:
-    import torch
-    if threads > 0:
-        torch.set_num_threads(threads)
+def _serve(conn: Connection, checkpoint: str, scene: str, options) -> None:
+    options.apply_threads()
     from tie_ros.runtime.twin_build import build_twin
     try:
         began = time.perf_counter()
-        twin = build_twin(checkpoint, scene, device=device, precision=precision)
+        twin = build_twin(checkpoint, scene, options=options)
     except Exception as err:  # noqa: BLE001 - reported to the parent, which falls back
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
@@ -182,10 +184,11 @@ def _serve(conn: Connection, checkpoint: str, scene: str, device: str, precision
 def main(argv: list[str]) -> int:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a Ctrl-C reaches the whole group: the parent ends us
-    fd, checkpoint, scene, device, precision, threads = argv
+    from tie_ros.sim.checkpoint import RuntimeOptions
+    fd, checkpoint, scene, options = argv   # options: RuntimeOptions.to_json()
     conn = Connection(int(fd))
     try:
-        _serve(conn, checkpoint, scene, device, precision, int(threads))
+        _serve(conn, checkpoint, scene, RuntimeOptions.from_json(options))
     finally:
         conn.close()
     return 0

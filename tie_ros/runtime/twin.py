@@ -404,7 +404,7 @@ class Twin:
         stale = [tr.name for tr in (self.grippers, self.container) if tr.stale(now, self.input_timeout_s)]
         return {
             "model": self.model_name,
-            "precision": "bf16" if getattr(self.sim.model_config, "bf16", False) else "fp32",
+            "precision": "bf16" if getattr(self.sim.model, "bf16", False) else "fp32",
             "scene": self.scene_name,
             "particles": self.num_particles,
             "materials": ",".join(f"{i}={m}" for i, m in enumerate(self.material_names)),

@@ -48,20 +48,24 @@ def shipped_bag_dirs() -> list[Path]:
     return dirs + [Path(__file__).resolve().parents[2] / "bags"]
 
 
-def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto", **twin_options) -> Twin:
+def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto", *,
+               options=None, **twin_options) -> Twin:
     """Load a checkpoint (CheckpointError) and a scene (SceneError), check they match,
-    and return the Twin at the scene's first frame."""
-    from tie_ros.sim import checkpoint as ckpt
-    payload = ckpt.load(checkpoint)
+    and return the Twin at the scene's first frame. `options` (a
+    checkpoint.RuntimeOptions) replaces device and precision when given."""
+    from tie_ros.sim.checkpoint import Checkpoint
+    ckpt = Checkpoint.load(checkpoint)
     episode, label = episode_for_scene(scene)
-    return twin_from_episode(payload, episode, device=device, precision=precision, scene_name=label,
-                             model_name=Path(payload["path"]).stem, **twin_options)
+    return twin_from_episode(ckpt, episode, device=device, precision=precision, options=options, scene_name=label,
+                             model_name=ckpt.name, **twin_options)
 
 
-def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
-                      precision: str = "auto", **twin_options) -> Twin:
-    from tie_ros.sim import checkpoint as ckpt
-    known = [m["name"] for m in payload["materials"]]
+def twin_from_episode(ckpt, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
+                      precision: str = "auto", *, options=None, **twin_options) -> Twin:
+    """A Twin of a loaded checkpoint.Checkpoint at the episode's first frame (SceneError
+    where the scene does not fit it)."""
+    from tie_ros.sim.checkpoint import RuntimeOptions
+    known = ckpt.material_names
     missing = [m.name for m in episode.materials if m.name not in known]
     if missing:
         raise SceneError(f"scene {scene_name} has material(s) {', '.join(missing)} the checkpoint does not know "
@@ -71,8 +75,8 @@ def twin_from_episode(payload: dict, episode, device: str = "cpu", scene_name: s
         raise SceneError(f"scene {scene_name} has {episode.num_particles} particles > max_particles {max_particles}")
     if episode.num_particles == 0:
         raise SceneError(f"scene {scene_name} has no particles")
-    sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, device=device,
-                         precision=precision)
+    options = options or RuntimeOptions(device=device, precision=precision)
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, options)
     state = sim.initial_state(episode, 0)
     names = [g.name for g in episode.gripper_shapes]
     # one throw-away step: compiles (or loads) the inference kernels and sizes the

@@ -1,21 +1,46 @@
 """Checkpoints: one file holds everything needed to rebuild and run a model —
 configs, weights (abstract tokens keyed by material name), normalisation statistics,
 materials, domain, dt, radius, data summary and metrics. Shipped checkpoints live in
-tie_ros/checkpoints/ and are installed to share/tie_ros/checkpoints/."""
+tie_ros/checkpoints/ and are installed to share/tie_ros/checkpoints/.
+
+    ckpt = Checkpoint.load("rice_grip_tie_plus")          # a shipped name or a .pt path
+    sim = ckpt.simulator(walls, grippers, RuntimeOptions(precision="auto"))
+    ckpt.save("copy.pt")
+
+A Checkpoint is the typed view of the file; the file itself stays a torch.save of a
+plain dict of tensors, lists and numbers (FORMAT, FORMAT_VERSION), read with
+weights_only=True. How a model runs (device, GEMM precision, threads) is a
+RuntimeOptions given at build time and never stored."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from tie_ros import __version__
 from tie_ros.core.configs import ConfigError, from_dict
+from tie_ros.core.episode import Material
+
+if TYPE_CHECKING:  # imported where used: node_params imports native_bf16 from here without the models
+    from tie_ros.models import ModelConfig
+    from tie_ros.sim.rollout import PhysicsConfig, Simulator
 
 FORMAT = "tie_ros.checkpoint"
 FORMAT_VERSION = 1
 SOURCE_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
+
+# top-level keys of the file that are Checkpoint fields; every other key (the resume
+# state below, or anything a newer writer added) is kept in Checkpoint.training
+STORED = ("format", "format_version", "tie_ros_version", "model_config", "physics", "train_config", "state_dict",
+          "materials", "domain", "dt", "radius", "spacing", "stats", "data_summary", "metrics")
+# what train keeps to resume: optimizer, scheduler (state dicts), epoch, step, best_valid,
+# best_rollout, train_seconds and, with a weight average, trained_state_dict
+TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds")   # what export leaves out
 
 
 class CheckpointError(ValueError):
@@ -52,58 +77,13 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
         " (or give a path to a .pt file)")
 
 
-def save(path: str | os.PathLike, *, model, model_config, materials, domain: str, dt: float, radius: float,
-         spacing: float, stats: dict, physics=None, train_config=None, data_summary=None, metrics=None,
-         extra=None) -> Path:
-    """Write atomically (temporary file, then rename) so a crash never leaves half a checkpoint."""
-    path = Path(path)
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "tie_ros_version": __version__,
-        "model_config": dataclasses.asdict(model_config),
-        "physics": dataclasses.asdict(physics) if physics is not None else None,
-        "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "materials": [dataclasses.asdict(m) for m in materials],
-        "domain": domain,
-        "dt": float(dt),
-        "radius": float(radius),
-        "spacing": float(spacing),
-        "stats": {k: [float(x) for x in v] for k, v in stats.items()},
-        "data_summary": data_summary or {},
-        "metrics": metrics or {},
-        **(extra or {}),
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def load(name_or_path: str | os.PathLike) -> dict:
-    path = resolve(name_or_path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a damaged file
-        raise CheckpointError(f"checkpoint {path} is not readable ({type(err).__name__}); "
-                              "re-download or retrain it") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a tie_ros checkpoint")
-    if payload.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {path} has format version {payload.get('format_version')}, "
-                              f"this tie_ros reads version {FORMAT_VERSION}")
-    payload["path"] = str(path)
-    return payload
-
+# ---------------------------------------------------------------- how a model runs
 
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def native_bf16(device: str = "cpu") -> bool:
     """True where bfloat16 GEMMs run natively: a CPU with AMX or AVX512-BF16."""
-    import torch
     if device != "cpu":
         return False
     cpu = torch.cpu
@@ -120,70 +100,275 @@ def resolve_precision(precision: str, device: str = "cpu") -> str:
     return precision
 
 
-def build(payload: dict, device: str = "cpu", precision: str = "fp32"):
-    """Model (eval mode) and its ModelConfig from a loaded checkpoint. precision 'bf16'
-    runs the GEMMs in bfloat16 (on AMX CPUs ~3x faster GEMMs; the same rollout error
-    as fp32 on the shipped bags, see docs/precision.md), 'auto' picks it where native."""
-    import dataclasses
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """How a checkpoint's model runs here (never stored in the checkpoint): the device,
+    the GEMM precision ("fp32" as trained; "bf16" runs the GEMMs in bfloat16, on AMX
+    CPUs ~3x faster with the same rollout error on the shipped bags, see
+    docs/precision.md; "auto" picks bf16 where the CPU runs it natively) and torch's
+    intra-op threads for a process that owns its torch (0: leave torch's setting)."""
 
-    from tie_ros.models import ModelConfig, build_model
-    precision = resolve_precision(precision, device)
-    try:
-        model_config = from_dict(ModelConfig, payload["model_config"])
-    except ConfigError as err:
-        raise CheckpointError(f"checkpoint {payload.get('path')}: {err}") from None
-    # the flag changes no parameter, only how the GEMMs run
-    model_config = dataclasses.replace(model_config, bf16=precision == "bf16")
-    model = build_model(model_config, [m["name"] for m in payload["materials"]])
-    try:
-        model.load_state_dict(payload["state_dict"])
-    except RuntimeError as err:
-        # torch: "Error(s) in loading state_dict for TIE:" then one problem per line
-        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
-        problems = lines[1:] if len(lines) > 1 and lines[0].startswith("Error(s) in loading") else lines[:1]
-        first = problems[0] + (f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else "")
-        raise CheckpointError(f"checkpoint {payload.get('path')} does not match its model config: {first}") from None
-    return model.to(device).eval(), model_config
+    device: str = "cpu"
+    precision: str = "fp32"
+    threads: int = 0
+
+    def __post_init__(self):
+        resolve_precision(self.precision, self.device)   # ValueError naming the choices
+
+    @property
+    def bf16(self) -> bool:
+        return resolve_precision(self.precision, self.device) == "bf16"
+
+    def resolved(self) -> "RuntimeOptions":
+        """The same options with 'auto' replaced by what it picks on this machine."""
+        return dataclasses.replace(self, precision=resolve_precision(self.precision, self.device))
+
+    def apply_threads(self) -> None:
+        if self.threads > 0:
+            torch.set_num_threads(int(self.threads))
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> "RuntimeOptions":
+        return cls(**json.loads(text))
 
 
-def physics(payload: dict, constraints: str | None = None):
-    """The checkpoint's PhysicsConfig (checkpoints from before it existed: the defaults),
-    with `constraints` ("none" | "project") overriding the stored choice when given."""
+# ---------------------------------------------------------------- the checkpoint
+
+def _default_physics() -> "PhysicsConfig":
     from tie_ros.sim.rollout import PhysicsConfig
-    try:
-        config = from_dict(PhysicsConfig, payload.get("physics") or {})
-        return config if constraints is None else dataclasses.replace(config, constraints=constraints)
-    except (ConfigError, ValueError) as err:
-        raise CheckpointError(f"checkpoint {payload.get('path')}: {err}") from None
+    return PhysicsConfig()
 
 
-def simulator(payload: dict, walls, grippers, device: str = "cpu", precision: str = "fp32",
-              constraints: str | None = None):
-    """A rollout.Simulator for a scene with these kinematic shapes (episode.BoxShape lists)."""
-    from tie_ros.sim.rollout import Simulator
-    model, model_config = build(payload, device, precision)
-    if model_config.radius is None:   # written by a tie_ros that left it to the payload
-        model_config = dataclasses.replace(model_config, radius=float(payload["radius"]))
-    return Simulator.create(model, model_config, payload["stats"], payload["materials"], walls, grippers,
-                            dt=payload["dt"], spacing=payload["spacing"], physics=physics(payload, constraints),
-                            device=device)
+def _material(m) -> Material:
+    return Material(name=m["name"], kind=m["kind"]) if isinstance(m, dict) else Material(name=m.name, kind=m.kind)
 
 
-TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds")
+@dataclass
+class Checkpoint:
+    """Everything a stored model is: its architecture (model_config), how the step
+    around it runs (physics), weights, materials in the model's order, normalisation
+    statistics, the data's domain, dt, interaction radius and particle spacing; what it
+    was trained with (train_config: TrainConfig as a dict, data_summary, metrics) and,
+    in train's last.pt, the resume state (`training`: optimizer, scheduler, epoch, step,
+    best_valid, best_rollout, train_seconds, trained_state_dict). `path`: the file it
+    was loaded from ("" for one built in memory)."""
+
+    model_config: "ModelConfig"
+    materials: list[Material]
+    stats: dict[str, list[float]]
+    state_dict: dict[str, torch.Tensor]
+    dt: float
+    radius: float
+    spacing: float
+    domain: str = ""
+    physics: "PhysicsConfig" = field(default_factory=lambda: _default_physics())
+    train_config: dict | None = None
+    data_summary: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+    training: dict = field(default_factory=dict)
+    tie_ros_version: str = __version__
+    path: str = ""
+
+    def __post_init__(self):
+        self.materials = [_material(m) for m in self.materials]
+
+    @classmethod
+    def of_model(cls, model: torch.nn.Module, model_config, **fields) -> "Checkpoint":
+        """A checkpoint of a model in memory (its weights copied to the CPU); `fields`
+        are the other Checkpoint fields (materials, stats, dt, radius, spacing, ...)."""
+        stats = {k: [float(x) for x in v] for k, v in fields.pop("stats").items()}
+        train_config = fields.pop("train_config", None)
+        if dataclasses.is_dataclass(train_config):
+            train_config = dataclasses.asdict(train_config)
+        return cls(model_config=model_config, state_dict={k: v.detach().cpu() for k, v in model.state_dict().items()},
+                   stats=stats, train_config=train_config, **fields)
+
+    # ---- reading
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike) -> "Checkpoint":
+        """A shipped checkpoint's name or a .pt path -> Checkpoint; CheckpointError (one
+        line) for a missing, unreadable, foreign or mismatched file."""
+        path = resolve(name_or_path)
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises many types for a damaged file
+            raise CheckpointError(f"checkpoint {path} is not readable ({type(err).__name__}); "
+                                  "re-download or retrain it") from None
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            raise CheckpointError(f"{path} is not a tie_ros checkpoint")
+        if payload.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(f"checkpoint {path} has format version {payload.get('format_version')}, "
+                                  f"this tie_ros reads version {FORMAT_VERSION}")
+        return cls.from_payload(payload, str(path))
+
+    @classmethod
+    def from_payload(cls, payload: dict, path: str = "") -> "Checkpoint":
+        """The typed view of a file's dict (as torch.load returns it)."""
+        from tie_ros.models import ModelConfig
+        from tie_ros.sim.rollout import PhysicsConfig
+        missing = [k for k in ("model_config", "state_dict", "materials", "stats", "dt", "radius", "spacing")
+                   if k not in payload]
+        if missing:
+            raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}")
+        model = dict(payload["model_config"])
+        # written before precision became a run-time option (RuntimeOptions): the flag
+        # changed no parameter, only how the GEMMs ran, so it is dropped
+        model.pop("bf16", None)
+        try:
+            model_config = from_dict(ModelConfig, model)
+            physics = from_dict(PhysicsConfig, payload.get("physics") or {})   # None: from before it existed
+        except (ConfigError, ValueError) as err:
+            raise CheckpointError(f"checkpoint {path}: {err}") from None
+        if model_config.radius is None:   # written by a tie_ros that left it to the payload
+            model_config = dataclasses.replace(model_config, radius=float(payload["radius"]))
+        return cls(model_config=model_config, physics=physics, materials=list(payload["materials"]),
+                   stats=payload["stats"], state_dict=payload["state_dict"], dt=float(payload["dt"]),
+                   radius=float(payload["radius"]), spacing=float(payload["spacing"]),
+                   domain=payload.get("domain", ""), train_config=payload.get("train_config"),
+                   data_summary=payload.get("data_summary") or {}, metrics=payload.get("metrics") or {},
+                   training={k: v for k, v in payload.items() if k not in STORED},
+                   tie_ros_version=payload.get("tie_ros_version", ""), path=path)
+
+    @property
+    def name(self) -> str:
+        """The file's stem (a shipped checkpoint's name)."""
+        return Path(self.path).stem
+
+    @property
+    def material_names(self) -> list[str]:
+        return [m.name for m in self.materials]
+
+    @property
+    def parameters(self) -> int:
+        return sum(v.numel() for v in self.state_dict.values())
+
+    # ---- read access by the file's keys, for callers written against the dict this
+    # module used to return (payload["spacing"], payload.get("model_config")["radius"]):
+    # new code reads the attributes
+
+    def __getitem__(self, key: str):
+        if key == "path":
+            return self.path
+        payload = self.to_payload()
+        if key not in payload:
+            raise KeyError(key)
+        return payload[key]
+
+    def get(self, key: str, default=None):
+        try:
+            return self[key]
+        except KeyError:
+            return default
+
+    def __contains__(self, key: str) -> bool:
+        return key == "path" or key in STORED or key in self.training
+
+    # ---- writing
+
+    def to_payload(self) -> dict:
+        """The dict torch.save writes: plain tensors, lists, numbers and strings."""
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "tie_ros_version": self.tie_ros_version,
+            "model_config": dataclasses.asdict(self.model_config),
+            "physics": dataclasses.asdict(self.physics),
+            "train_config": self.train_config,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict.items()},
+            "materials": [dataclasses.asdict(m) for m in self.materials],
+            "domain": self.domain,
+            "dt": float(self.dt),
+            "radius": float(self.radius),
+            "spacing": float(self.spacing),
+            "stats": {k: [float(x) for x in v] for k, v in self.stats.items()},
+            "data_summary": self.data_summary or {},
+            "metrics": self.metrics or {},
+            **self.training,
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write atomically (temporary file, then rename) so a crash never leaves half a checkpoint."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        torch.save(self.to_payload(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    # ---- running
+
+    def build_model(self, options: RuntimeOptions | None = None) -> torch.nn.Module:
+        """The model (eval mode, on options.device, GEMMs in options' precision) with
+        these weights."""
+        from tie_ros.models import build_model
+        options = options or RuntimeOptions()
+        model = build_model(self.model_config, self.material_names, bf16=options.bf16)
+        try:
+            model.load_state_dict(self.state_dict)
+        except RuntimeError as err:
+            # torch: "Error(s) in loading state_dict for TIE:" then one problem per line
+            lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+            problems = lines[1:] if len(lines) > 1 and lines[0].startswith("Error(s) in loading") else lines[:1]
+            first = problems[0] + (f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else "")
+            raise CheckpointError(f"checkpoint {self.path} does not match its model config: {first}") from None
+        return model.to(options.device).eval()
+
+    def physics_with(self, constraints: str | None = None) -> "PhysicsConfig":
+        """The stored PhysicsConfig, with `constraints` ("none" | "project") overriding
+        the stored choice when given."""
+        if constraints is None:
+            return self.physics
+        try:
+            return dataclasses.replace(self.physics, constraints=constraints)
+        except ValueError as err:
+            raise CheckpointError(f"checkpoint {self.path}: {err}") from None
+
+    def simulator(self, walls, grippers, options: RuntimeOptions | None = None,
+                  constraints: str | None = None) -> "Simulator":
+        """The one factory: a rollout.Simulator for a scene with these kinematic shapes
+        (episode.BoxShape lists), the model built with `options`."""
+        from tie_ros.sim.rollout import Simulator
+        options = options or RuntimeOptions()
+        physics = self.physics_with(constraints)
+        return Simulator.create(self.build_model(options), self.model_config, self.stats, self.materials, walls,
+                                grippers, dt=self.dt, spacing=self.spacing, physics=physics, device=options.device)
+
+
+def load(name_or_path: str | os.PathLike) -> Checkpoint:
+    """Checkpoint.load (the name callers used before the type existed)."""
+    return Checkpoint.load(name_or_path)
+
+
+def save(path: str | os.PathLike, *, model, model_config, **fields) -> Path:
+    """Checkpoint.of_model(model, model_config, **fields).save(path): kept for callers
+    outside tie_ros (test/ros_helpers.py) written before the type."""
+    return Checkpoint.of_model(model, model_config, **fields).save(path)
+
+
+def simulator(ckpt: Checkpoint, walls, grippers, device: str = "cpu", precision: str = "fp32",
+              constraints: str | None = None) -> "Simulator":
+    """ckpt.simulator with the options spelled out: kept for callers written before the
+    type (test/test_tracking.py)."""
+    return ckpt.simulator(walls, grippers, RuntimeOptions(device, precision), constraints)
+
+
+def physics(ckpt: Checkpoint, constraints: str | None = None) -> "PhysicsConfig":
+    """ckpt.physics_with(constraints): kept for callers written before the type."""
+    return ckpt.physics_with(constraints)
 
 
 def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     """A shippable copy: everything needed to run and describe the model, without the
     optimiser and scheduler state that only resuming needs."""
-    payload = load(source)
-    payload.pop("path")
-    if "train_seconds" in payload:
-        payload["metrics"] = {**payload.get("metrics", {}), "train_seconds": payload["train_seconds"]}
+    ckpt = Checkpoint.load(source)
+    training = dict(ckpt.training)
+    metrics = dict(ckpt.metrics)
+    if "train_seconds" in training:
+        metrics["train_seconds"] = training["train_seconds"]
     for key in TRAINING_STATE:
-        payload.pop(key, None)
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, target)
-    return target
+        training.pop(key, None)
+    return dataclasses.replace(ckpt, metrics=metrics, training=training).save(target)

@@ -23,12 +23,12 @@ DOMAINS = ("rice_grip", "fluid_shake", "box_bath", "fluid_fall")
 REPO = Path(__file__).resolve().parents[2]
 
 
-def measure(payload: dict, episode, one_step_frames: int = 20) -> dict:
-    """The numbers for one checkpoint on one episode."""
-    from tie_ros.sim import checkpoint
+def measure(ckpt, episode, one_step_frames: int = 20) -> dict:
+    """The numbers for one checkpoint (a checkpoint.Checkpoint) on one episode."""
+    from tie_ros.sim.checkpoint import RuntimeOptions
     from tie_ros.tools import evaluate, report_jobs
     from tie_ros.sim.rollout import rollout
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, precision="fp32")
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision="fp32"))
     one_step = report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=one_step_frames)
     with np.errstate(all="ignore"):
         positions, _ = rollout(sim, episode)
@@ -44,9 +44,9 @@ def measure(payload: dict, episode, one_step_frames: int = 20) -> dict:
 def shipped(domain: str):
     from tie_ros.sim import checkpoint
     from tie_ros.data.bags import read_episode
-    payload = checkpoint.load(checkpoint.SOURCE_DIR / f"{domain}_tie_plus.pt")
+    ckpt = checkpoint.Checkpoint.load(checkpoint.SOURCE_DIR / f"{domain}_tie_plus.pt")
     episode, _ = read_episode(REPO / "bags" / domain)
-    return payload, episode
+    return ckpt, episode
 
 
 def main(argv=None) -> int:
@@ -59,8 +59,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     out = {}
     for domain in args.domains.split(","):
-        payload, episode = shipped(domain)
-        out[domain] = measure(payload, episode) | {"checkpoint": f"tie_ros/checkpoints/{domain}_tie_plus.pt",
+        ckpt, episode = shipped(domain)
+        out[domain] = measure(ckpt, episode) | {"checkpoint": f"tie_ros/checkpoints/{domain}_tie_plus.pt",
                                                    "bag": f"bags/{domain}"}
         print(domain, out[domain], file=sys.stderr)
     args.write.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")

@@ -90,12 +90,11 @@ class BusyCore:
 
 def rollout_case(checkpoint_name: str, bag: str, steps: int):
     """-> a callable that times one rollout and returns its median ms/step."""
-    from tie_ros.sim import checkpoint
+    from tie_ros.sim.checkpoint import Checkpoint
     from tie_ros.data.bags import read_episode
     from tie_ros.sim.rollout import rollout
-    payload = checkpoint.load(checkpoint_name)
     episode, _ = read_episode(bag)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes)
+    sim = Checkpoint.load(checkpoint_name).simulator(episode.container_walls, episode.gripper_shapes)
 
     def run() -> float:
         stamps = [time.perf_counter()]

@@ -44,12 +44,12 @@ def stage_us(fn, repeats: int = 200) -> float:
 
 
 def measure(domain: str, repeats: int, precision: str) -> dict:
-    from tie_ros.sim import checkpoint
+    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
     from tie_ros.data.bags import read_episode
-    payload = checkpoint.load(f"{domain}_tie_plus")
+    ckpt = Checkpoint.load(f"{domain}_tie_plus")
     episode, _ = read_episode(REPO / "bags" / domain)
-    sims = {c: checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision,
-                                    constraints=c) for c in ("none", "project")}
+    sims = {c: ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision),
+                              constraints=c) for c in ("none", "project")}
     rollout_step_ms(sims["project"], episode)          # warm-up: kernels, GEMM shapes
     steps = {c: [] for c in sims}
     for c, sim in sims.items():

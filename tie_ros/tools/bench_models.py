@@ -75,11 +75,8 @@ def _peak_child(name: str, n: int, radius: float, threads: int) -> None:
     """Child process: peak RSS growth (MiB) of one forward, printed as 'PEAK <mib> <ms>'."""
     torch.set_num_threads(threads)
     cfg = configs(radius)[name.removesuffix(" bf16")]
-    if name.endswith(" bf16"):
-        import dataclasses
-        cfg = dataclasses.replace(cfg, bf16=True)
     torch.manual_seed(0)
-    model = build_model(cfg, MATERIALS).eval()
+    model = build_model(cfg, MATERIALS, bf16=name.endswith(" bf16")).eval()
     bb = make_batch([boxbath_scene(n)], cfg, STATS, len(MATERIALS))
     import threading
 
@@ -142,7 +139,6 @@ def main(argv=None):
           f"{len(b.receivers)} edges; in-degree of particles mean {deg.mean():.1f} "
           f"(min {deg.min():.0f}, max {deg.max():.0f}, incl. self, kinematic and abstract); "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    import dataclasses
     print(f"inference kernels: {'numba (fused)' if kernels.available() else 'torch ops only'}")
     t_nb = timeit(lambda: radius_graph(sc.positions, radius), args.repeats)
     t_mb = timeit(lambda: make_batch([sc], cfgs["TIE+ (D)"], STATS, len(MATERIALS)), args.repeats)
@@ -157,7 +153,7 @@ def main(argv=None):
             bb = make_batch([sc], cfg, STATS, len(MATERIALS))
             cells = []
             for bf16 in (False, True):
-                m = build_model(dataclasses.replace(cfg, bf16=bf16), MATERIALS).eval()
+                m = build_model(cfg, MATERIALS, bf16=bf16).eval()
                 m.load_state_dict(model.state_dict())
                 times[name, bf16] = timeit(lambda: m(bb), args.repeats)
                 cells.append(f"{times[name, bf16]:9.2f} {timeit.min:8.2f}")

@@ -16,13 +16,13 @@ import numpy as np
 
 
 def measure(checkpoint_name: str, bag: str, precision: str) -> dict:
-    from tie_ros.sim import checkpoint as ckpt
+    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
     from tie_ros.core.metrics import m3se
     from tie_ros.sim.rollout import rollout, timed_rollout
     from tie_ros.runtime.twin_build import episode_for_scene
-    payload = ckpt.load(checkpoint_name)
+    ckpt = Checkpoint.load(checkpoint_name)
     episode, _ = episode_for_scene(bag)
-    sim = ckpt.simulator(payload, episode.container_walls, episode.gripper_shapes, precision=precision)
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision))
     rollout(sim, episode, steps=3)                      # warm-up: kernels, GEMM shapes
     pred, _, seconds = timed_rollout(sim, episode)
     true = episode.positions[:len(pred)]

@@ -22,9 +22,9 @@ from tie_ros.sim.tracking import SyntheticCamera
 from tie_ros.runtime.twin_build import episode_for_scene, twin_from_episode
 
 
-def run_twin(payload, episode, every: int | None, seed: int = 0) -> dict:
+def run_twin(ckpt: checkpoint.Checkpoint, episode, every: int | None, seed: int = 0) -> dict:
     """Per-step seconds of one pass over the episode (every: observation period in steps)."""
-    twin = twin_from_episode(payload, episode, precision="fp32")
+    twin = twin_from_episode(ckpt, episode, precision="fp32")
     camera = None
     if every:
         camera = SyntheticCamera(episode.positions.astype(np.float64), twin.sim.material_index(episode), every,
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     if args.rate <= 0 or args.repeats < 1 or args.threads < 1:
         parser.error("--rate must be > 0, --repeats and --threads >= 1")
     torch.set_num_threads(args.threads)
-    payload = checkpoint.load(args.checkpoint)
+    ckpt = checkpoint.Checkpoint.load(args.checkpoint)
     episode, label = episode_for_scene(args.scene)
     every = max(1, int(round(1.0 / (args.rate * episode.dt))))
     print(f"{args.checkpoint} on {label}: {episode.num_particles} particles, {episode.num_frames - 1} steps of "
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     runs: dict[str, list] = {"plain": [], f"tracking {args.rate:g} Hz": []}
     for repeat in range(args.repeats):
         for name, period in (("plain", None), (f"tracking {args.rate:g} Hz", every)):
-            runs[name].append(run_twin(payload, episode, period, seed=repeat))
+            runs[name].append(run_twin(ckpt, episode, period, seed=repeat))
     base = None
     print("| twin | ms/step mean | ms/step p95 | correction ms median | corrections | rate it allows | ratio |")
     print("|---|---|---|---|---|---|---|")

@@ -24,11 +24,10 @@ def read_log(run: Path) -> dict:
 
 
 def batch_size(run: Path) -> int:
-    import torch
+    from tie_ros.sim.checkpoint import Checkpoint
     for name in ("last.pt", "best.pt"):
         if (run / name).is_file():
-            payload = torch.load(run / name, map_location="cpu", weights_only=True)
-            return int((payload.get("train_config") or {}).get("batch_size") or 4)
+            return int((Checkpoint.load(run / name).train_config or {}).get("batch_size") or 4)
     return 4
 
 

@@ -76,12 +76,12 @@ def _named(pairs) -> str:
     return f"{[n for n, _ in pairs]} ({', '.join(k for _, k in pairs)})"
 
 
-def check_compatible(payload: dict, episode: Episode, where: str) -> None:
+def check_compatible(model_ckpt: checkpoint.Checkpoint, episode: Episode, where: str) -> None:
     """The episode's materials (names and kinds), dt and spacing against the checkpoint's:
     an EvaluationError saying what differs and how to fix it (a small spacing difference
     only warns on stderr)."""
-    model = {m["name"]: m["kind"] for m in payload["materials"]}
-    ckpt = Path(payload["path"]).name
+    model = {m.name: m.kind for m in model_ckpt.materials}
+    ckpt = Path(model_ckpt.path).name
     present = [episode.materials[k] for k in np.unique(episode.particle_material)]
     unknown = [m for m in present if m.name not in model]
     if unknown:
@@ -94,13 +94,13 @@ def check_compatible(payload: dict, episode: Episode, where: str) -> None:
         if model[m.name] != m.kind:
             raise EvaluationError(f"{where}: material {m.name} is {m.kind} in the episode but {model[m.name]} in "
                                   f"checkpoint {ckpt}; fix materials[].kind in the scene file and run {SCENE_FIX}")
-    if abs(payload["dt"] - episode.dt) > 1e-6:
-        raise EvaluationError(f"{where}: checkpoint {ckpt} steps dt {payload['dt']:.6g} s, the episode's frames are "
+    if abs(model_ckpt.dt - episode.dt) > 1e-6:
+        raise EvaluationError(f"{where}: checkpoint {ckpt} steps dt {model_ckpt.dt:.6g} s, the episode's frames are "
                               f"{episode.dt:.6g} s apart; if the stamps are wrong set dt in the scene file and run "
                               f"{SCENE_FIX}, else use a checkpoint trained at this dt")
-    warning = check_spacing(payload, episode, where)
-    if warning and (payload["path"], episode.spacing) not in _SPACING_WARNED:
-        _SPACING_WARNED.add((payload["path"], episode.spacing))
+    warning = check_spacing(model_ckpt, episode, where)
+    if warning and (model_ckpt.path, episode.spacing) not in _SPACING_WARNED:
+        _SPACING_WARNED.add((model_ckpt.path, episode.spacing))
         print(f"evaluate: warning: {warning}", file=sys.stderr)
 
 
@@ -108,19 +108,19 @@ SPACING_WARN, SPACING_FAIL = 1.1, 1.5   # data/checkpoint spacing ratio (either 
 _SPACING_WARNED: set = set()
 
 
-def check_spacing(payload: dict, episode: Episode, where: str) -> str | None:
+def check_spacing(ckpt: checkpoint.Checkpoint, episode: Episode, where: str) -> str | None:
     """A warning line when the particle spacings differ a little; EvaluationError when
     they differ so much that the checkpoint's radius (in metres) sees other neighbours."""
-    trained = payload.get("spacing")
+    trained = ckpt.spacing
     if not trained or not episode.spacing:
         return None
     ratio = episode.spacing / trained
     if max(ratio, 1 / ratio) <= SPACING_WARN:
         return None
     line = (f"{where}: the data's particle spacing {episode.spacing:.4g} m is {ratio:.2g}x checkpoint "
-            f"{Path(payload['path']).name}'s {trained:.4g} m")
+            f"{Path(ckpt.path).name}'s {trained:.4g} m")
     if max(ratio, 1 / ratio) > SPACING_FAIL:
-        raise EvaluationError(f"{line}: its interaction radius {payload.get('radius', float('nan')):.4g} m would "
+        raise EvaluationError(f"{line}: its interaction radius {ckpt.radius:.4g} m would "
                               f"see other neighbours; if the data is in other units set scale (and spacing) in the "
                               f"scene file and run {SCENE_FIX}, else train a checkpoint on this data")
     return line + "; expect larger errors"
@@ -227,21 +227,21 @@ def save_rollout(folder: Path, name: str, pred_p, pred_v, episode: Episode) -> P
     return path
 
 
-def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
+def evaluate_offline(ckpt: checkpoint.Checkpoint, source: EpisodeSource, steps: int | None, device: str = "cpu",
                      precision: str = "fp32", constraints: str | None = None, observe: ObserveOptions | None = None):
     """-> (scores, predicted positions, predicted velocities); with `observe`, the rollout
     is corrected by synthetic observations of the truth (tie_ros.sim.tracking)."""
     episode = source.episode
-    check_compatible(payload, episode, source.name)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device, precision,
-                               constraints)
+    check_compatible(ckpt, episode, source.name)
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes,
+                         checkpoint.RuntimeOptions(device=device, precision=precision), constraints)
     hook = None
     if observe is not None:
         camera = SyntheticCamera(episode.positions.astype(np.float64), sim.material_index(episode),
                                  observe.every(episode.dt), observe.fraction, observe.noise_m, observe.occlude)
-        hook = TrackedSteps(sim, Tracker(TrackingConfig(), payload["spacing"]), camera)
+        hook = TrackedSteps(sim, Tracker(TrackingConfig(), ckpt.spacing), camera)
     pred_p, pred_v, stamps = timed_rollout(sim, episode, steps, correct=hook)
-    out = score(pred_p, pred_v, episode, stamps, payload["spacing"])
+    out = score(pred_p, pred_v, episode, stamps, ckpt.spacing)
     out["constraints"] = sim.physics.constraints
     if hook is not None:
         out["tracking"] = {"observations": len(hook.reports), "every_frames": camera.every,
@@ -253,7 +253,7 @@ def evaluate_offline(payload: dict, source: EpisodeSource, steps: int | None, de
     return out, pred_p, pred_v
 
 
-def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, device: str = "cpu",
+def evaluate_live(ckpt: checkpoint.Checkpoint, source: EpisodeSource, steps: int | None, device: str = "cpu",
                   precision: str = "fp32", constraints: str | None = None):
     """Replay the bag into a running predictor node over ROS 2 topics and score what it published."""
     from tie_ros.ros.live import replay
@@ -261,9 +261,9 @@ def evaluate_live(payload: dict, source: EpisodeSource, steps: int | None, devic
         raise EvaluationError(f"{source.name}: live mode replays bags, not dataset episodes")
     if constraints is not None:
         raise EvaluationError("--constraints applies to in-process rollouts; the node uses the checkpoint's")
-    check_compatible(payload, source.episode, source.name)
-    result = replay(source.bag, payload["path"], steps=steps, extra_params={"device": device, "precision": precision})
-    out = score(result.positions, result.velocities, source.episode, [], payload["spacing"])
+    check_compatible(ckpt, source.episode, source.name)
+    result = replay(source.bag, ckpt.path, steps=steps, extra_params={"device": device, "precision": precision})
+    out = score(result.positions, result.velocities, source.episode, [], ckpt.spacing)
     out.update({
         "latency_ms_median": 1000 * float(np.median(result.latency_s)),
         "latency_ms_p95": 1000 * float(np.percentile(result.latency_s, 95)),
@@ -398,21 +398,21 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def run_models(args, payloads, sources, variants):
+def run_models(args, ckpts, sources, variants):
     """Every (checkpoint, variant) on every episode -> (rows, {(model, episode): positions}
     of the first --pictures episodes per model); EvaluationError / LiveError stop it."""
     rows, pictures = [], {}
-    names = model_names([p["path"] for p in payloads])
-    runs = [(payload, name + suffix, variant) for payload, name in zip(payloads, names) for suffix, variant in variants]
+    names = model_names([c.path for c in ckpts])
+    runs = [(ckpt, name + suffix, variant) for ckpt, name in zip(ckpts, names) for suffix, variant in variants]
     from tqdm import tqdm
-    for payload, model_name, variant in runs:
-        parameters = sum(v.numel() for k, v in payload["state_dict"].items())
+    for ckpt, model_name, variant in runs:
+        parameters = ckpt.parameters
         for index, source in enumerate(tqdm(sources, desc=model_name, unit="episode", file=sys.stderr)):
             if args.live:
-                result, pred_p, pred_v = evaluate_live(payload, source, args.steps, args.device, args.precision,
+                result, pred_p, pred_v = evaluate_live(ckpt, source, args.steps, args.device, args.precision,
                                                        args.constraints)
             else:
-                result, pred_p, pred_v = evaluate_offline(payload, source, args.steps, args.device,
+                result, pred_p, pred_v = evaluate_offline(ckpt, source, args.steps, args.device,
                                                           args.precision, args.constraints, variant)
             if args.save_rollouts is not None:
                 folder = args.save_rollouts / model_name if len(runs) > 1 else args.save_rollouts
@@ -453,7 +453,7 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        payloads = [checkpoint.load(c) for c in args.checkpoint]
+        ckpts = [checkpoint.Checkpoint.load(c) for c in args.checkpoint]
     except checkpoint.CheckpointError as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2
@@ -464,7 +464,7 @@ def main(argv=None) -> int:
         print("evaluate: no episodes to evaluate", file=sys.stderr)
         return 2
     try:
-        rows, pictures = run_models(args, payloads, sources, variants)
+        rows, pictures = run_models(args, ckpts, sources, variants)
     except (EvaluationError, LiveError) as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2

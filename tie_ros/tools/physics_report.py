@@ -28,11 +28,11 @@ VARIANTS = ("none", "projection", "features", "both")
 OFF_AT_INFERENCE = {"none": "projection", "features": "both"}
 
 
-def score_model(payload: dict, sources, constraints: str | None) -> list[dict]:
+def score_model(ckpt, sources, constraints: str | None) -> list[dict]:
     from tie_ros.tools.evaluate import evaluate_offline
     rows = []
     for source in sources:
-        result, _, _ = evaluate_offline(payload, source, None, constraints=constraints)
+        result, _, _ = evaluate_offline(ckpt, source, None, constraints=constraints)
         rows.append({k: v for k, v in result.items() if not isinstance(v, list)} | {"episode": source.name})
     return rows
 
@@ -41,15 +41,15 @@ def score_task(task) -> tuple[str, dict]:
     """One (domain, model) cell, in a worker process of its own (one torch thread)."""
     import torch
 
-    from tie_ros.sim import checkpoint
+    from tie_ros.sim.checkpoint import Checkpoint
     from tie_ros.tools.evaluate import load_sources
     torch.set_num_threads(1)
     domain, label, path, constraints, data, split, episodes = task
     sources, _ = load_sources([str(Path(data) / domain)], split)
     sources = sources[:episodes] if episodes else sources
-    payload = checkpoint.load(path)
-    summary = summarise(label, score_model(payload, sources, constraints))
-    metrics = payload.get("metrics", {})
+    ckpt = Checkpoint.load(path)
+    summary = summarise(label, score_model(ckpt, sources, constraints))
+    metrics = ckpt.metrics
     summary |= {"checkpoint": path, "steps": metrics.get("step"),
                 "valid_rollout_m3se": float(metrics.get("valid_rollout_m3se", float("nan")))}
     print(f"{domain}: {table([summary])[-1]}", file=sys.stderr, flush=True)

@@ -3,6 +3,7 @@ it finds (run folders <runs>/<domain>_<model>[_<size>]/ and the shipped ones), e
 its size, network and training budget as stored in the checkpoint."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,24 +54,24 @@ def parse_run_name(name: str):
     return None
 
 
-def describe_budget(payload: dict, last: dict | None = None) -> tuple[str, dict]:
+def describe_budget(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | None = None) -> tuple[str, dict]:
     """The training budget as stored in the checkpoint (train_config, metrics, data_summary);
     `last`: the run's last.pt, whose step count is the whole run's (the best checkpoint
     may be from an earlier epoch)."""
-    tc = payload.get("train_config") or {}
-    met = payload.get("metrics") or {}
-    data = payload.get("data_summary") or {}
-    facts = {"epoch": met.get("epoch", payload.get("epoch")), "step": met.get("step", payload.get("step")),
+    tc = ckpt.train_config or {}
+    met = ckpt.metrics
+    data = ckpt.data_summary
+    facts = {"epoch": met.get("epoch", ckpt.training.get("epoch")), "step": met.get("step", ckpt.training.get("step")),
              "batch_size": tc.get("batch_size"), "max_minutes": tc.get("max_minutes"),
-             "train_seconds": payload.get("train_seconds") or met.get("train_seconds"),
+             "train_seconds": ckpt.training.get("train_seconds") or met.get("train_seconds"),
              "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
              "valid_rollout_steps": met.get("valid_rollout_steps"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
              "threads": tc.get("threads"), "device": tc.get("device")}
     if last is not None:
-        lm = last.get("metrics") or {}
-        facts["trained_steps"] = lm.get("step", last.get("step"))
-        facts["trained_seconds"] = last.get("train_seconds") or lm.get("train_seconds") or 0.0
+        lm = last.metrics
+        facts["trained_steps"] = lm.get("step", last.training.get("step"))
+        facts["trained_seconds"] = last.training.get("train_seconds") or lm.get("train_seconds") or 0.0
     parts = []
     if facts.get("trained_steps") is not None:
         parts.append(f"trained {facts['trained_steps']} steps x batch {facts['batch_size']} in "
@@ -99,22 +100,21 @@ def describe_arch(mc: dict) -> str:
             f"{mc.get('blocks')} blocks" + (", abstract particles" if mc.get("abstract_particles") else ""))
 
 
-def _entry(domain, family, size, name, path: Path, payload) -> Entry:
+def _entry(domain, family, size, name, path: Path, ckpt: checkpoint.Checkpoint) -> Entry:
     last = None
     if Path(path).name != "last.pt" and (Path(path).parent / "last.pt").is_file():
         try:
-            last = checkpoint.load(Path(path).parent / "last.pt")
+            last = checkpoint.Checkpoint.load(Path(path).parent / "last.pt")
         except checkpoint.CheckpointError:
             last = None
-    budget, facts = describe_budget(payload, last)
-    params = sum(v.numel() for v in payload["state_dict"].values())
-    return Entry(domain, family, size, name, str(path), params, budget, facts,
-                 describe_arch(payload.get("model_config") or {}))
+    budget, facts = describe_budget(ckpt, last)
+    return Entry(domain, family, size, name, str(path), ckpt.parameters, budget, facts,
+                 describe_arch(dataclasses.asdict(ckpt.model_config)))
 
 
-def _same_weights(path: str, payload: dict) -> bool:
-    other = checkpoint.load(path)["state_dict"]
-    mine = payload["state_dict"]
+def _same_weights(path: str, ckpt: checkpoint.Checkpoint) -> bool:
+    other = checkpoint.Checkpoint.load(path).state_dict
+    mine = ckpt.state_dict
     return other.keys() == mine.keys() and all(torch.equal(other[k], mine[k]) for k in mine)
 
 
@@ -134,11 +134,11 @@ def _run_entries(runs_dirs: list[Path], domains, files, notes: list[str]) -> lis
                 notes.append(f"{folder}: no {' or '.join(files)} (training not finished or failed)")
                 continue
             try:
-                payload = checkpoint.load(found)
+                ckpt = checkpoint.Checkpoint.load(found)
             except checkpoint.CheckpointError as err:
                 notes.append(f"{found}: {err}")
                 continue
-            entries.append(_entry(*parsed, folder.name, found, payload))
+            entries.append(_entry(*parsed, folder.name, found, ckpt))
     return entries
 
 
@@ -152,16 +152,16 @@ def _shipped_entries(domains, runs: list[Entry], notes: list[str]) -> list[Entry
                 continue
             seen.add(path.stem)
             try:
-                payload = checkpoint.load(path)
+                ckpt = checkpoint.Checkpoint.load(path)
             except checkpoint.CheckpointError as err:
                 notes.append(f"{path}: {err}")
                 continue
-            same = next((e for e in runs + entries if e.domain == parsed[0] and _same_weights(e.path, payload)), None)
+            same = next((e for e in runs + entries if e.domain == parsed[0] and _same_weights(e.path, ckpt)), None)
             if same is not None:   # an export of a run already found: evaluate it once
                 notes.append(f"shipped {path.name} has the weights of {same.name} ({Path(same.path).name}): "
                              "evaluated once, under the run's name")
                 continue
-            entries.append(_entry(parsed[0], parsed[1], "shipped", f"{path.stem} (shipped)", path, payload))
+            entries.append(_entry(parsed[0], parsed[1], "shipped", f"{path.stem} (shipped)", path, ckpt))
     return entries
 
 

@@ -156,19 +156,19 @@ def evaluate_entry(job: dict) -> dict:
     """Worker: every evaluation of one checkpoint. Returns rows and the predictions on
     the shipped bag (for the pictures)."""
     torch.set_num_threads(1)
-    payload = checkpoint.load(job["path"])
+    ckpt = checkpoint.Checkpoint.load(job["path"])
     steps = job["steps"]
     test_rows, stab_rows, pictures, errors = [], [], {}, []
     for source in job["sources"]:
         episode = source.episode
         try:
-            evaluate.check_compatible(payload, episode, source.name)
+            evaluate.check_compatible(ckpt, episode, source.name)
         except evaluate.EvaluationError as err:
             errors.append(str(err))
             continue
-        sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes)
+        sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes)
         case = stability.Case("test", job["domain"], source.name, episode, source.name)
-        row, pred = stability.run_case(payload, case, steps)
+        row, pred = stability.run_case(ckpt, case, steps)
         last = len(pred) - 1
         row["one_step_m3se"] = one_step_m3se(sim, episode, last, job["one_step_frames"]) if last > 0 else None
         row["shipped"] = source.shipped
@@ -177,7 +177,7 @@ def evaluate_entry(job: dict) -> dict:
             pictures[source.name] = pred.astype(np.float32)
     for case in job["cases"]:
         try:
-            row, pred = stability.run_case(payload, case, steps if case.case != "long_3x" else job["long_steps"])
+            row, pred = stability.run_case(ckpt, case, steps if case.case != "long_3x" else job["long_steps"])
         except evaluate.EvaluationError as err:
             errors.append(str(err))
             continue

@@ -338,13 +338,14 @@ def judge(pred_p: np.ndarray, pred_v: np.ndarray, episode: Episode, spacing: flo
     return result
 
 
-def run_case(payload: dict, case: Case, steps: int | None = None, device: str = "cpu") -> tuple[dict, np.ndarray]:
-    """Roll the checkpoint out on the case and judge it; returns the row and predictions."""
-    from tie_ros.sim import checkpoint
+def run_case(ckpt, case: Case, steps: int | None = None, device: str = "cpu") -> tuple[dict, np.ndarray]:
+    """Roll the checkpoint (a checkpoint.Checkpoint) out on the case and judge it; returns
+    the row and predictions."""
+    from tie_ros.sim.checkpoint import RuntimeOptions
     from tie_ros.tools import evaluate
     episode = case.episode
-    evaluate.check_compatible(payload, episode, case.label)
-    sim = checkpoint.simulator(payload, episode.container_walls, episode.gripper_shapes, device)
+    evaluate.check_compatible(ckpt, episode, case.label)
+    sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(device=device))
     stamps, last = [], [time.perf_counter()]
 
     def tick(_k):
@@ -354,7 +355,7 @@ def run_case(payload: dict, case: Case, steps: int | None = None, device: str = 
 
     last[0] = time.perf_counter()
     pred_p, pred_v, stopped = safe_rollout(sim, episode, steps, tick)
-    result = judge(pred_p, pred_v, episode, payload["spacing"], stamps, stopped)
+    result = judge(pred_p, pred_v, episode, ckpt.spacing, stamps, stopped)
     row = {"case": case.case, "domain": case.domain, "label": case.label, "source": case.source,
            "detail": case.detail, **result}
     return row, pred_p
@@ -370,7 +371,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="limit every rollout to this many steps")
     args = parser.parse_args(argv)
     import torch
-    from tie_ros.sim import checkpoint
+    from tie_ros.sim.checkpoint import Checkpoint
     torch.set_num_threads(1)
     unknown = set(args.cases.split(",")) - set(CASES)
     if unknown:
@@ -378,10 +379,10 @@ def main(argv=None) -> int:
     cases = build_cases(args.domain, args.cases.split(","), log=lambda m: print(m, file=sys.stderr))
     rows = []
     for c in args.checkpoint:
-        payload = checkpoint.load(c)
+        ckpt = Checkpoint.load(c)
         for case in cases:
-            row, _ = run_case(payload, case, args.steps)
-            row["model"] = Path(payload["path"]).parent.name
+            row, _ = run_case(ckpt, case, args.steps)
+            row["model"] = Path(ckpt.path).parent.name
             rows.append(row)
             print(f"{row['model']:32s} {case.label:34s} M3SE {row['position_m3se']:.3g}  "
                   f"failure {row['failure_step']} {row['failure_reason']}  strict {row['strict_failure_step']}  "

@@ -347,12 +347,13 @@ def train(cfg: TrainConfig) -> dict:
     scheduler = make_scheduler(cfg, optimiser)
     epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
     if cfg.resume:
-        state = checkpoint.load(cfg.resume)
+        saved = checkpoint.Checkpoint.load(cfg.resume)
+        state = saved.training
         if average is not None and "trained_state_dict" not in state:
             raise ConfigError(f"resume: {cfg.resume} was trained without ema_decay; resume it with ema_decay=0")
-        model.load_state_dict(state["trained_state_dict"] if average else state["state_dict"])
+        model.load_state_dict(state["trained_state_dict"] if average else saved.state_dict)
         if average is not None:
-            average.model.load_state_dict(state["state_dict"])
+            average.model.load_state_dict(saved.state_dict)
         optimiser.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         epoch, step, best = state["epoch"], state["step"], state["best_valid"]
@@ -373,16 +374,17 @@ def train(cfg: TrainConfig) -> dict:
     budget_hit = False
 
     def save(name: str, valid_loss: float, train_loss: float, valid_rollout: float):
-        checkpoint.save(out / name, model=evaluated, model_config=model_config, materials=materials,
-                        domain=info.get("domain", ""), dt=info["dt"], radius=radius, spacing=info["spacing"],
-                        stats=stats, physics=cfg.physics, train_config=cfg, data_summary=summary,
-                        metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
-                                 "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
-                        extra={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
-                               "epoch": epoch, "step": step, "best_valid": best, "best_rollout": best_rollout,
-                               "train_seconds": time.perf_counter() - started,
-                               # with averaging, the trained weights themselves (to resume from)
-                               **({"trained_state_dict": model.state_dict()} if average else {})})
+        checkpoint.Checkpoint.of_model(
+            evaluated, model_config, materials=materials, domain=info.get("domain", ""), dt=info["dt"],
+            radius=radius, spacing=info["spacing"], stats=stats, physics=cfg.physics, train_config=cfg,
+            data_summary=summary,
+            metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
+                     "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
+            training={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
+                      "epoch": epoch, "step": step, "best_valid": best, "best_rollout": best_rollout,
+                      "train_seconds": time.perf_counter() - started,
+                      # with averaging, the trained weights themselves (to resume from)
+                      **({"trained_state_dict": model.state_dict()} if average else {})}).save(out / name)
 
     while epoch < cfg.epochs and not budget_hit:
         ddp_model.train()
