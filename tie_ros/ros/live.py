@@ -58,6 +58,56 @@ def _pose(msg_cls, array):
                    orientation=Quaternion(x=float(array[3]), y=float(array[4]), z=float(array[5]), w=float(array[6])))
 
 
+def ros_arguments(params: dict) -> list[str]:
+    """`--ros-args -p NAME:=VALUE ...` for `params` (bools as true/false, as ROS reads them)."""
+    argv = ["--ros-args"]
+    for key, value in params.items():
+        argv += ["-p", f"{key}:={str(value).lower() if isinstance(value, bool) else value}"]
+    return argv
+
+
+def replay_params(bag: str | Path, checkpoint: str, extra_params: dict | None = None) -> dict:
+    """The predictor parameters of a replay: the bag as the scene, /clock from the replayer."""
+    # a replay sends no plans: no preview worker competing for the CPU while it starts
+    return {"checkpoint": str(checkpoint), "scene": str(Path(bag).resolve()), "use_sim_time": True,
+            "preview_worker": False, **(extra_params or {})}
+
+
+def input_messages(episode, k: int, stamps=None) -> tuple:
+    """(PoseArray of the grippers, PoseStamped of the container) of frame `k`, stamped
+    with its time, in frame "world": what the replayer publishes for that frame."""
+    from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+    from std_msgs.msg import Header
+
+    from tie_ros.ros.ros_convert import seconds_to_stamp
+    stamps = episode.stamps() if stamps is None else stamps
+    header = Header(stamp=seconds_to_stamp(stamps[k]), frame_id="world")
+    return (PoseArray(header=header, poses=[_pose(Pose, p) for p in episode.gripper_poses[k]]),
+            PoseStamped(header=header, pose=_pose(Pose, episode.container_poses[k])))
+
+
+def frame_of(t: float, t0: float, dt: float, last: int) -> int | None:
+    """The frame 0..last a cloud stamped `t` is the state of (within a quarter step), or None."""
+    k = int(round((t - t0) / dt))
+    return k if 0 <= k <= last and abs(t0 + k * dt - t) < 0.25 * dt else None
+
+
+def predictor_values(msg) -> dict:
+    """key -> value of the predictor's DiagnosticStatus entries in a DiagnosticArray."""
+    return {kv.key: kv.value for status in msg.status if "predictor" in status.name for kv in status.values}
+
+
+def cloud_arrays(clouds: list) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (T, N, 3), velocities (T, N, 3), zeros where a cloud has none) of PointCloud2s, float64."""
+    from tie_ros.core.cloud import unpack_cloud
+    positions, velocities = [], []
+    for msg in clouds:
+        pos, vel, _material = unpack_cloud(msg)
+        positions.append(pos.astype(np.float64))
+        velocities.append((vel if vel is not None else np.zeros_like(pos)).astype(np.float64))
+    return np.stack(positions), np.stack(velocities)
+
+
 class PredictorSession:
     """A predictor process started with `params`, plus an in-process rclpy node (its own
     Context) to talk to it. spin_until() raises LiveError if the process has died."""
@@ -67,9 +117,7 @@ class PredictorSession:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        argv = predictor_command() + ["--ros-args"]
-        for key, value in params.items():
-            argv += ["-p", f"{key}:={str(value).lower() if isinstance(value, bool) else value}"]
+        argv = predictor_command() + ros_arguments(params)
         env = {**os.environ, "ROS_LOG_DIR": os.environ.get("ROS_LOG_DIR", str(REPO / ".cache" / "ros_log"))}
         env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
         self.log = open(log_path, "w+")
@@ -112,14 +160,12 @@ class PredictorSession:
 def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_timeout_s: float = 10.0,
            extra_params: dict | None = None, log_dir: Path | None = None) -> LiveResult:
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+    from geometry_msgs.msg import PoseArray, PoseStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import Header
 
     from tie_ros.data.bags import read_episode
-    from tie_ros.core.cloud import unpack_cloud
     from tie_ros.ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
     episode, _ = read_episode(bag)
@@ -127,24 +173,19 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     stamps = episode.stamps()
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="tie_ros_live_"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    # a replay sends no plans: no preview worker competing for the CPU while it starts
-    params = {"checkpoint": str(checkpoint), "scene": str(Path(bag).resolve()), "use_sim_time": True,
-              "preview_worker": False, **(extra_params or {})}
-    session = PredictorSession(params, log_dir / "predictor.log", "tie_ros_replay")
+    session = PredictorSession(replay_params(bag, checkpoint, extra_params), log_dir / "predictor.log",
+                               "tie_ros_replay")
     node, spin_until = session.node, session.spin_until
     clouds: dict[int, tuple[float, PointCloud2]] = {}
     diagnostics: dict = {}
 
     def on_cloud(msg):
-        t = stamp_to_seconds(msg.header.stamp)
-        k = int(round((t - stamps[0]) / episode.dt))
-        if 0 <= k <= last and abs(stamps[0] + k * episode.dt - t) < 0.25 * episode.dt and k not in clouds:
+        k = frame_of(stamp_to_seconds(msg.header.stamp), stamps[0], episode.dt, last)
+        if k is not None and k not in clouds:
             clouds[k] = (time.perf_counter(), msg)
 
     def on_diagnostics(msg):
-        for status in msg.status:
-            if "predictor" in status.name:
-                diagnostics.update({kv.key: kv.value for kv in status.values})
+        diagnostics.update(predictor_values(msg))
 
     reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(PointCloud2, "/particles", on_cloud, reliable)
@@ -154,9 +195,9 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     clock = node.create_publisher(Clock, "/clock", reliable)
 
     def publish_inputs(k):
-        header = Header(stamp=seconds_to_stamp(stamps[k]), frame_id="world")
-        grippers.publish(PoseArray(header=header, poses=[_pose(Pose, p) for p in episode.gripper_poses[k]]))
-        container.publish(PoseStamped(header=header, pose=_pose(Pose, episode.container_poses[k])))
+        poses, container_pose = input_messages(episode, k, stamps)
+        grippers.publish(poses)
+        container.publish(container_pose)
 
     latency: list[float] = []
     started = time.perf_counter()
@@ -182,9 +223,5 @@ def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_tim
     finally:
         wall = time.perf_counter() - started
         session.close()
-    positions, velocities = [], []
-    for k in range(last + 1):
-        pos, vel, _material = unpack_cloud(clouds[k][1])
-        positions.append(pos.astype(np.float64))
-        velocities.append((vel if vel is not None else np.zeros_like(pos)).astype(np.float64))
-    return LiveResult(np.stack(positions), np.stack(velocities), latency, wall, diagnostics)
+    positions, velocities = cloud_arrays([clouds[k][1] for k in range(last + 1)])
+    return LiveResult(positions, velocities, latency, wall, diagnostics)

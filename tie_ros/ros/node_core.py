@@ -166,10 +166,11 @@ class NodeCore:
         return message
 
     def time_jump(self, jump) -> None:
-        """A clock jump (rclpy TimeJump: clock_change, delta.nanoseconds): back in time or
-        another clock type resets the twin."""
+        """A clock jump (rclpy TimeJump: clock_change, a ClockChange; delta.nanoseconds):
+        back in time, or ROS time switched on or off, resets the twin."""
         try:
-            if jump.clock_change != 0 or jump.delta.nanoseconds < 0:
+            switched = getattr(jump.clock_change, "name", "") in ("ROS_TIME_ACTIVATED", "ROS_TIME_DEACTIVATED")
+            if switched or jump.delta.nanoseconds < 0:
                 with self.lock:
                     self.twin.reset()
                 self._halt_logged = False
