@@ -336,3 +336,19 @@ def scene_files_in(folder):
     episode = small_scene(particles=100)
     ckpt = save_test_checkpoint(folder / "tiny.pt", episode, radius=0.04)
     return folder, episode, ckpt, write_episode_bag(episode, folder / "scene_bag")
+
+
+def bag_messages(name: str) -> dict[str, list]:
+    """topic -> a shipped bag's (bags/NAME) input and truth messages, as rclpy message
+    instances in log order."""
+    from geometry_msgs.msg import PoseArray, PoseStamped
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+    types = {"/gripper_poses": PoseArray, "/container_pose": PoseStamped, "/particles_gt": PointCloud2}
+    (path,) = (REPO / "bags" / name).glob("*.mcap")
+    out: dict[str, list] = {topic: [] for topic in types}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(topics=list(types)):
+            out[channel.topic].append(deserialize_message(message.data, types[channel.topic]))
+    return out

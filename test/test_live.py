@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
-from test_ros_convert import bag_messages
+from ros_helpers import bag_messages
 from tie_ros.data.bags import read_episode
 from tie_ros.ros import live
 from tie_ros.ros import ros_convert as rc

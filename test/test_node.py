@@ -17,7 +17,7 @@ from tie_ros.core.cloud import unpack_cloud
 from tie_ros.ros.node import LOG_THROTTLE_S, PARAMETERS, PLAN_QUEUE_DEPTH
 
 DT = 1.0 / 60.0
-MAX_LAG_S = PARAMETERS["max_lag_s"][0]   # the node's default (base_params keeps it)
+MAX_LAG_S = PARAMETERS["max_lag_s"].default   # the node's default (base_params keeps it)
 FIELDS = ["x", "y", "z", "vx", "vy", "vz", "material"]
 
 

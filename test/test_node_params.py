@@ -28,8 +28,8 @@ def test_the_spec_is_one_frozen_param_per_parameter():
         assert type(p.default) in (bool, int, float, str), p.name
         if p.range:
             assert isinstance(p.default, (int, float)) and p.range[0] <= p.default <= p.range[1], p.name
-    assert PARAMETERS["max_lag_s"][0] == PARAMETERS["max_lag_s"].default == 0.5   # the old tuple view
-    assert PARAMETERS["device"][2] == ("cpu", "cuda") and PARAMETERS["checkpoint"][2] is None
+    assert PARAMETERS["max_lag_s"].default == 0.5
+    assert PARAMETERS["device"].choices == ("cpu", "cuda") and PARAMETERS["checkpoint"].range is None
 
 
 def test_predictor_yaml_is_rendered_from_the_spec():

@@ -18,7 +18,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
-from ros_helpers import plan_msg
+from ros_helpers import bag_messages, plan_msg
 from tie_ros.core.cloud import make_cloud
 from tie_ros.data.bags import read_episode
 from tie_ros.ros import ros_convert as rc
@@ -26,19 +26,7 @@ from tie_ros.runtime.twin_inputs import InputRejected
 from tie_ros.sim.rollout import TwinState
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
-TYPES = {"/gripper_poses": PoseArray, "/container_pose": PoseStamped, "/particles_gt": PointCloud2}
 GRIPPERS = ["gripper_0", "gripper_1"]
-
-
-def bag_messages(name: str) -> dict[str, list]:
-    """topic -> the bag's messages on it, as rclpy message instances, in log order."""
-    from mcap.reader import make_reader
-    (path,) = (BAGS / name).glob("*.mcap")
-    out: dict[str, list] = {topic: [] for topic in TYPES}
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=list(TYPES)):
-            out[channel.topic].append(deserialize_message(message.data, TYPES[channel.topic]))
-    return out
 
 
 def rejected(call) -> InputRejected:

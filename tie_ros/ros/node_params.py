@@ -58,10 +58,6 @@ class Param:
     non_empty: bool = False                    # strings: blank is refused
     check: Callable[[str], str | None] | None = None   # strings: a check of the machine (None = fine)
 
-    def __getitem__(self, index):
-        """The old (default, description, range or choices) tuple view (test/test_node.py)."""
-        return (self.default, self.description, self.range or self.choices or None)[index]
-
     def validate(self, value) -> str | None:
         """Reason `value` is refused, or None."""
         name, default = self.name, self.default
