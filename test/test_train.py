@@ -14,6 +14,7 @@ from tie_ros.sim import checkpoint
 from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.tools import train
 from tie_ros.core.configs import ConfigError
+from tie_ros.models import normalise_target
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["model.hidden=16", "model.heads=2", "model.blocks=1", "model.ffn=32", "batch_size=2",
@@ -168,8 +169,8 @@ def test_targets_are_normalised_to_unit_scale(dataset):
     targets = []
     for k in range(len(sampler)):
         scene, next_velocity = sampler.sample(k, None)
-        targets.append(train.normalise_target(torch.as_tensor(next_velocity), torch.as_tensor(scene.velocity_history[-1]),
-                                              stats, cfg.model).numpy())
+        targets.append(normalise_target(torch.as_tensor(next_velocity), torch.as_tensor(scene.velocity_history[-1]),
+                                        stats, cfg.model).numpy())
     std = np.concatenate(targets).std(axis=0)
     assert np.all((std > 0.5) & (std < 2.0)), std
 

@@ -146,7 +146,7 @@ def _material(m) -> Material:
     return Material(name=m["name"], kind=m["kind"]) if isinstance(m, dict) else Material(name=m.name, kind=m.kind)
 
 
-@dataclass
+@dataclass(eq=False)   # tensors inside: compare fields, not checkpoints
 class Checkpoint:
     """Everything a stored model is: its architecture (model_config), how the step
     around it runs (physics), weights, materials in the model's order, normalisation
@@ -164,7 +164,7 @@ class Checkpoint:
     radius: float
     spacing: float
     domain: str = ""
-    physics: "PhysicsConfig" = field(default_factory=lambda: _default_physics())
+    physics: "PhysicsConfig" = field(default_factory=_default_physics)
     train_config: dict | None = None
     data_summary: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)

@@ -121,7 +121,7 @@ def train_case(config: str, bag: str, steps: int):
     from tie_ros.core.configs import from_dict, read_mapping
     from tie_ros.data.dataset import EpisodeStats
     from tie_ros.models import ModelConfig, build_model
-    from tie_ros.tools.train import FrameSampler, batch_loss, model_stats
+    from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
     episode, _ = read_episode(bag)
     model_config = from_dict(ModelConfig, read_mapping(config).get("model"), "model.")
     radius = float(model_config.radius or episode.meta.get("radius") or 1.8 * episode.spacing)

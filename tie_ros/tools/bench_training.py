@@ -42,7 +42,7 @@ def worker(args) -> None:
     from tie_ros.data.dataset import EpisodeStats
     from tie_ros.models import ModelConfig, build_model
     from tie_ros.tools.bench_busy import _OneEpisode
-    from tie_ros.tools.train import FrameSampler, batch_loss, model_stats
+    from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
 
     torch.set_num_threads(args.threads)
     world = int(os.environ.get("WORLD_SIZE", "1"))

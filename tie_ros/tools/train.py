@@ -7,7 +7,12 @@ One TrainConfig (defaults here, unknown keys rejected, `key=value` and
 `model.key=value` overrides) is stored in every checkpoint with the model config,
 weights, statistics and materials. Samples are (episode, frame t) pairs: the true
 state at t (with velocity history) and the poses at t and t+1 predict v_{t+1}.
-Scenes in a batch are concatenated, never padded.
+Scenes in a batch are concatenated, never padded (samples and losses: train_samples).
+
+train() is the loop: load_training_data (the dataset's samplers, statistics, radius),
+a Trainer (model, optimiser, schedule, weight average; resume from a last.pt), then per
+epoch Trainer.train_epoch (the steps), validate, and end_epoch (log, best.pt,
+best_rollout.pt, last.pt: checkpoint.Checkpoint with the resume state).
 """
 from __future__ import annotations
 
@@ -24,12 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tie_ros.sim import checkpoint
 from tie_ros.core.configs import ConfigError, from_dict, parse_overrides, read_mapping
-from tie_ros.models import ModelConfig, SceneInput, build_model, make_batch, normalise_target
-from tie_ros.core.metrics import m3se
-from tie_ros.sim.rollout import (KinematicGeometry, PhysicsConfig, Simulator, history_length, rollout, scene_input,
-                             state_from_episode)
+from tie_ros.models import ModelConfig, build_model
+from tie_ros.sim import checkpoint
+from tie_ros.sim.rollout import PhysicsConfig
+from tie_ros.tools.train_samples import FrameSampler, Pusher, batch_loss, model_stats, rollout_error
 
 
 @dataclass
@@ -65,109 +69,6 @@ class TrainConfig:
     # to steer back to the true frame t+1. 0: off (input noise only).
     pushforward_steps: int = 0        # up to this many model steps before a sample (0: off)
     pushforward_share: float = 0.5    # share of the samples that are pushed forward
-
-
-class FrameSampler:
-    """Builds model inputs and normalised targets for (episode, frame) pairs."""
-
-    def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float,
-                 pushforward_steps: int = 0, pushforward_share: float = 0.0):
-        self.episodes = [dataset.episode(n) for n in names]
-        self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
-                         for e in self.episodes]
-        self.boundary = bool(model_config.boundary_features)
-        self.index = [(i, t) for i, e in enumerate(self.episodes) for t in range(e.num_frames - 1)]
-        self.model_config = model_config
-        self.history = history_length(model_config)
-        self.radius = radius
-        self.noise_std = noise_std
-        self.pushforward_steps = pushforward_steps
-        self.pushforward_share = pushforward_share
-
-    def __len__(self):
-        return len(self.index)
-
-    def sample(self, k: int, rng: np.random.Generator | None, push=None) -> tuple[SceneInput, np.ndarray]:
-        """Input scene and true next velocities for sample k; with rng, input noise and
-        (given push(i, state, frame, steps) -> state) pushforward."""
-        i, t = self.index[k]
-        episode = self.episodes[i]
-        state = state_from_episode(episode, t, self.history)
-        if push is not None and rng is not None and self.pushforward_steps and t > 0 \
-                and rng.random() < self.pushforward_share:
-            steps = min(t, int(rng.integers(1, self.pushforward_steps + 1)))
-            pushed = push(i, state_from_episode(episode, t - steps, self.history), t - steps, steps)
-            if pushed.is_finite():   # an untrained model can blow up: keep the true state then
-                state = pushed
-        if rng is not None and self.noise_std > 0:
-            # Random walk over the velocity history whose last step has std noise_std (m/s);
-            # the position carries the walk's integrated offset, so the target below asks
-            # the model to steer back onto the true trajectory (GNS-style correction).
-            step_std = self.noise_std / math.sqrt(self.history)
-            walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
-            state.velocity_history = state.velocity_history + walk
-            state.positions = state.positions + walk.sum(axis=0) * episode.dt
-        scene = scene_input(self.geometry[i], state, episode.container_poses[t + 1], episode.gripper_poses[t + 1],
-                            episode.dt, self.radius, self.boundary)
-        next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
-        return scene, next_velocity
-
-
-def model_stats(dataset_stats: dict, dt: float) -> dict:
-    """The statistics the models normalise with. Datasets give accelerations in m/s^2;
-    the models' acceleration target is the velocity change over one frame (m/s), so
-    those statistics are scaled by dt (stored in this form in every checkpoint)."""
-    stats = {k: list(v) for k, v in dataset_stats.items()}
-    for key in ("acceleration_mean", "acceleration_std"):
-        stats[key] = [float(x) * dt for x in dataset_stats[key]]
-    return stats
-
-
-class Pusher:
-    """push(i, state, frame, steps): the model steps episode i's state from `frame` on,
-    without gradient (the fast inference path), with the episode's true poses."""
-
-    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, physics, device):
-        self.sims = [episode_simulator(model, model_config, stats, materials, e, physics, device)
-                     for e in sampler.episodes]
-        self.sampler = sampler
-
-    def __call__(self, i: int, state, frame: int, steps: int):
-        sim, episode = self.sims[i], self.sampler.episodes[i]
-        sim.set_rest_shapes(state)
-        span = slice(frame + 1, frame + steps + 1)
-        with torch.no_grad():
-            for state in sim.unroll(state, episode.container_poses[span], episode.gripper_poses[span]):
-                pass
-        return state
-
-
-def episode_simulator(model, model_config, stats, materials, episode, physics, device) -> Simulator:
-    return Simulator.create(model, model_config, stats, materials, episode.container_walls, episode.gripper_shapes,
-                            dt=episode.dt, spacing=episode.spacing, physics=physics, device=device)
-
-
-def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng, push=None):
-    """MSE of the normalised target over the dynamic particles of the concatenated scenes."""
-    scenes, next_velocities = zip(*(sampler.sample(int(k), rng, push) for k in indices))
-    batch = make_batch(list(scenes), model_config, stats, num_materials=num_materials).to(device)
-    next_velocity = torch.as_tensor(np.concatenate(next_velocities), dtype=torch.float32, device=device)
-    target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
-    prediction = model(batch)
-    return torch.mean((prediction - target) ** 2)
-
-
-def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, physics, steps, count) -> float:
-    """Mean position M3SE of rollouts from frame 0 of the first `count` episodes: one-step
-    loss alone picks models that drift, so checkpoints are also ranked by this."""
-    errors = []
-    device = str(next(model.parameters()).device)
-    for episode in sampler.episodes[:count]:
-        sim = episode_simulator(model, model_config, stats, materials, episode, physics, device)
-        positions, _ = rollout(sim, episode, steps=steps)
-        true = episode.positions[: len(positions)]
-        errors.append(m3se(np.nan_to_num(positions[1:], nan=1e3), true[1:], episode.particle_material))
-    return float(np.mean(errors)) if errors else math.nan
 
 
 def cosine_factor(step: int, warmup: int, total: int, floor: float) -> float:
@@ -305,19 +206,35 @@ class WeightAverage:
             mine.copy_(theirs)
 
 
-def train(cfg: TrainConfig) -> dict:
-    from tqdm import tqdm
+@dataclass
+class TrainingData:
+    """What a run reads from its dataset: the model config with the radius it trains
+    with, the statistics it normalises with, the materials, the training and validation
+    samplers and the fixed validation frames."""
 
+    info: dict                  # the dataset's scene facts (domain, dt, spacing, radius)
+    model_config: ModelConfig
+    radius_source: str          # "config" | "dataset" | "1.8 spacings"
+    stats: dict
+    materials: list
+    train_set: FrameSampler
+    valid_set: FrameSampler
+    valid_indices: np.ndarray
+
+    @property
+    def radius(self) -> float:
+        return float(self.model_config.radius)
+
+    def summary(self, cfg: TrainConfig) -> dict:
+        """data_summary of every checkpoint."""
+        sizes = [e.num_particles for e in self.train_set.episodes]
+        return {"dataset": str(cfg.data), "train_episodes": len(self.train_set.episodes),
+                "valid_episodes": len(self.valid_set.episodes), "train_frames": len(self.train_set),
+                "radius": self.radius, "radius_source": self.radius_source, "particles": [min(sizes), max(sizes)]}
+
+
+def load_training_data(cfg: TrainConfig) -> TrainingData:
     from tie_ros.data.dataset import load_dataset
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    dist = Distributed(cfg.device)
-    device = cfg.device
-    if device.startswith("cuda") and dist.world > 1:
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-
     dataset = load_dataset(cfg.data)
     info = dataset.info
     # the dataset's radius unless the config sets one on purpose (data_summary says which)
@@ -325,7 +242,6 @@ def train(cfg: TrainConfig) -> dict:
     radius = float(cfg.model.radius or info.get("radius") or 1.8 * info["spacing"])
     model_config = dataclasses.replace(cfg.model, radius=radius)
     stats = model_stats(dataset.stats, info["dt"])
-    materials = dataset.materials
     if cfg.pushforward_steps < 0 or not 0.0 <= cfg.pushforward_share <= 1.0:
         raise ConfigError("pushforward_steps must be >= 0 and pushforward_share in [0, 1]")
     train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise,
@@ -334,121 +250,196 @@ def train(cfg: TrainConfig) -> dict:
     valid_set = FrameSampler(dataset, valid_names, model_config, radius, 0.0)
     valid_rng = np.random.default_rng(cfg.seed + 1)
     valid_indices = valid_rng.choice(len(valid_set), size=min(cfg.valid_samples, len(valid_set)), replace=False)
+    return TrainingData(info, model_config, radius_source, stats, dataset.materials, train_set, valid_set,
+                        valid_indices)
 
-    model = build_model(model_config, [m.name for m in materials]).to(device)
-    ddp_model = dist.wrap(model)
-    push = Pusher(model, train_set, stats, model_config, materials, cfg.physics, device) if cfg.pushforward_steps \
-        else None
-    if not 0.0 <= cfg.ema_decay < 1.0:
-        raise ConfigError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
-    average = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay else None
-    evaluated = average.model if average else model   # what validation sees and the checkpoints hold
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    scheduler = make_scheduler(cfg, optimiser)
-    epoch, step, best, best_rollout, elapsed_before = 0, 0, math.inf, math.inf, 0.0
-    if cfg.resume:
-        saved = checkpoint.Checkpoint.load(cfg.resume)
+
+@dataclass
+class Progress:
+    """Where a run stands; last.pt keeps it (checkpoint.Checkpoint.training) to resume."""
+
+    epoch: int = 0
+    step: int = 0
+    best_valid: float = math.inf
+    best_rollout: float = math.inf
+    seconds_before: float = 0.0     # training seconds of the run(s) this one resumes
+
+
+class Trainer:
+    """One run: the model, its optimiser, learning-rate schedule and weight average,
+    the progress counters and the run folder (checkpoints, train_log.csv)."""
+
+    def __init__(self, cfg: TrainConfig, data: TrainingData, dist: Distributed, device: str):
+        self.cfg, self.data, self.dist, self.device = cfg, data, dist, device
+        self.model = build_model(data.model_config, [m.name for m in data.materials]).to(device)
+        self.ddp_model = dist.wrap(self.model)
+        self.push = Pusher(self.model, data.train_set, data.stats, data.model_config, data.materials, cfg.physics,
+                           device) if cfg.pushforward_steps else None
+        if not 0.0 <= cfg.ema_decay < 1.0:
+            raise ConfigError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
+        self.average = WeightAverage(self.model, cfg.ema_decay) if cfg.ema_decay else None
+        self.evaluated = self.average.model if self.average else self.model   # what validation sees and the checkpoints hold
+        self.optimiser = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.scheduler = make_scheduler(cfg, self.optimiser)
+        self.progress = Progress()
+        self.out = Path(cfg.out)
+        self.log_path = self.out / "train_log.csv"
+        self.summary = data.summary(cfg)
+        self.started = time.perf_counter()
+
+    def resume(self, path: str) -> None:
+        """Weights, optimiser, schedule and progress from a last.pt this trainer wrote."""
+        saved = checkpoint.Checkpoint.load(path)
         state = saved.training
-        if average is not None and "trained_state_dict" not in state:
-            raise ConfigError(f"resume: {cfg.resume} was trained without ema_decay; resume it with ema_decay=0")
-        model.load_state_dict(state["trained_state_dict"] if average else saved.state_dict)
-        if average is not None:
-            average.model.load_state_dict(saved.state_dict)
-        optimiser.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        epoch, step, best = state["epoch"], state["step"], state["best_valid"]
-        best_rollout = state.get("best_rollout", math.inf)
-        elapsed_before = state.get("train_seconds", 0.0)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "train_log.csv"
-    if dist.main and not log_path.exists():
-        log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
-    summary = {
-        "dataset": str(cfg.data),
-        "train_episodes": len(train_set.episodes), "valid_episodes": len(valid_set.episodes),
-        "train_frames": len(train_set), "radius": radius, "radius_source": radius_source,
-        "particles": [min(e.num_particles for e in train_set.episodes), max(e.num_particles for e in train_set.episodes)],
-    }
-    started = time.perf_counter() - elapsed_before
-    budget_hit = False
+        if self.average is not None and "trained_state_dict" not in state:
+            raise ConfigError(f"resume: {path} was trained without ema_decay; resume it with ema_decay=0")
+        self.model.load_state_dict(state["trained_state_dict"] if self.average else saved.state_dict)
+        if self.average is not None:
+            self.average.model.load_state_dict(saved.state_dict)
+        self.optimiser.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.progress = Progress(state["epoch"], state["step"], state["best_valid"],
+                                 state.get("best_rollout", math.inf), state.get("train_seconds", 0.0))
 
-    def save(name: str, valid_loss: float, train_loss: float, valid_rollout: float):
-        checkpoint.Checkpoint.of_model(
-            evaluated, model_config, materials=materials, domain=info.get("domain", ""), dt=info["dt"],
-            radius=radius, spacing=info["spacing"], stats=stats, physics=cfg.physics, train_config=cfg,
-            data_summary=summary,
-            metrics={"valid_loss": valid_loss, "train_loss": train_loss, "epoch": epoch, "step": step,
-                     "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": cfg.valid_rollout_steps},
-            training={"optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
-                      "epoch": epoch, "step": step, "best_valid": best, "best_rollout": best_rollout,
-                      "train_seconds": time.perf_counter() - started,
-                      # with averaging, the trained weights themselves (to resume from)
-                      **({"trained_state_dict": model.state_dict()} if average else {})}).save(out / name)
+    def start(self) -> None:
+        """The run folder and its log (kept and appended to by a resumed run); the clock."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.dist.main and not self.log_path.exists():
+            self.log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
+        self.started = time.perf_counter() - self.progress.seconds_before
 
-    while epoch < cfg.epochs and not budget_hit:
-        ddp_model.train()
-        order_rng, rng = epoch_generators(cfg.seed, epoch, dist.rank, dist.world)
+    def seconds(self) -> float:
+        return time.perf_counter() - self.started
+
+    def out_of_budget(self) -> bool:
+        cfg = self.cfg
+        return bool((cfg.max_steps and self.progress.step >= cfg.max_steps)
+                    or (cfg.max_minutes and self.seconds() >= 60 * cfg.max_minutes))
+
+    def train_step(self, chunk, rng) -> float:
+        """One optimiser step on the samples `chunk` -> its loss."""
+        cfg, data = self.cfg, self.data
+        self.dist.record(chunk)
+        loss = batch_loss(self.ddp_model, data.train_set, chunk, data.stats, data.model_config, len(data.materials),
+                          self.device, rng, self.push)
+        self.optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.optimiser.step()
+        if self.average is not None:
+            self.average.update(self.model)
+        self.progress.step += 1
+        if cfg.schedule == "cosine":
+            self.scheduler.step()
+        return float(loss.item())
+
+    def train_epoch(self) -> tuple[list[float], bool]:
+        """One epoch of steps -> (their losses, whether the step or time budget ran out)."""
+        from tqdm import tqdm
+        cfg, dist, train_set = self.cfg, self.dist, self.data.train_set
+        self.ddp_model.train()
+        order_rng, rng = epoch_generators(cfg.seed, self.progress.epoch, dist.rank, dist.world)
         order = order_rng.permutation(len(train_set))[dist.rank::dist.world]
         # from the shortest rank's slice: every rank must take as many steps (DDP syncs each one)
         per_epoch = cfg.steps_per_epoch or max(1, len(train_set) // dist.world // cfg.batch_size)
-        bar = tqdm(range(per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not dist.main,
+        bar = tqdm(range(per_epoch), desc=f"epoch {self.progress.epoch + 1}/{cfg.epochs}", disable=not dist.main,
                    unit="it", file=sys.stderr, dynamic_ncols=True)
-        losses = []
+        losses, budget_hit = [], False
         for i in bar:
-            chunk = order[(i * cfg.batch_size) % len(order):][:cfg.batch_size]
-            dist.record(chunk)
-            loss = batch_loss(ddp_model, train_set, chunk, stats, model_config, len(materials), device, rng, push)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimiser.step()
-            if average is not None:
-                average.update(model)
-            step += 1
-            if cfg.schedule == "cosine":
-                scheduler.step()
-            losses.append(float(loss.item()))
+            losses.append(self.train_step(order[(i * cfg.batch_size) % len(order):][:cfg.batch_size], rng))
             if i % cfg.log_every == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
-            if (cfg.max_steps and step >= cfg.max_steps) or \
-                    (cfg.max_minutes and time.perf_counter() - started >= 60 * cfg.max_minutes):
+            if self.out_of_budget():
                 budget_hit = True
                 break
         bar.close()
-        ddp_model.eval()
+        return losses, budget_hit
+
+    def validate(self) -> tuple[float, float]:
+        """The one-step loss on the fixed validation frames (mean over the ranks) and the
+        validation rollouts' M3SE (the main rank's; NaN on the others or when off)."""
+        cfg, data = self.cfg, self.data
+        self.ddp_model.eval()
         with torch.no_grad():
-            valid_losses = [float(batch_loss(evaluated, valid_set, valid_indices[j:j + cfg.batch_size], stats,
-                                             model_config, len(materials), device, None).item())
-                            for j in range(0, len(valid_indices), cfg.batch_size)]
-            valid_rollout = (rollout_error(evaluated, valid_set, stats, model_config, materials, cfg.physics,
-                                           cfg.valid_rollout_steps, cfg.valid_rollouts)
-                             if cfg.valid_rollouts and dist.main else math.nan)
-        valid_loss = dist.mean(float(np.mean(valid_losses)))
-        train_loss = dist.mean(float(np.mean(losses)) if losses else math.nan)
-        if cfg.schedule == "plateau":
-            scheduler.step(valid_loss)
-        epoch += 1
-        if dist.main:
-            seconds = time.perf_counter() - started
-            lr = optimiser.param_groups[0]["lr"]
-            with log_path.open("a") as log:
-                log.write(f"{epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
-                          f"{valid_rollout:.6g}\n")
-            print(f"epoch {epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  "
-                  f"valid rollout M3SE {valid_rollout:.3g}  lr {lr:.2e}  {step} steps  {seconds / 60:.1f} min",
-                  file=sys.stderr)
-            if valid_loss < best:
-                best = valid_loss
-                save("best.pt", valid_loss, train_loss, valid_rollout)
-            if valid_rollout < best_rollout:
-                best_rollout = valid_rollout
-                save("best_rollout.pt", valid_loss, train_loss, valid_rollout)
-            save("last.pt", valid_loss, train_loss, valid_rollout)
-    dist.write_check(model)
+            losses = [float(batch_loss(self.evaluated, data.valid_set, data.valid_indices[j:j + cfg.batch_size],
+                                       data.stats, data.model_config, len(data.materials), self.device, None).item())
+                      for j in range(0, len(data.valid_indices), cfg.batch_size)]
+            rollout_m3se = (rollout_error(self.evaluated, data.valid_set, data.stats, data.model_config,
+                                          data.materials, cfg.physics, cfg.valid_rollout_steps, cfg.valid_rollouts)
+                            if cfg.valid_rollouts and self.dist.main else math.nan)
+        return self.dist.mean(float(np.mean(losses))), rollout_m3se
+
+    def end_epoch(self, losses: list[float], valid_loss: float, valid_rollout: float) -> None:
+        """The plateau schedule's step, then (main rank) the log line and the checkpoints."""
+        train_loss = self.dist.mean(float(np.mean(losses)) if losses else math.nan)
+        if self.cfg.schedule == "plateau":
+            self.scheduler.step(valid_loss)
+        self.progress.epoch += 1
+        if not self.dist.main:
+            return
+        self.log(train_loss, valid_loss, valid_rollout)
+        p = self.progress
+        metrics = {"valid_loss": valid_loss, "train_loss": train_loss, "epoch": p.epoch, "step": p.step,
+                   "valid_rollout_m3se": valid_rollout, "valid_rollout_steps": self.cfg.valid_rollout_steps}
+        if valid_loss < p.best_valid:
+            p.best_valid = valid_loss
+            self.save("best.pt", metrics)
+        if valid_rollout < p.best_rollout:
+            p.best_rollout = valid_rollout
+            self.save("best_rollout.pt", metrics)
+        self.save("last.pt", metrics)
+
+    def log(self, train_loss: float, valid_loss: float, valid_rollout: float) -> None:
+        seconds, step = self.seconds(), self.progress.step
+        lr = self.optimiser.param_groups[0]["lr"]
+        with self.log_path.open("a") as log:
+            log.write(f"{self.progress.epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
+                      f"{valid_rollout:.6g}\n")
+        print(f"epoch {self.progress.epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  "
+              f"valid rollout M3SE {valid_rollout:.3g}  lr {lr:.2e}  {step} steps  {seconds / 60:.1f} min",
+              file=sys.stderr)
+
+    def save(self, name: str, metrics: dict) -> None:
+        """The evaluated weights with everything to run them, and the state to resume from."""
+        cfg, data, p = self.cfg, self.data, self.progress
+        training = {"optimizer": self.optimiser.state_dict(), "scheduler": self.scheduler.state_dict(),
+                    "epoch": p.epoch, "step": p.step, "best_valid": p.best_valid, "best_rollout": p.best_rollout,
+                    "train_seconds": self.seconds(),
+                    # with averaging, the trained weights themselves (to resume from)
+                    **({"trained_state_dict": self.model.state_dict()} if self.average else {})}
+        checkpoint.Checkpoint.of_model(
+            self.evaluated, data.model_config, materials=data.materials, domain=data.info.get("domain", ""),
+            dt=data.info["dt"], radius=data.radius, spacing=data.info["spacing"], stats=data.stats,
+            physics=cfg.physics, train_config=cfg, data_summary=self.summary, metrics=dict(metrics),
+            training=training).save(self.out / name)
+
+
+def run_device(cfg: TrainConfig, dist: Distributed) -> str:
+    """cfg.device; under DDP on CUDA each rank's own GPU."""
+    if cfg.device.startswith("cuda") and dist.world > 1:
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return cfg.device
+
+
+def train(cfg: TrainConfig) -> dict:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    dist = Distributed(cfg.device)
+    device = run_device(cfg, dist)
+    trainer = Trainer(cfg, load_training_data(cfg), dist, device)
+    if cfg.resume:
+        trainer.resume(cfg.resume)
+    trainer.start()
+    budget_hit = False
+    while trainer.progress.epoch < cfg.epochs and not budget_hit:
+        losses, budget_hit = trainer.train_epoch()
+        trainer.end_epoch(losses, *trainer.validate())
+    dist.write_check(trainer.model)
     dist.close()
-    return {"best_valid": best, "steps": step, "epochs": epoch, "seconds": time.perf_counter() - started}
+    p = trainer.progress
+    return {"best_valid": p.best_valid, "steps": p.step, "epochs": p.epoch, "seconds": trainer.seconds()}
 
 
 def main(argv=None) -> int:

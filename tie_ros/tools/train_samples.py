@@ -1,0 +1,117 @@
+"""Training samples and losses for tools.train: (episode, frame) pairs as model inputs
+and targets (with input noise and pushforward), the model's own steps for pushforward,
+the one-step loss of a batch and the validation rollouts' error."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from tie_ros.core.metrics import m3se
+from tie_ros.models import SceneInput, make_batch, normalise_target
+from tie_ros.sim.rollout import (KinematicGeometry, Simulator, history_length, rollout, scene_input,
+                                 state_from_episode)
+
+
+class FrameSampler:
+    """Builds model inputs and normalised targets for (episode, frame) pairs."""
+
+    def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float,
+                 pushforward_steps: int = 0, pushforward_share: float = 0.0):
+        self.episodes = [dataset.episode(n) for n in names]
+        self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
+                         for e in self.episodes]
+        self.boundary = bool(model_config.boundary_features)
+        self.index = [(i, t) for i, e in enumerate(self.episodes) for t in range(e.num_frames - 1)]
+        self.model_config = model_config
+        self.history = history_length(model_config)
+        self.radius = radius
+        self.noise_std = noise_std
+        self.pushforward_steps = pushforward_steps
+        self.pushforward_share = pushforward_share
+
+    def __len__(self):
+        return len(self.index)
+
+    def sample(self, k: int, rng: np.random.Generator | None, push=None) -> tuple[SceneInput, np.ndarray]:
+        """Input scene and true next velocities for sample k; with rng, input noise and
+        (given push(i, state, frame, steps) -> state) pushforward."""
+        i, t = self.index[k]
+        episode = self.episodes[i]
+        state = state_from_episode(episode, t, self.history)
+        if push is not None and rng is not None and self.pushforward_steps and t > 0 \
+                and rng.random() < self.pushforward_share:
+            steps = min(t, int(rng.integers(1, self.pushforward_steps + 1)))
+            pushed = push(i, state_from_episode(episode, t - steps, self.history), t - steps, steps)
+            if pushed.is_finite():   # an untrained model can blow up: keep the true state then
+                state = pushed
+        if rng is not None and self.noise_std > 0:
+            # Random walk over the velocity history whose last step has std noise_std (m/s);
+            # the position carries the walk's integrated offset, so the target below asks
+            # the model to steer back onto the true trajectory (GNS-style correction).
+            step_std = self.noise_std / math.sqrt(self.history)
+            walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
+            state.velocity_history = state.velocity_history + walk
+            state.positions = state.positions + walk.sum(axis=0) * episode.dt
+        scene = scene_input(self.geometry[i], state, episode.container_poses[t + 1], episode.gripper_poses[t + 1],
+                            episode.dt, self.radius, self.boundary)
+        next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
+        return scene, next_velocity
+
+
+def model_stats(dataset_stats: dict, dt: float) -> dict:
+    """The statistics the models normalise with. Datasets give accelerations in m/s^2;
+    the models' acceleration target is the velocity change over one frame (m/s), so
+    those statistics are scaled by dt (stored in this form in every checkpoint)."""
+    stats = {k: list(v) for k, v in dataset_stats.items()}
+    for key in ("acceleration_mean", "acceleration_std"):
+        stats[key] = [float(x) * dt for x in dataset_stats[key]]
+    return stats
+
+
+class Pusher:
+    """push(i, state, frame, steps): the model steps episode i's state from `frame` on,
+    without gradient (the fast inference path), with the episode's true poses."""
+
+    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, physics, device):
+        self.sims = [episode_simulator(model, model_config, stats, materials, e, physics, device)
+                     for e in sampler.episodes]
+        self.sampler = sampler
+
+    def __call__(self, i: int, state, frame: int, steps: int):
+        sim, episode = self.sims[i], self.sampler.episodes[i]
+        sim.set_rest_shapes(state)
+        span = slice(frame + 1, frame + steps + 1)
+        with torch.no_grad():
+            for state in sim.unroll(state, episode.container_poses[span], episode.gripper_poses[span]):
+                pass
+        return state
+
+
+def episode_simulator(model, model_config, stats, materials, episode, physics, device) -> Simulator:
+    return Simulator.create(model, model_config, stats, materials, episode.container_walls, episode.gripper_shapes,
+                            dt=episode.dt, spacing=episode.spacing, physics=physics, device=device)
+
+
+def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng, push=None):
+    """MSE of the normalised target over the dynamic particles of the concatenated scenes."""
+    scenes, next_velocities = zip(*(sampler.sample(int(k), rng, push) for k in indices))
+    batch = make_batch(list(scenes), model_config, stats, num_materials=num_materials).to(device)
+    next_velocity = torch.as_tensor(np.concatenate(next_velocities), dtype=torch.float32, device=device)
+    target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
+    prediction = model(batch)
+    return torch.mean((prediction - target) ** 2)
+
+
+def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, physics, steps, count) -> float:
+    """Mean position M3SE of rollouts from frame 0 of the first `count` episodes: one-step
+    loss alone picks models that drift, so checkpoints are also ranked by this."""
+    errors = []
+    device = str(next(model.parameters()).device)
+    for episode in sampler.episodes[:count]:
+        sim = episode_simulator(model, model_config, stats, materials, episode, physics, device)
+        positions, _ = rollout(sim, episode, steps=steps)
+        true = episode.positions[: len(positions)]
+        errors.append(m3se(np.nan_to_num(positions[1:], nan=1e3), true[1:], episode.particle_material))
+    return float(np.mean(errors)) if errors else math.nan
