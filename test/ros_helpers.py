@@ -260,12 +260,12 @@ class Probe:
 
 def save_test_checkpoint(path: Path, episode, seed: int = 0, **model_overrides) -> Path:
     """A real TIE+ model with random weights (outputs meaningless but real), saved with
-    checkpoint.save for the episode's materials and dt."""
+    as a Checkpoint for the episode's materials and dt."""
     import numpy as np
     import torch
 
-    from tie_ros.sim import checkpoint
     from tie_ros.models import ModelConfig, build_model
+    from tie_ros.sim.checkpoint import Checkpoint
 
     torch.manual_seed(seed)
     options = dict(radius=0.05, hidden=32, heads=4, blocks=2, ffn=64)
@@ -277,9 +277,9 @@ def save_test_checkpoint(path: Path, episode, seed: int = 0, **model_overrides) 
     stats = {"position_mean": pos.mean(0), "position_std": pos.std(0) + 1e-6,
              "velocity_mean": vel.mean(0), "velocity_std": vel.std(0) + 1e-6,
              "acceleration_mean": acc.mean(0) * 0, "acceleration_std": 0.1 * acc.std(0) + 1e-6}
-    return checkpoint.save(path, model=model, model_config=cfg, materials=episode.materials,
-                           domain=episode.domain, dt=episode.dt, radius=cfg.radius, spacing=episode.spacing,
-                           stats={k: list(map(float, v)) for k, v in stats.items()})
+    return Checkpoint.of_model(model, cfg, materials=episode.materials, domain=episode.domain, dt=episode.dt,
+                               radius=cfg.radius, spacing=episode.spacing,
+                               stats={k: list(map(float, v)) for k, v in stats.items()}).save(path)
 
 
 def small_scene(particles: int = 100, frames: int = 6):

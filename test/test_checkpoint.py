@@ -166,10 +166,6 @@ def test_the_one_factory_takes_the_options(scene, tmp_path):
     assert ckpt.simulator([], [], constraints="project").physics.constraints == "project"
     a, b = predictions(fp32, scene), predictions(bf16, scene)
     assert not np.array_equal(a, b) and np.abs(a - b).max() < 0.5 * scene.spacing
-    # the spelled-out wrapper is the same factory
-    np.testing.assert_array_equal(
-        predictions(checkpoint.simulator(ckpt, scene.container_walls, scene.gripper_shapes, precision="fp32"),
-                    scene), a)
 
 
 def test_save_is_atomic_and_load_keeps_the_one_line_errors(scene, tmp_path):
@@ -196,23 +192,3 @@ def test_export_leaves_out_what_only_resuming_needs(scene, tmp_path):
     assert shipped.training == {"epoch": 3, "step": 9, "best_rollout": 0.2}
     assert shipped.metrics == {"step": 9, "train_seconds": 42.0}
     assert shipped.model_config == cfg
-
-
-def test_dict_reads_for_callers_written_before_the_type(scene, tmp_path):
-    """ckpt["spacing"], ckpt.get(...), `in`: what the dict this module used to return
-    answered (callers outside this change still read it so)."""
-    cfg, model = tiny_model(scene)
-    torch.save(old_layout(cfg, model, scene, bf16=False, step=4), tmp_path / "d.pt")
-    ckpt = checkpoint.load(tmp_path / "d.pt")
-    assert isinstance(ckpt, Checkpoint)
-    assert ckpt["spacing"] == scene.spacing and ckpt["path"] == str(tmp_path / "d.pt")
-    assert ckpt["model_config"]["radius"] == cfg.radius and ckpt.get("step") == 4
-    assert ckpt.get("optimizer") is None and "optimizer" not in ckpt and "step" in ckpt and "stats" in ckpt
-    assert ckpt["materials"] == [{"name": m.name, "kind": m.kind} for m in scene.materials]
-    with pytest.raises(KeyError):
-        ckpt["nothing"]
-    assert checkpoint.physics(ckpt).constraints == "project" and checkpoint.physics(ckpt, "none").constraints == "none"
-    path = checkpoint.save(tmp_path / "s.pt", model=model, model_config=cfg, materials=scene.materials,
-                           domain=scene.domain, dt=scene.dt, radius=cfg.radius, spacing=scene.spacing,
-                           stats=scene_stats())
-    assert Checkpoint.load(path).model_config == cfg

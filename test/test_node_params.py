@@ -155,11 +155,11 @@ def test_diagnostics_summary_levels():
 
 def test_live_settings_are_applied_all_or_none(tmp_path):
     from ros_helpers import save_test_checkpoint, small_scene
-    from tie_ros.sim import checkpoint
+    from tie_ros.sim.checkpoint import Checkpoint
     from tie_ros.ros.node_params import apply_live_settings
     from tie_ros.runtime.twin_build import twin_from_episode
     scene = small_scene(particles=20)
-    twin = twin_from_episode(checkpoint.load(save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.04)), scene)
+    twin = twin_from_episode(Checkpoint.load(save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.04)), scene)
     bad = {**DEFAULTS, "observed_material": "oil", "input_timeout_s": 2.0, "tracking_gain": 0.5}
     assert apply_live_settings(bad, twin) == "observed_material 'oil' is not a material of the model (dough, water)"
     assert twin.input_timeout_s == 0.5 and twin.tracker.config.gain == 1.0     # nothing applied

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from ros_helpers import NodeProcess, Probe, base_params, save_test_checkpoint, scene_files_in, write_params
-from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.core.cloud import unpack_cloud
 from tie_ros.sim.tracking import Observation, Tracker, TrackingConfig
 from tie_ros.runtime.twin_build import twin_from_episode
@@ -141,14 +141,14 @@ def test_the_occluded_half_keeps_the_prediction(setup):
     before = len(probe.particles)
     play(probe)
     tracked = unpack_cloud(probe.particles[before])[0]
-    payload = checkpoint.load(ckpt)
-    twin = twin_from_episode(payload, episode, scene_name="s", model_name="m")
+    loaded = Checkpoint.load(ckpt)
+    twin = twin_from_episode(loaded, episode, scene_name="s", model_name="m")
     # the same twin seeing nothing near any particle (the correction's constraint pass still
     # runs, as in the node: frame 0 has particles inside the grippers)
     nothing = Observation(np.array([[0.0, 0.0, 0.5]]))
-    state, _ = Tracker(TrackingConfig(), payload["spacing"]).correct(twin.sim, twin.state, nothing)
+    state, _ = Tracker(TrackingConfig(), loaded.spacing).correct(twin.sim, twin.state, nothing)
     blind = twin.sim.step(state, state.container_pose, state.gripper_poses).positions
-    reach = SUPPORT_SPACINGS * payload["spacing"] + payload["model_config"]["radius"] + 0.02
+    reach = SUPPORT_SPACINGS * loaded.spacing + loaded.model_config.radius + 0.02
     far = pos[:, 0] > -0.05 + reach
     assert far.sum() >= 20
     np.testing.assert_allclose(tracked[far], blind[far], atol=1e-6)

@@ -14,7 +14,7 @@ from ros_helpers import plan_msg, save_test_checkpoint, small_scene
 from tie_ros.ros import ros_convert as rc
 from tie_ros.runtime.preview_service import PLAN_QUEUE_DEPTH, PreviewService
 from tie_ros.runtime.twin_build import twin_from_episode
-from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint
 
 DT = 1.0 / 60.0
 G0 = np.array([[0.05, 0, 0.1, 0, 0, 0, 1], [0.10, 0, 0.1, 0, 0, 0, 1]])
@@ -33,7 +33,7 @@ def scene_files(tmp_path_factory):
 @pytest.fixture
 def twin(scene_files):
     scene, ckpt, _bag = scene_files
-    twin = twin_from_episode(checkpoint.load(ckpt), scene, scene_name="synthetic", model_name="tiny")
+    twin = twin_from_episode(Checkpoint.load(ckpt), scene, scene_name="synthetic", model_name="tiny")
     twin.tick(1.0)
     return twin
 

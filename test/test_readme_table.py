@@ -10,8 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
+from tie_ros.core.episode import Material
+from tie_ros.models import ModelConfig, build_model
+from tie_ros.sim.checkpoint import Checkpoint
+from tie_ros.sim.rollout import PhysicsConfig
 from tie_ros.tools import readme_table
 from tie_ros.tools.physics_report import table
 
@@ -39,12 +42,14 @@ def repo(tmp_path):
     (tmp_path / "tie_ros" / "checkpoints").mkdir(parents=True)
     (tmp_path / "config" / "models").mkdir(parents=True)
     (tmp_path / "docs").mkdir()
-    model = {"kind": "tie", "attention": "tie", "abstract_particles": True, "hidden": 8, "heads": 2, "blocks": 1}
     (tmp_path / "config" / "models" / "tie_plus_mini.yaml").write_text("model:\n  hidden: 8\n  heads: 2\n")
-    torch.save({"model_config": model, "metrics": {"step": 300, "valid_rollout_m3se": 0.005},
-                "state_dict": {"w": torch.zeros(3, 4)}, "data_summary": {"particles": [490, 630]},
-                "physics": {"constraints": "project"}},
-               tmp_path / "tie_ros" / "checkpoints" / "fluid_shake_tie_plus.pt")
+    config = ModelConfig(kind="tie", attention="tie", abstract_particles=True, hidden=8, heads=2, blocks=1, ffn=8,
+                         radius=0.05)
+    water = [Material("water", "fluid")]
+    Checkpoint.of_model(build_model(config, ["water"]), config, materials=water, domain="FluidShake", dt=0.01,
+                        radius=0.05, spacing=0.025, stats={}, physics=PhysicsConfig(constraints="project"),
+                        metrics={"step": 300, "valid_rollout_m3se": 0.005}, data_summary={"particles": [490, 630]},
+                        ).save(tmp_path / "tie_ros" / "checkpoints" / "fluid_shake_tie_plus.pt")
     write(tmp_path / "docs" / "physics_ablation.json", {"fluid_shake": [
         physics_row("both", 0.006911362098994756, ms=9.636838000460557),
         physics_row("features (both run, constraints off)", 0.072, failed=20),   # same weights, constraints off
@@ -80,7 +85,8 @@ def test_the_row_of_the_shipped_checkpoint_printed_as_physics_report_prints_it(r
     assert c["outside / in gripper, max"] == "0 / 0"
     assert c["bundled bag M3SE, m²"] == "0.0055"               # as accuracy.py prints it
     assert c["particles (training episodes)"] == "490-630"
-    assert c["model"] == "TIE+ (`tie_plus_mini.yaml`, 12 parameters)"
+    parameters = Checkpoint.load(repo / "tie_ros" / "checkpoints" / "fluid_shake_tie_plus.pt").parameters
+    assert c["model"] == f"TIE+ (`tie_plus_mini.yaml`, {parameters:,} parameters)"
     assert c["test scores from"] == "`docs/physics_ablation.json`, row `both`, 20 episodes"
 
 

@@ -11,7 +11,7 @@ import yaml
 from conftest import episode_items, make_episode, write_raw_bag
 
 from tie_ros.data import bag2data
-from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.tools import evaluate
 from tie_ros.data.bags import BagError, ReadOptions, read_episode, typestore
 from tie_ros.core.cloud import make_cloud
@@ -280,7 +280,7 @@ def test_poses_convert_like_points():
 
 
 def test_checkpoint_compatibility_messages(tmp_path, capsys):
-    payload = checkpoint.load("box_bath_tie_plus")
+    payload = Checkpoint.load("box_bath_tie_plus")
     ep = make_episode(frames=3, particles=20, grippers=0, domain="BoxBath")
     ep.materials = [Material("material_0", "fluid"), Material("material_1", "fluid")]
     with pytest.raises(evaluate.EvaluationError) as info:

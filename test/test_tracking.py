@@ -1,5 +1,5 @@
 """Tracking observed clouds (tie_ros.sim.tracking): plain logic on a real Simulator (a
-random-weight TIE+ model through checkpoint.save/load) in a closed box."""
+random-weight TIE+ Checkpoint saved and loaded) in a closed box."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +10,7 @@ import torch
 
 from conftest import make_episode
 from ros_helpers import save_test_checkpoint
-from tie_ros.sim import checkpoint
+from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.core.episode import Material
 from tie_ros.tools.evaluate import main as evaluate_main
 from tie_ros.data.scenes.common import box_walls
@@ -47,7 +47,7 @@ def scene():
 @pytest.fixture(scope="module")
 def sim(scene, tmp_path_factory):
     path = save_test_checkpoint(tmp_path_factory.mktemp("ckpt") / "track.pt", scene, radius=0.045)
-    return checkpoint.simulator(checkpoint.load(path), scene.container_walls, scene.gripper_shapes)
+    return Checkpoint.load(path).simulator(scene.container_walls, scene.gripper_shapes)
 
 
 @pytest.fixture
@@ -178,7 +178,7 @@ def test_synthetic_camera_samples_hides_and_keeps_its_rate(scene):
 
 def test_twin_observe_validates_and_applies_at_the_next_tick(sim, scene, tmp_path):
     path = save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.045)
-    twin = twin_from_episode(checkpoint.load(path), scene, scene_name="s", model_name="m")
+    twin = twin_from_episode(Checkpoint.load(path), scene, scene_name="s", model_name="m")
     twin.tick(1.0)
     for bad, reason in [(np.full((5, 3), np.nan), "non_finite"), (np.zeros((0, 3)), "empty_cloud"),
                         (np.zeros((5, 2)), "bad_cloud")]:
@@ -203,7 +203,7 @@ def test_twin_observe_validates_and_applies_at_the_next_tick(sim, scene, tmp_pat
 
 def test_initial_state_from_a_dense_sensor_cloud_is_voxelised(scene, tmp_path):
     path = save_test_checkpoint(tmp_path / "t.pt", scene, radius=0.045)
-    twin = twin_from_episode(checkpoint.load(path), scene, scene_name="s", model_name="m")
+    twin = twin_from_episode(Checkpoint.load(path), scene, scene_name="s", model_name="m")
     rng = np.random.default_rng(0)
     cloud = rng.uniform([-0.1, -0.05, 0.02], [0.0, 0.05, 0.07], (4000, 3))   # 4 x 4 x 2 voxels of S
     twin.set_state(cloud, None, np.zeros(4000), stamp=2.0, voxelise=True)

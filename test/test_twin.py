@@ -1,4 +1,4 @@
-"""Twin: pure logic, no DDS.  A real (random-weight) TIE+ model through checkpoint.save/load."""
+"""Twin: pure logic, no DDS.  A real (random-weight) TIE+ model saved and loaded as a Checkpoint."""
 from __future__ import annotations
 
 import contextlib

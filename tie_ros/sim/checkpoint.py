@@ -246,27 +246,6 @@ class Checkpoint:
     def parameters(self) -> int:
         return sum(v.numel() for v in self.state_dict.values())
 
-    # ---- read access by the file's keys, for callers written against the dict this
-    # module used to return (payload["spacing"], payload.get("model_config")["radius"]):
-    # new code reads the attributes
-
-    def __getitem__(self, key: str):
-        if key == "path":
-            return self.path
-        payload = self.to_payload()
-        if key not in payload:
-            raise KeyError(key)
-        return payload[key]
-
-    def get(self, key: str, default=None):
-        try:
-            return self[key]
-        except KeyError:
-            return default
-
-    def __contains__(self, key: str) -> bool:
-        return key == "path" or key in STORED or key in self.training
-
     # ---- writing
 
     def to_payload(self) -> dict:
@@ -336,29 +315,6 @@ class Checkpoint:
         physics = self.physics_with(constraints)
         return Simulator.create(self.build_model(options), self.model_config, self.stats, self.materials, walls,
                                 grippers, dt=self.dt, spacing=self.spacing, physics=physics, device=options.device)
-
-
-def load(name_or_path: str | os.PathLike) -> Checkpoint:
-    """Checkpoint.load (the name callers used before the type existed)."""
-    return Checkpoint.load(name_or_path)
-
-
-def save(path: str | os.PathLike, *, model, model_config, **fields) -> Path:
-    """Checkpoint.of_model(model, model_config, **fields).save(path): kept for callers
-    outside tie_ros (test/ros_helpers.py) written before the type."""
-    return Checkpoint.of_model(model, model_config, **fields).save(path)
-
-
-def simulator(ckpt: Checkpoint, walls, grippers, device: str = "cpu", precision: str = "fp32",
-              constraints: str | None = None) -> "Simulator":
-    """ckpt.simulator with the options spelled out: kept for callers written before the
-    type (test/test_tracking.py)."""
-    return ckpt.simulator(walls, grippers, RuntimeOptions(device, precision), constraints)
-
-
-def physics(ckpt: Checkpoint, constraints: str | None = None) -> "PhysicsConfig":
-    """ckpt.physics_with(constraints): kept for callers written before the type."""
-    return ckpt.physics_with(constraints)
 
 
 def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:

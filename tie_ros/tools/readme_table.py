@@ -18,6 +18,7 @@ markdown.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import difflib
 import functools
 import json
@@ -26,6 +27,8 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from tie_ros.sim.checkpoint import Checkpoint
 
 REPO = Path(__file__).resolve().parents[2]
 DOMAINS = ("fluid_fall", "fluid_shake", "rice_grip", "box_bath")
@@ -68,21 +71,9 @@ def _written_at(path: Path, repo: Path, mtime: float) -> float:
     return mtime
 
 
-def read_checkpoint(path: Path) -> dict:
-    """What a checkpoint file stores (the file format, so no model is built)."""
-    import torch
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-def own_constraints(payload: dict) -> str:
-    from tie_ros.sim.rollout import PhysicsConfig
-    return (payload.get("physics") or {}).get("constraints") or PhysicsConfig().constraints
-
-
-def same_run(step, valid_rollout_m3se, payload: dict) -> bool:
-    metrics = payload.get("metrics") or {}
-    stored = metrics.get("step", payload.get("step", (payload.get("training") or {}).get("step")))
-    return step is not None and step == stored and valid_rollout_m3se == metrics.get("valid_rollout_m3se")
+def same_run(step, valid_rollout_m3se, ckpt: Checkpoint) -> bool:
+    stored = ckpt.metrics.get("step", ckpt.training.get("step"))
+    return step is not None and step == stored and valid_rollout_m3se == ckpt.metrics.get("valid_rollout_m3se")
 
 
 def row_constraints(row: dict, own: str) -> str:
@@ -103,12 +94,12 @@ def cells_of(lines: list[str]) -> dict:
     return dict(zip(*split))
 
 
-def physics_scores(path: Path, repo: Path, domain: str, payload: dict, own: str) -> list[Score]:
+def physics_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint, own: str) -> list[Score]:
     from tie_ros.tools.physics_report import table
     rows = json.loads(path.read_text()).get(domain, [])
     out = []
     for row in rows:
-        if same_run(row.get("steps"), row.get("valid_rollout_m3se"), payload) and row_constraints(row, own) == own:
+        if same_run(row.get("steps"), row.get("valid_rollout_m3se"), ckpt) and row_constraints(row, own) == own:
             cells = cells_of(table([row]))
             out.append(Score(os.path.relpath(path, repo), written_at(path, repo), row["model"], row["episodes"],
                              cells["M3SE mean (min-max)"], f"{cells['failed']} (strict {cells['strict failed']})",
@@ -116,13 +107,13 @@ def physics_scores(path: Path, repo: Path, domain: str, payload: dict, own: str)
     return out
 
 
-def report_scores(path: Path, repo: Path, domain: str, payload: dict) -> list[Score]:
+def report_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint) -> list[Score]:
     from tie_ros.tools.report_text import mean, sci
     data = json.loads(path.read_text())
     out = []
     for entry in data.get("checkpoints", []):
         facts = entry.get("budget_facts") or {}
-        if entry.get("domain") != domain or not same_run(facts.get("step"), facts.get("valid_rollout_m3se"), payload):
+        if entry.get("domain") != domain or not same_run(facts.get("step"), facts.get("valid_rollout_m3se"), ckpt):
             continue
         rows = [r for r in data.get("rows", []) if r.get("kind") == "test" and r.get("checkpoint") == entry["name"]]
         if rows:   # as report_markdown's table 1 prints them
@@ -136,14 +127,14 @@ def report_scores(path: Path, repo: Path, domain: str, payload: dict) -> list[Sc
     return out
 
 
-def scores_of(repo: Path, domain: str, payload: dict) -> list[Score]:
+def scores_of(repo: Path, domain: str, ckpt: Checkpoint) -> list[Score]:
     """Every source's scores of this checkpoint, newest first."""
-    own = own_constraints(payload)
+    own = ckpt.physics.constraints
     scores = []
     for path in sorted((repo / "docs").glob("physics_ablation*.json")):
-        scores += physics_scores(path, repo, domain, payload, own)
+        scores += physics_scores(path, repo, domain, ckpt, own)
     if (repo / "docs" / "results.json").is_file():
-        scores += report_scores(repo / "docs" / "results.json", repo, domain, payload)
+        scores += report_scores(repo / "docs" / "results.json", repo, domain, ckpt)
     return sorted(scores, key=lambda s: (s.written, s.source), reverse=True)
 
 
@@ -155,12 +146,12 @@ def bag_m3se(repo: Path, domain: str, checkpoint_path: Path) -> str:
     return NOT_SCORED if entry is None else f"{entry['full_m3se']:.3g}"   # as accuracy.py prints it
 
 
-def model_name(payload: dict, repo: Path) -> str:
+def model_name(ckpt: Checkpoint, repo: Path) -> str:
     """The config/models file the checkpoint's model config comes from, else its architecture."""
     import yaml
 
     from tie_ros.tools.report_checkpoints import FAMILIES, describe_arch
-    mc = payload.get("model_config") or {}
+    mc = dataclasses.asdict(ckpt.model_config)
     family = "gns" if mc.get("kind") == "gns" else (
         "tie_plus" if mc.get("attention") == "tie" and mc.get("abstract_particles") else mc.get("attention", "tie"))
     matches = []
@@ -169,13 +160,13 @@ def model_name(payload: dict, repo: Path) -> str:
         if model and all(mc.get(k) == v for k, v in model.items()):
             matches.append((len(model), path.name))
     where = f"`{max(matches)[1]}`" if matches else describe_arch(mc)
-    params = sum(v.numel() for v in payload["state_dict"].values())
+    params = ckpt.parameters
     return f"{FAMILIES.get(family, (family,))[0]} ({where}, {params:,} parameters)"
 
 
-def shipped(repo: Path) -> list[tuple[str, Path, dict]]:
+def shipped(repo: Path) -> list[tuple[str, Path, Checkpoint]]:
     paths = [(d, repo / "tie_ros" / "checkpoints" / f"{d}_tie_plus.pt") for d in DOMAINS]
-    return [(domain, path, read_checkpoint(path)) for domain, path in paths if path.is_file()]
+    return [(domain, path, Checkpoint.load(path)) for domain, path in paths if path.is_file()]
 
 
 def render_results(repo: Path = REPO) -> list[str]:
@@ -183,10 +174,10 @@ def render_results(repo: Path = REPO) -> list[str]:
              "| domain | model | particles (training episodes) | full-length test M3SE, m²: mean (min-max) "
              "| failed (strict) | outside / in gripper, max | ms/step | bundled bag M3SE, m² | test scores from |",
              "|---" * 9 + "|"]
-    for domain, path, payload in shipped(repo):
-        scores = scores_of(repo, domain, payload)
-        low, high = (payload.get("data_summary") or {}).get("particles", ["?", "?"])
-        cells = [TITLES[domain], model_name(payload, repo), str(low) if low == high else f"{low}-{high}"]
+    for domain, path, ckpt in shipped(repo):
+        scores = scores_of(repo, domain, ckpt)
+        low, high = ckpt.data_summary.get("particles", ["?", "?"])
+        cells = [TITLES[domain], model_name(ckpt, repo), str(low) if low == high else f"{low}-{high}"]
         if scores:
             s = scores[0]
             cells += [s.m3se, s.failed, s.leaks, s.ms, bag_m3se(repo, domain, path),
@@ -210,8 +201,8 @@ def render_history(repo: Path = REPO) -> list[str]:
     """Per domain, the shipped checkpoint beside the earlier ones that the same file scored."""
     from tie_ros.tools.physics_report import table
     lines = ["<!-- generated by `python -m tie_ros.tools.readme_table` from the files it names; do not edit -->"]
-    for domain, _, payload in shipped(repo):
-        for score in scores_of(repo, domain, payload):
+    for domain, _, ckpt in shipped(repo):
+        for score in scores_of(repo, domain, ckpt):
             if not score.row:   # a report row: no earlier checkpoints beside it
                 continue
             before = [r for r in json.loads((repo / score.source).read_text()).get(domain, [])
