@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 from . import simd
-from .numba_scalars import CACHE, fast_exp, max_degree
+from .numba_scalars import CACHE, edge_span, fast_exp, max_degree
 
 
 @njit(fastmath=True, inline="always", error_model="numpy")
@@ -47,8 +47,7 @@ def implicit_csr_backward(q, r, s, ms, ss, indptr, senders, normalise, eps, g, d
     acc_n = np.empty(d * H, np.float32)
     acc_t = np.empty(d * H, np.float32)
     for i in range(M):
-        lo, hi = indptr[i], indptr[i + 1]
-        n = hi - lo
+        lo, n = edge_span(indptr, i)
         if n == 0:
             continue
         io = i * d * H
@@ -140,15 +139,14 @@ def dot_csr_backward(q, k, v, indptr, senders, g, dq, dk, dv, lanes):
     M, d, H = q.shape
     c0 = np.float32(1.0 / math.sqrt(d))
     zero = np.float32(0.0)
+    acc = np.empty(d * H, np.float32)
     nmax = max_degree(indptr)
     lg = np.empty((H, nmax), np.float32)
     da = np.empty((H, nmax), np.float32)
     ea = np.empty((nmax, H), np.float32)
     el = np.empty((nmax, H), np.float32)
-    acc = np.empty(d * H, np.float32)
     for i in range(M):
-        lo, hi = indptr[i], indptr[i + 1]
-        n = hi - lo
+        lo, n = edge_span(indptr, i)
         if n == 0:
             continue
         io = i * d * H

@@ -46,7 +46,7 @@ if numba is not None:   # the kernels' modules need numba to import
     from .block_glue import (bias_relu, input_rows, kinematic_senders, qkv_split,  # noqa: F401 - called as kernels.X
                              residual_layernorm, rs_update)
     from .llvm_vectors import packing
-    from .numba_scalars import CACHE, max_degree, store, zero_row
+    from .numba_scalars import CACHE, edge_span, max_degree, store, zero_row
 
     @njit(fastmath=True, cache=CACHE, nogil=True, error_model="numpy")
     def _sender_stats(s, mean, sq, lanes, rows):
@@ -78,8 +78,7 @@ if numba is not None:   # the kernels' modules need numba to import
         mode = 2 if normalise else 1
         mean_scale = inv_d if normalise else np.float32(0.0)
         for i in range(rows[0], rows[1]):
-            lo, hi = indptr[i], indptr[i + 1]
-            n = hi - lo
+            lo, n = edge_span(indptr, i)
             if n == 0:
                 zero_row(out, i, H * d)
                 continue
@@ -106,8 +105,7 @@ if numba is not None:   # the kernels' modules need numba to import
         rec = np.zeros((8, H), np.float32)
         unused = np.empty((1, H), np.float32)
         for i in range(rows[0], rows[1]):
-            lo, hi = indptr[i], indptr[i + 1]
-            n = hi - lo
+            lo, n = edge_span(indptr, i)
             if n == 0:
                 zero_row(out, i, H * d)
                 continue

@@ -123,6 +123,12 @@ def max_degree(indptr):
 
 
 @njit(fastmath=True, inline="always", error_model="numpy")
+def edge_span(indptr, i):
+    """(first edge, edge count) of receiver i in a CSR graph."""
+    return indptr[i], indptr[i + 1] - indptr[i]
+
+
+@njit(fastmath=True, inline="always", error_model="numpy")
 def zero_row(out, i, width):
     for c in range(width):
         store(out, i, c, 0.0)

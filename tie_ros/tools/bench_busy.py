@@ -113,24 +113,45 @@ class _OneEpisode:
         return self._episode
 
 
+@dataclasses.dataclass
+class BagTraining:
+    """What a training step needs, from one bag's episode: the config's model with the
+    bag's radius, statistics from the bag alone, and a FrameSampler over its frames."""
+    episode: object
+    model_config: object
+    stats: dict
+    sampler: object
+
+    @classmethod
+    def from_files(cls, config: str, bag: str) -> "BagTraining":
+        # the training stack (torch) only when a training case runs: --help stays light
+        from tie_ros.core.configs import from_dict, read_mapping
+        from tie_ros.data.bags import read_episode
+        from tie_ros.data.dataset import EpisodeStats
+        from tie_ros.models import ModelConfig
+        from tie_ros.tools.train_samples import FrameSampler, model_stats
+        episode, _ = read_episode(bag)
+        model_config = from_dict(ModelConfig, read_mapping(config).get("model"), "model.")
+        radius = float(model_config.radius or episode.meta.get("radius") or 1.8 * episode.spacing)
+        model_config = dataclasses.replace(model_config, radius=radius)
+        counts = EpisodeStats()
+        counts.add(episode)
+        sampler = FrameSampler(_OneEpisode(episode), ["bag"], model_config, radius, model_config.input_noise)
+        return cls(episode, model_config, model_stats(counts.result(), episode.dt), sampler)
+
+    def model(self):
+        from tie_ros.models import build_model
+        return build_model(self.model_config, [m.name for m in self.episode.materials])
+
+
 def train_case(config: str, bag: str, steps: int):
     """-> a callable that runs `steps` training steps at batch 1 and returns the median ms/step."""
-    import torch
+    import torch   # see BagTraining
 
-    from tie_ros.data.bags import read_episode
-    from tie_ros.core.configs import from_dict, read_mapping
-    from tie_ros.data.dataset import EpisodeStats
-    from tie_ros.models import ModelConfig, build_model
-    from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
-    episode, _ = read_episode(bag)
-    model_config = from_dict(ModelConfig, read_mapping(config).get("model"), "model.")
-    radius = float(model_config.radius or episode.meta.get("radius") or 1.8 * episode.spacing)
-    model_config = dataclasses.replace(model_config, radius=radius)
-    counts = EpisodeStats()
-    counts.add(episode)
-    stats = model_stats(counts.result(), episode.dt)
-    sampler = FrameSampler(_OneEpisode(episode), ["bag"], model_config, radius, model_config.input_noise)
-    model = build_model(model_config, [m.name for m in episode.materials])
+    from tie_ros.tools.train_samples import batch_loss
+    data = BagTraining.from_files(config, bag)
+    episode, model_config, stats, sampler = data.episode, data.model_config, data.stats, data.sampler
+    model = data.model()
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
     rng = np.random.default_rng(0)
 

@@ -13,7 +13,6 @@ the last line names the best way to use all the cores.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import socket
@@ -34,31 +33,22 @@ def _free_port() -> int:
 
 def worker(args) -> None:
     """One process of a case: times the steps and prints {"samples", "seconds"} as JSON."""
+    # numpy, torch and the training stack only in the worker processes
     import numpy as np
     import torch
 
-    from tie_ros.core.configs import from_dict, read_mapping
-    from tie_ros.data.bags import read_episode
-    from tie_ros.data.dataset import EpisodeStats
-    from tie_ros.models import ModelConfig, build_model
-    from tie_ros.tools.bench_busy import _OneEpisode
-    from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
+    from tie_ros.tools.bench_busy import BagTraining
+    from tie_ros.tools.train_samples import batch_loss
 
     torch.set_num_threads(args.threads)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
         import torch.distributed as dist
         dist.init_process_group("gloo")
-    episode, _ = read_episode(args.bag)
-    model_config = from_dict(ModelConfig, read_mapping(args.config).get("model"), "model.")
-    radius = float(model_config.radius or episode.meta.get("radius") or 1.8 * episode.spacing)
-    model_config = dataclasses.replace(model_config, radius=radius)
-    counts = EpisodeStats()
-    counts.add(episode)
-    stats = model_stats(counts.result(), episode.dt)
-    sampler = FrameSampler(_OneEpisode(episode), ["bag"], model_config, radius, model_config.input_noise)
+    data = BagTraining.from_files(args.config, args.bag)
+    episode, model_config, stats, sampler = data.episode, data.model_config, data.stats, data.sampler
     torch.manual_seed(0)
-    model = build_model(model_config, [m.name for m in episode.materials])
+    model = data.model()
     trained = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
