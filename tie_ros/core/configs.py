@@ -3,6 +3,7 @@ are rejected with a message naming the key and the valid ones."""
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import typing
 from pathlib import Path
 
@@ -84,7 +85,6 @@ def _as(option, value):
 def describe(cls, prefix: str = "") -> list[str]:
     """One line per config key, `key = default  # comment`, nested sections flattened
     (`model.hidden`): what `train --help` lists."""
-    import inspect
     source = inspect.getsource(cls)
     notes = {}
     for line in source.splitlines():

@@ -45,6 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
+import tie_ros
+from tie_ros.data import dataset
+from tie_ros.data.bags import BagError, ReadOptions, TopicNames, find_bags, read_episode
+from tie_ros.data.scene_file import TEMPLATE, SceneError, load_scene_file
+
 EXIT_OK, EXIT_FAIL, EXIT_PARTIAL = 0, 1, 2
 
 
@@ -59,7 +64,6 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tie_ros.data.bags import TopicNames
     t = TopicNames()
     p = _Parser(prog="bag2data", description="Convert recorded bags (rosbag2 folders or .mcap files) into a "
                                              "tie_ros training dataset.",
@@ -151,7 +155,6 @@ class _Converter:
     first good bag fixed for the whole dataset (materials and dt)."""
 
     def __init__(self, args, work: Path, topics):
-        from tie_ros.data.bags import ReadOptions
         self.args, self.work, self.topics = args, work, topics
         self.options = ReadOptions(domain=args.domain, material_kind=args.material_kind or "fluid",
                                    spacing=args.spacing, scene=args.scene_parsed)
@@ -162,9 +165,7 @@ class _Converter:
 
     def add_all(self, bags: list, bad: list[str]) -> None:
         """Convert every bag; a bad one becomes a line in `bad`, never a traceback."""
-        from tqdm import tqdm
-
-        from tie_ros.data.bags import BagError
+        from tqdm import tqdm   # tqdm only while converting: bag2data --help stays fast
         bar = tqdm(bags, desc="bag2data", unit="bag", file=sys.stderr, disable=self.args.no_progress or not bags,
                    dynamic_ncols=True)
         for bag in bar:
@@ -182,15 +183,13 @@ class _Converter:
         bar.close()
 
     def add(self, bag: Path) -> None:
-        from tie_ros.data.bags import read_episode
-        from tie_ros.data.dataset import save_episode
         episode, report = read_episode(bag, topics=self.topics, options=self.options)
         self._check_scene_known(bag, report)
         self._check_matches_dataset(bag, episode)
         folder_split = self._folder_split(bag)
         name = episode_name(bag, self.taken)
         file = f"episodes/{name}.npz"
-        save_episode(episode, self.work / file)
+        dataset.save_episode(episode, self.work / file)
         self.entries[name] = {
             "file": file, "domain": episode.domain, "frames": episode.num_frames,
             "particles": episode.num_particles, "grippers": int(episode.gripper_poses.shape[1]),
@@ -201,7 +200,6 @@ class _Converter:
         self.frames_total += episode.num_frames
 
     def _check_scene_known(self, bag: Path, report) -> None:
-        from tie_ros.data.bags import BagError
         if report.scene_info == "absent" and self.args.material_kind is None:
             raise BagError(f"{bag}: no scene info, so material names, kinds and walls are unknown; write a "
                            f"scene file (bag2data --scene-template > scene.yaml) and pass --scene scene.yaml, "
@@ -210,7 +208,6 @@ class _Converter:
     def _check_matches_dataset(self, bag: Path, episode) -> None:
         """The first bag that gets this far sets the dataset's materials and dt (even if it
         fails a later check); every other one must match them."""
-        from tie_ros.data.bags import BagError
         if self.materials is None:
             self.materials, self.dt = _materials(episode), episode.dt
         elif _materials(episode) != self.materials:
@@ -221,7 +218,6 @@ class _Converter:
                            f"convert these bags into separate datasets")
 
     def _folder_split(self, bag: Path) -> str | None:
-        from tie_ros.data.bags import BagError
         if not self.args.split_by_folder:
             return None
         split = split_folder(bag)
@@ -234,11 +230,10 @@ class _Converter:
 def _assign_splits(args, entries: dict[str, dict]) -> dict[str, list[str]]:
     """{split: sorted episode names}, by folder or drawn with --seed; each entry's "split"
     is set to its own."""
-    from tie_ros.data.dataset import assign_splits
     if args.split_by_folder:
         splits_of = {name: entry["split"] for name, entry in entries.items()}
     else:
-        splits_of = assign_splits(list(entries), args.split, args.seed)
+        splits_of = dataset.assign_splits(list(entries), args.split, args.seed)
     for name, entry in entries.items():
         entry["split"] = splits_of[name]
     return {s: sorted(n for n, v in splits_of.items() if v == s) for s in ("train", "valid", "test")}
@@ -247,22 +242,19 @@ def _assign_splits(args, entries: dict[str, dict]) -> dict[str, list[str]]:
 def _train_stats(work: Path, entries: dict[str, dict], train: list[str]):
     """Normalisation statistics of the train split: a second pass over the written episodes
     (the first pass keeps one episode in memory at a time)."""
-    from tie_ros.data.dataset import EpisodeStats, load_episode
-    stats = EpisodeStats()
+    stats = dataset.EpisodeStats()
     for name in train:
-        stats.add(load_episode(work / entries[name]["file"]))
+        stats.add(dataset.load_episode(work / entries[name]["file"]))
     return stats
 
 
 def _dataset_meta(args, conv: _Converter, splits: dict[str, list[str]], stats) -> dict:
     """The contents of dataset.json."""
-    import tie_ros
-    from tie_ros.data.dataset import FORMAT, FORMAT_VERSION
     entries, topics = conv.entries, conv.topics
     spacings = [e["spacing"] for e in entries.values()]
     return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format": dataset.FORMAT,
+        "format_version": dataset.FORMAT_VERSION,
         "created_by": f"tie_ros {tie_ros.__version__} bag2data",
         "domains": sorted({e["domain"] for e in entries.values()}),
         "materials": conv.materials,
@@ -298,7 +290,6 @@ def _summary(args, conv: _Converter, splits: dict[str, list[str]], num_bad: int)
 
 def convert(args, work: Path) -> tuple[int, list[str], list[str]]:
     """Convert into `work`; returns (episodes written, bad lines, summary lines)."""
-    from tie_ros.data.bags import TopicNames, find_bags
     topics = TopicNames(gt=args.gt_topic, grippers=args.gripper_topic, container=args.container_topic,
                         clock=args.clock_topic, scene_info=args.scene_info_topic)
     bad: list[str] = []
@@ -327,7 +318,6 @@ def _check_args(args) -> str | None:
     if given:
         return (f"{', '.join(given)} describe bags without a scene; with --scene put them in {args.scene} "
                 f"(materials[].kind, spacing)")
-    from tie_ros.data.scene_file import SceneError, load_scene_file
     try:
         args.scene_parsed = load_scene_file(args.scene)
     except SceneError as err:
@@ -358,7 +348,6 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help (0)
         return int(exc.code or 0)
     if args.scene_template:
-        from tie_ros.data.scene_file import TEMPLATE
         _say(TEMPLATE.rstrip("\n"), sys.stdout)
         return EXIT_OK
     problem = _check_args(args)

@@ -4,6 +4,7 @@ be re-recorded on its own and comes out byte-identical."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,13 +31,12 @@ def parse_args(argv):
 
 def limit_threads(threads: int) -> None:
     """Set before the simulator's libraries load (environment), and on those already loaded."""
-    import os
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
     if "numba" not in sys.modules:
         os.environ["NUMBA_NUM_THREADS"] = str(threads)
     else:
-        import numba
+        numba = sys.modules["numba"]
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
@@ -48,6 +48,8 @@ def main(argv=None) -> int:
         print("record_scenes: --episodes and --threads must be >= 1 and --frames >= 2", file=sys.stderr)
         return 2
     limit_threads(args.threads)
+    # after limit_threads: these load numpy (and with it OpenBLAS), which read the thread
+    # variables once, when they load; record_scenes --help stays fast too
     from tie_ros.data import scenes
     from tie_ros.data.bags import BagError, write_episode_bag
     from tie_ros.core.configs import ConfigError

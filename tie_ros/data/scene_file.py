@@ -20,8 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from tie_ros.core.episode import MATERIAL_KINDS, BoxShape, Material
+from tie_ros.core.kinematics import quat_multiply, quat_to_matrix
 
 IDENTITY = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 KIND_HINT = "fluid (flows: water), plastic (deforms and stays deformed: dough, sand), rigid (moves as one body: a cube)"
@@ -204,7 +206,6 @@ def scene_from_text(text: str, where: str) -> Scene:
     try:
         data = json.loads(text)
     except ValueError:
-        import yaml
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as err:
@@ -456,7 +457,6 @@ def _list(value, where, key) -> list:
 
 def frame_rotation(up_axis: str) -> tuple[np.ndarray, np.ndarray]:
     """(3x3 matrix, quaternion) turning the data's axes into z-up ones; exact (a signed permutation)."""
-    from tie_ros.core.kinematics import quat_to_matrix
     q = np.asarray(UP_AXES[up_axis], dtype=np.float64)
     return np.round(quat_to_matrix(q)), q
 
@@ -464,7 +464,6 @@ def frame_rotation(up_axis: str) -> tuple[np.ndarray, np.ndarray]:
 def convert_poses(poses: np.ndarray, up_axis: str, scale: float) -> np.ndarray:
     """(..., 7) poses in the data frame -> world: position s R t, orientation q_R q q_R^-1.
     The conjugation keeps offsets of child boxes valid when they are converted the same way."""
-    from tie_ros.core.kinematics import quat_multiply
     rot, q = frame_rotation(up_axis)
     poses = np.asarray(poses, dtype=np.float64)
     out = np.empty_like(poses)

@@ -14,9 +14,12 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+import numpy as np
+
 from tie_ros.core.configs import ConfigError, from_dict, read_mapping
 from tie_ros.data.scenes.config import (CONFIG_CLASSES, DOMAINS, BoxBathConfig, FluidFallConfig, FluidShakeConfig, MPMMaterial,
                      RiceGripConfig, SceneConfig, SolverSettings)
+from tie_ros.data.scenes.common import run_setup
 
 __all__ = [
     "load_scene", "simulate", "scene_names", "config_dir", "SceneConfig", "FluidFallConfig", "FluidShakeConfig",
@@ -28,7 +31,7 @@ _MODULES = {"FluidFall": "fluid_fall", "FluidShake": "fluid_shake", "RiceGrip": 
 
 def _config_dirs() -> list[Path]:
     dirs = [Path(__file__).resolve().parents[3] / "config" / "scenes"]
-    try:
+    try:   # ament_index_python only inside a sourced ROS workspace
         from ament_index_python.packages import get_package_share_directory
 
         dirs.append(Path(get_package_share_directory("tie_ros")) / "config" / "scenes")
@@ -84,8 +87,5 @@ def simulate(cfg: SceneConfig, seed: int, num_frames: int | None = None, progres
     """Simulate one episode of `cfg` with randomisation from `seed`; returns an Episode."""
     if cfg.domain not in _MODULES:
         raise ConfigError(f"unknown domain {cfg.domain!r}; expected one of {', '.join(DOMAINS)}")
-    import numpy as np
-
-    from tie_ros.data.scenes.common import run_setup
     module = importlib.import_module(f".{_MODULES[cfg.domain]}", __name__)
     return run_setup(cfg, module.build(cfg, np.random.default_rng(int(seed))), int(seed), num_frames, progress)

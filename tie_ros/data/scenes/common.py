@@ -38,6 +38,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -70,11 +72,14 @@ def init_warp():
     global _WARP
     if _WARP is None:
         os.environ.setdefault("WARP_CACHE_PATH", str(cache_dir()))
+        # warp and newton (seconds to load) only when the teacher runs: importing the
+        # scenes stays cheap
         import warp as wp
 
         wp.config.log_level = wp.LOG_ERROR
         wp.config.quiet = True  # older warp spelling; harmless otherwise
         _quiet_init(wp)
+        # newton once warp is initialised (lazy too, as warp)
         import newton
         from newton.solvers import SolverImplicitMPM
 
@@ -86,9 +91,6 @@ def init_warp():
 def _quiet_init(wp) -> None:
     """wp.init() with the native library's stderr banner (e.g. "CUDA driver not
     found" on CPU-only machines) captured; re-emitted only if init fails."""
-    import sys
-    import tempfile
-
     try:
         sys.stderr.flush()
         saved = os.dup(2)
