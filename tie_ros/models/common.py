@@ -12,6 +12,8 @@ import math
 import torch
 from torch import nn
 
+from . import kernels
+
 
 def _version(t: torch.Tensor) -> int:
     try:
@@ -274,7 +276,6 @@ def graph_attention(kind: str, a, b, c, g: EllGraph, eps: float = 1e-5):
     """Dispatch over the ELL rows and the remaining (abstract) receivers; rows that
     receive nothing get 0. kind: 'tie' | 'implicit' | 'transformer'; (a, b, c) are
     (q, r, s) or (q, k, v), each (M, H, d)."""
-    from . import kernels
     if isinstance(g, kernels.CsrGraph):
         if torch.is_grad_enabled() and any(t.requires_grad for t in (a, b, c)):
             return kernels.attention_autograd(kind, a, b, c, g, eps)

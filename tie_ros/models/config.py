@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from tie_ros.core import configs
+
 KINDS = ("tie", "gns")
 ATTENTIONS = ("transformer", "implicit", "tie")
 TARGETS = ("velocity", "acceleration")
@@ -81,5 +83,4 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelConfig":
-        from tie_ros.core.configs import from_dict
-        return from_dict(cls, data)
+        return configs.from_dict(cls, data)

@@ -18,17 +18,14 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
-from tie_ros import __version__
+from tie_ros import __version__, models
 from tie_ros.core.configs import ConfigError, from_dict
 from tie_ros.core.episode import Material
-
-if TYPE_CHECKING:  # imported where used: node_params imports native_bf16 from here without the models
-    from tie_ros.models import ModelConfig
-    from tie_ros.sim.rollout import PhysicsConfig, Simulator
+from tie_ros.models import ModelConfig
+from tie_ros.sim.rollout import PhysicsConfig, Simulator
 
 FORMAT = "tie_ros.checkpoint"
 FORMAT_VERSION = 1
@@ -49,7 +46,7 @@ class CheckpointError(ValueError):
 
 def shipped_dirs() -> list[Path]:
     dirs = []
-    try:
+    try:   # ament_index_python only inside a sourced ROS workspace
         from ament_index_python.packages import get_package_share_directory
         dirs.append(Path(get_package_share_directory("tie_ros")) / "checkpoints")
     except Exception:  # not in a sourced ROS workspace: the source tree still works
@@ -137,11 +134,6 @@ class RuntimeOptions:
 
 # ---------------------------------------------------------------- the checkpoint
 
-def _default_physics() -> "PhysicsConfig":
-    from tie_ros.sim.rollout import PhysicsConfig
-    return PhysicsConfig()
-
-
 def _material(m) -> Material:
     return Material(name=m["name"], kind=m["kind"]) if isinstance(m, dict) else Material(name=m.name, kind=m.kind)
 
@@ -156,7 +148,7 @@ class Checkpoint:
     best_valid, best_rollout, train_seconds, trained_state_dict). `path`: the file it
     was loaded from ("" for one built in memory)."""
 
-    model_config: "ModelConfig"
+    model_config: ModelConfig
     materials: list[Material]
     stats: dict[str, list[float]]
     state_dict: dict[str, torch.Tensor]
@@ -164,7 +156,7 @@ class Checkpoint:
     radius: float
     spacing: float
     domain: str = ""
-    physics: "PhysicsConfig" = field(default_factory=_default_physics)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     train_config: dict | None = None
     data_summary: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
@@ -208,8 +200,6 @@ class Checkpoint:
     @classmethod
     def from_payload(cls, payload: dict, path: str = "") -> "Checkpoint":
         """The typed view of a file's dict (as torch.load returns it)."""
-        from tie_ros.models import ModelConfig
-        from tie_ros.sim.rollout import PhysicsConfig
         missing = [k for k in ("model_config", "state_dict", "materials", "stats", "dt", "radius", "spacing")
                    if k not in payload]
         if missing:
@@ -283,9 +273,8 @@ class Checkpoint:
     def build_model(self, options: RuntimeOptions | None = None) -> torch.nn.Module:
         """The model (eval mode, on options.device, GEMMs in options' precision) with
         these weights."""
-        from tie_ros.models import build_model
         options = options or RuntimeOptions()
-        model = build_model(self.model_config, self.material_names, bf16=options.bf16)
+        model = models.build_model(self.model_config, self.material_names, bf16=options.bf16)
         try:
             model.load_state_dict(self.state_dict)
         except RuntimeError as err:
@@ -296,7 +285,7 @@ class Checkpoint:
             raise CheckpointError(f"checkpoint {self.path} does not match its model config: {first}") from None
         return model.to(options.device).eval()
 
-    def physics_with(self, constraints: str | None = None) -> "PhysicsConfig":
+    def physics_with(self, constraints: str | None = None) -> PhysicsConfig:
         """The stored PhysicsConfig, with `constraints` ("none" | "project") overriding
         the stored choice when given."""
         if constraints is None:
@@ -307,10 +296,9 @@ class Checkpoint:
             raise CheckpointError(f"checkpoint {self.path}: {err}") from None
 
     def simulator(self, walls, grippers, options: RuntimeOptions | None = None,
-                  constraints: str | None = None) -> "Simulator":
+                  constraints: str | None = None) -> Simulator:
         """The one factory: a rollout.Simulator for a scene with these kinematic shapes
         (episode.BoxShape lists), the model built with `options`."""
-        from tie_ros.sim.rollout import Simulator
         options = options or RuntimeOptions()
         physics = self.physics_with(constraints)
         return Simulator.create(self.build_model(options), self.model_config, self.stats, self.materials, walls,

@@ -16,10 +16,12 @@ tangential one stays (the teacher's walls are frictionless for water).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from tie_ros.core.constraints import SceneConstraints
 from tie_ros.core.episode import BoxShape, Episode
@@ -127,7 +129,6 @@ def kinematic_near(geometry: KinematicGeometry, state: TwinState, container_next
     if csr is not None:
         kin_pos, kin_vel, receivers, senders = near_points(*csr, now, nxt, dt, len(particles))
         return kin_pos, kin_vel, (float(radius), receivers, senders)
-    from scipy.spatial import cKDTree
     distance, _ = cKDTree(state.positions).query(now, k=1, distance_upper_bound=radius)
     near = np.isfinite(distance)
     return now[near], (nxt[near] - now[near]) / dt, None
@@ -277,7 +278,6 @@ def rollout(sim: Simulator, episode: Episode, start: int = 0, steps: int | None 
 
 def timed_rollout(sim: Simulator, episode: Episode, steps: int | None = None, correct=None):
     """rollout() from frame 0 plus the wall seconds of every step -> (positions, velocities, seconds)."""
-    import time
     seconds: list[float] = []
     last = [time.perf_counter()]
 
