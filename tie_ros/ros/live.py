@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tie_ros.core.cloud import unpack_cloud
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -29,7 +31,7 @@ class LiveError(RuntimeError):
 def predictor_command() -> list[str]:
     """How to start lib/tie_ros/predictor: directly in a sourced workspace (found through the
     ament index, as `ros2 run` does), else through this checkout's install/setup.bash."""
-    try:
+    try:   # ament_index_python only inside a sourced ROS workspace
         from ament_index_python.packages import get_package_prefix
         exe = Path(get_package_prefix("tie_ros")) / "lib" / "tie_ros" / "predictor"
         if exe.is_file():
@@ -53,6 +55,7 @@ class LiveResult:
 
 
 def _pose(msg_cls, array):
+    # rclpy and the ROS messages only where ROS is talked to: evaluate imports this module without ROS
     from geometry_msgs.msg import Point, Quaternion
     return msg_cls(position=Point(x=float(array[0]), y=float(array[1]), z=float(array[2])),
                    orientation=Quaternion(x=float(array[3]), y=float(array[4]), z=float(array[5]), w=float(array[6])))
@@ -76,6 +79,7 @@ def replay_params(bag: str | Path, checkpoint: str, extra_params: dict | None = 
 def input_messages(episode, k: int, stamps=None) -> tuple:
     """(PoseArray of the grippers, PoseStamped of the container) of frame `k`, stamped
     with its time, in frame "world": what the replayer publishes for that frame."""
+    # ROS messages (ros_convert's too) only here: see _pose
     from geometry_msgs.msg import Pose, PoseArray, PoseStamped
     from std_msgs.msg import Header
 
@@ -99,7 +103,6 @@ def predictor_values(msg) -> dict:
 
 def cloud_arrays(clouds: list) -> tuple[np.ndarray, np.ndarray]:
     """(positions (T, N, 3), velocities (T, N, 3), zeros where a cloud has none) of PointCloud2s, float64."""
-    from tie_ros.core.cloud import unpack_cloud
     positions, velocities = [], []
     for msg in clouds:
         pos, vel, _material = unpack_cloud(msg)
@@ -113,6 +116,7 @@ class PredictorSession:
     Context) to talk to it. spin_until() raises LiveError if the process has died."""
 
     def __init__(self, params: dict, log_path: Path, name: str = "tie_ros_client"):
+        # rclpy only in a session: see _pose
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
@@ -145,7 +149,7 @@ class PredictorSession:
 
     def close(self) -> None:
         """SIGINT (as Ctrl-C), then kill if it does not exit within 15 s."""
-        import rclpy
+        import rclpy   # see __init__
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGINT)
             try:
@@ -159,15 +163,16 @@ class PredictorSession:
 
 def replay(bag: str | Path, checkpoint: str, steps: int | None = None, frame_timeout_s: float = 10.0,
            extra_params: dict | None = None, log_dir: Path | None = None) -> LiveResult:
+    # rclpy and the ROS messages (ros_convert's too) only in a replay: see _pose
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
 
-    from tie_ros.data.bags import read_episode
     from tie_ros.ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 
+    from tie_ros.data.bags import read_episode   # the bag reader too: see evaluate.load_sources
     episode, _ = read_episode(bag)
     last = episode.num_frames - 1 if steps is None else min(steps, episode.num_frames - 1)
     stamps = episode.stamps()

@@ -9,6 +9,8 @@ import threading
 import time
 from typing import Callable
 
+import torch
+
 from tie_ros.ros import node_params as params
 from tie_ros.runtime.preview_service import PreviewService
 from tie_ros.runtime.twin_inputs import InputRejected
@@ -240,5 +242,4 @@ class NodeCore:
 
 def apply_torch_threads(n: int) -> None:
     if n > 0:
-        import torch
         torch.set_num_threads(int(n))

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import torch
+
 from tie_ros.runtime.preview_service import PLAN_QUEUE_DEPTH  # noqa: F401 - the plan subscription's depth too
 from tie_ros.sim.tracking import TrackingConfig
 
@@ -32,6 +34,7 @@ README_BEGIN, README_END = "<!-- parameters:begin -->", "<!-- parameters:end -->
 
 def _bf16_supported(value: str) -> str | None:
     if value == "bf16":
+        # sim.checkpoint loads the models: only when bf16 is asked for (--help stays light)
         from tie_ros.sim.checkpoint import native_bf16
         if not native_bf16("cpu"):
             return "precision bf16 needs a CPU with AMX or AVX512-BF16 (this one has neither); use auto or fp32"
@@ -40,7 +43,6 @@ def _bf16_supported(value: str) -> str | None:
 
 def _cuda_available(value: str) -> str | None:
     if value == "cuda":
-        import torch
         if not torch.cuda.is_available():
             return "device cuda requested but torch.cuda.is_available() is False"
     return None
@@ -258,6 +260,7 @@ def apply_live_settings(p: dict, twin) -> str | None:
 def build(p: dict):
     """The Twin of parameters `p` (checkpoint, scene, device, precision, live settings);
     ValueError (CheckpointError, SceneError, a refused setting) says why not."""
+    # twin_build loads the models and the bag reader: when the node builds, not for --help
     from tie_ros.runtime.twin_build import build_twin
     twin = build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
                       max_particles=p["max_particles"])   # a larger scene is refused here

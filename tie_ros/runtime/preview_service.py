@@ -9,6 +9,7 @@ import queue
 import threading
 from typing import Callable
 
+from tie_ros.runtime.preview_worker import PreviewWorker
 from tie_ros.runtime.previews import run_preview
 from tie_ros.runtime.twin_inputs import InputRejected
 
@@ -90,7 +91,6 @@ class PreviewService:
         (previews stay on the preview thread), else None."""
         new, error = None, None
         if p["preview_worker"]:
-            from tie_ros.runtime.preview_worker import PreviewWorker
             try:
                 new = PreviewWorker(p["checkpoint"], p["scene"], p["device"], p["precision"], p["torch_threads"])
             except OSError as err:

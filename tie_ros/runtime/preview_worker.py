@@ -16,6 +16,7 @@ Protocol over a socket pair (multiprocessing.connection framing, pickled tuples)
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tie_ros
 from tie_ros.runtime.twin_inputs import WorkerError  # noqa: F401 (callers catch it as preview_worker.WorkerError)
 
 STEP_TIMEOUT_S = 30.0    # longest wait for one step's answer before giving the worker up
@@ -39,6 +41,8 @@ class PreviewWorker:
                  torch_threads: int = 1, *, options=None):
         """`options` (a checkpoint.RuntimeOptions: device, precision, threads) replaces
         device, precision and torch_threads when given."""
+        # sim.checkpoint loads torch and the models: this module stays light for the node
+        # (preview_service imports it) and for the child, which ignores SIGINT before they load
         from tie_ros.sim.checkpoint import RuntimeOptions
         options = options or RuntimeOptions(device=device, precision=precision, threads=int(torch_threads))
         parent, child = socket.socketpair()
@@ -47,7 +51,6 @@ class PreviewWorker:
         fd = child.fileno()
         # the child imports the very tie_ros this process runs (installed or source tree),
         # not whatever the working directory holds: -P, and that copy first on the path
-        import tie_ros
         root = str(Path(tie_ros.__file__).resolve().parent.parent)
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "")
                                                                     .split(os.pathsep) if p]))
@@ -149,6 +152,7 @@ class PreviewWorker:
 
 def _serve(conn: Connection, checkpoint: str, scene: str, options) -> None:
     options.apply_threads()
+    # the twin's modules (the models, the bag reader) only in the child (see PreviewWorker)
     from tie_ros.runtime.twin_build import build_twin
     try:
         began = time.perf_counter()
@@ -157,7 +161,6 @@ def _serve(conn: Connection, checkpoint: str, scene: str, options) -> None:
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
     sim = twin.sim
-    import tie_ros
     conn.send(("ready", {"model": twin.model_name, "build_s": round(time.perf_counter() - began, 2),
                          "tie_ros": str(Path(tie_ros.__file__).resolve())}))
     while True:
@@ -182,8 +185,8 @@ def _serve(conn: Connection, checkpoint: str, scene: str, options) -> None:
 
 
 def main(argv: list[str]) -> int:
-    import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a Ctrl-C reaches the whole group: the parent ends us
+    # torch and the models load only now, with SIGINT ignored (see PreviewWorker)
     from tie_ros.sim.checkpoint import RuntimeOptions
     fd, checkpoint, scene, options = argv   # options: RuntimeOptions.to_json()
     conn = Connection(int(fd))

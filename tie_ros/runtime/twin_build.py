@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tie_ros.data import scenes
+from tie_ros.data.bags import read_episode
 from tie_ros.runtime.twin import DEFAULT_MAX_PARTICLES, SceneError, Twin
+from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
 
 
 def episode_for_scene(scene: str):
@@ -18,7 +21,6 @@ def episode_for_scene(scene: str):
     candidates = [path] if looks_like_path else [d / scene for d in shipped_bag_dirs()]
     for c in candidates:
         if c.exists() and (c.is_dir() or c.suffix == ".mcap"):
-            from tie_ros.data.bags import read_episode
             try:
                 episode, _report = read_episode(c)
             except Exception as err:  # noqa: BLE001 - bag readers raise many types
@@ -26,7 +28,6 @@ def episode_for_scene(scene: str):
             return episode, str(c)
     if path.suffix in ("", ".yaml", ".yml"):
         try:
-            from tie_ros.data import scenes
             cfg = scenes.load_scene(scene)
         except Exception as err:  # noqa: BLE001
             raise SceneError(f"scene {scene!r} is neither a bag nor a scene config: {err}") from None
@@ -40,7 +41,7 @@ def episode_for_scene(scene: str):
 
 def shipped_bag_dirs() -> list[Path]:
     dirs = []
-    try:
+    try:   # ament_index_python only inside a sourced ROS workspace
         from ament_index_python.packages import get_package_share_directory
         dirs.append(Path(get_package_share_directory("tie_ros")) / "bags")
     except Exception:  # noqa: BLE001 - not in a sourced workspace
@@ -53,7 +54,6 @@ def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str 
     """Load a checkpoint (CheckpointError) and a scene (SceneError), check they match,
     and return the Twin at the scene's first frame. `options` (a
     checkpoint.RuntimeOptions) replaces device and precision when given."""
-    from tie_ros.sim.checkpoint import Checkpoint
     ckpt = Checkpoint.load(checkpoint)
     episode, label = episode_for_scene(scene)
     return twin_from_episode(ckpt, episode, device=device, precision=precision, options=options, scene_name=label,
@@ -64,7 +64,6 @@ def twin_from_episode(ckpt, episode, device: str = "cpu", scene_name: str = "", 
                       precision: str = "auto", *, options=None, **twin_options) -> Twin:
     """A Twin of a loaded checkpoint.Checkpoint at the episode's first frame (SceneError
     where the scene does not fit it)."""
-    from tie_ros.sim.checkpoint import RuntimeOptions
     known = ckpt.material_names
     missing = [m.name for m in episode.materials if m.name not in known]
     if missing:
