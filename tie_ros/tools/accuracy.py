@@ -18,6 +18,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from tie_ros.core import metrics
+from tie_ros.data.bags import read_episode
+from tie_ros.sim.checkpoint import SOURCE_DIR, Checkpoint, RuntimeOptions
+from tie_ros.sim.rollout import rollout
+from tie_ros.tools import evaluate, report_jobs
 
 DOMAINS = ("rice_grip", "fluid_shake", "box_bath", "fluid_fall")
 REPO = Path(__file__).resolve().parents[2]
@@ -25,14 +32,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 def measure(ckpt, episode, one_step_frames: int = 20) -> dict:
     """The numbers for one checkpoint (a checkpoint.Checkpoint) on one episode."""
-    from tie_ros.sim.checkpoint import RuntimeOptions
-    from tie_ros.tools import evaluate, report_jobs
-    from tie_ros.sim.rollout import rollout
     sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision="fp32"))
     one_step = report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=one_step_frames)
     with np.errstate(all="ignore"):
         positions, _ = rollout(sim, episode)
-    from tie_ros.core import metrics
     truth = episode.positions.astype(np.float64)
     leaks = evaluate.leaks(positions, episode)
     full = metrics.m3se(np.nan_to_num(positions[1:], nan=1e3), truth[1:], episode.particle_material)
@@ -42,9 +45,7 @@ def measure(ckpt, episode, one_step_frames: int = 20) -> dict:
 
 
 def shipped(domain: str):
-    from tie_ros.sim import checkpoint
-    from tie_ros.data.bags import read_episode
-    ckpt = checkpoint.Checkpoint.load(checkpoint.SOURCE_DIR / f"{domain}_tie_plus.pt")
+    ckpt = Checkpoint.load(SOURCE_DIR / f"{domain}_tie_plus.pt")
     episode, _ = read_episode(REPO / "bags" / domain)
     return ckpt, episode
 
@@ -55,7 +56,6 @@ def main(argv=None) -> int:
                         help="JSON to write (the .md table goes beside it)")
     parser.add_argument("--domains", default=",".join(DOMAINS))
     args = parser.parse_args(argv)
-    import torch
     torch.set_num_threads(1)
     out = {}
     for domain in args.domains.split(","):

@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def rollout_step_ms(sim, episode) -> list[float]:
+    # torch and the models (rollout, checkpoint) only when measuring: `benchmark constraints --help` stays fast
     from tie_ros.sim.rollout import rollout
     times, last = [], [time.perf_counter()]
 
@@ -44,8 +45,9 @@ def stage_us(fn, repeats: int = 200) -> float:
 
 
 def measure(domain: str, repeats: int, precision: str) -> dict:
-    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
+    # see rollout_step_ms
     from tie_ros.data.bags import read_episode
+    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
     ckpt = Checkpoint.load(f"{domain}_tie_plus")
     episode, _ = read_episode(REPO / "bags" / domain)
     sims = {c: ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision),
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
     parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
-    import torch
+    import torch   # after parsing: see rollout_step_ms
     torch.set_num_threads(args.threads)
     print(f"model step with constraints none vs project, shipped checkpoints on the bundled bags, "
           f"{args.precision}, {args.threads} thread(s), {args.repeats} passes over every true state, interleaved call by call")

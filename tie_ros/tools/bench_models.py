@@ -16,6 +16,9 @@ import argparse
 import gc
 import resource
 import statistics
+import subprocess
+import sys
+import threading
 import time
 
 import numpy as np
@@ -78,7 +81,6 @@ def _peak_child(name: str, n: int, radius: float, threads: int) -> None:
     torch.manual_seed(0)
     model = build_model(cfg, MATERIALS, bf16=name.endswith(" bf16")).eval()
     bb = make_batch([boxbath_scene(n)], cfg, STATS, len(MATERIALS))
-    import threading
 
     def rss() -> int:
         with open("/proc/self/statm") as f:
@@ -172,8 +174,6 @@ def main(argv=None):
     if "dense" in times:
         print(f"dense reference / TIE+ fp32 = {times['dense'] / times[t, False]:.1f}x")
     # memory scaling: one fresh process per cell; RSS sampled every 0.5 ms during one forward
-    import subprocess
-    import sys
     sizes = [int(x) for x in args.memory_sizes.split(",") if x]
     print(f"\n{'peak RSS above pre-forward level (MiB)':44s}" + "".join(f"{n:>10d}" for n in sizes))
     for name in ("TIE+ (D)", "TIE+ (D) bf16", "GNS-4-128"):

@@ -23,11 +23,23 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Pose, PoseArray, Transform
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header, String
+from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+
+from tie_ros.core.episode import Episode
+from tie_ros.data.bags import read_episode, write_episode_bag
+from tie_ros.ros.live import PredictorSession, _pose
+from tie_ros.ros.ros_convert import seconds_to_stamp, stamp_to_seconds
+from tie_ros.runtime.twin_build import build_twin, episode_for_scene
 
 
 def block_episode(template, n: int):
     """`template` (an Episode) with its dough replaced by a block of about n particles."""
-    from tie_ros.core.episode import Episode
     s = template.spacing
     p0 = template.positions[0]
     side = max(2, round((n / 2) ** (1 / 3)))
@@ -48,7 +60,6 @@ def block_episode(template, n: int):
 def alone_rollout(bag: Path, checkpoint: str, precision: str = "auto"):
     """(simulator, start state) of the bag's scene, built in this process as the node
     builds its own: what rollout_alone_ms times."""
-    from tie_ros.runtime.twin_build import build_twin
     twin = build_twin(checkpoint, str(bag), precision=precision)
     return twin.sim, twin.state
 
@@ -57,7 +68,6 @@ def rollout_alone_ms(sim, start, steps: int, threads: int = 1, repeats: int = 1)
     """The preview's work with no node around, `repeats` times: `steps` model steps from
     `start`, grippers held at their first poses, in this process (the node's torch
     threads), after a warm-up."""
-    import torch
     before = torch.get_num_threads()
     if threads > 0:
         torch.set_num_threads(threads)
@@ -84,15 +94,6 @@ class _NodeProbe:
     publishers the node listens to."""
 
     def __init__(self, session):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseArray
-        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-        from sensor_msgs.msg import PointCloud2
-        from std_msgs.msg import String
-        from trajectory_msgs.msg import MultiDOFJointTrajectory
-
-        from tie_ros.ros.ros_convert import stamp_to_seconds
-
         self.session = session
         self.node = node = session.node
         self.clouds: list[tuple[float, float]] = []     # (arrival wall time, cloud stamp)
@@ -121,11 +122,6 @@ class _NodeProbe:
     def stream_poses(self, base: np.ndarray, period: float, seconds: float):
         """Publish gripper poses (`base` swaying in x) every `period` s for `seconds` s.
         Returns (clouds received meanwhile, pose -> cloud latencies in s)."""
-        from geometry_msgs.msg import Pose, PoseArray
-        from std_msgs.msg import Header
-
-        from tie_ros.ros.live import _pose
-
         sent = []
         start = time.perf_counter()
         k = 0
@@ -145,9 +141,6 @@ class _NodeProbe:
         """Send `previews` plans holding the grippers at `base` for `steps` steps, each after
         the last one's answer. Returns (the node's results, round trips in ms); stops at
         the first plan unanswered within 300 s."""
-        from std_msgs.msg import Header
-        from trajectory_msgs.msg import MultiDOFJointTrajectory
-
         points = _hold_plan(base, dt, steps)
         results, round_trips = [], []
         for _ in range(previews):
@@ -175,11 +168,6 @@ def _latencies(sent: list[tuple[float, float]], clouds: list[tuple[float, float]
 
 def _hold_plan(base: np.ndarray, dt: float, steps: int) -> list:
     """`steps` MultiDOFJointTrajectory points dt apart, every gripper held at its `base` pose."""
-    from geometry_msgs.msg import Transform
-    from trajectory_msgs.msg import MultiDOFJointTrajectoryPoint
-
-    from tie_ros.ros.ros_convert import seconds_to_stamp
-
     points = [MultiDOFJointTrajectoryPoint(
         transforms=[Transform() for _ in base], time_from_start=seconds_to_stamp((i + 1) * dt))
         for i in range(steps)]
@@ -198,9 +186,6 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
             params: dict | None = None, previews: int = 3) -> dict:
     """One row of the benchmark: stream poses to a predictor node on `bag`, then send it
     `previews` plans; the same rollout alone in this process before and after."""
-    from tie_ros.data.bags import read_episode
-    from tie_ros.ros.live import PredictorSession
-
     params = params or {}
     episode, _ = read_episode(bag)
     sim, start_state = alone_rollout(bag, checkpoint, params.get("precision", "auto"))
@@ -239,8 +224,6 @@ def measure(bag: Path, checkpoint: str, seconds: float, preview_steps: int, log:
 def run(sizes=(250, 1000, 4000), checkpoint: str = "rice_grip_tie_plus", template_bag: str = "rice_grip",
         seconds: float = 4.0, preview_steps: int = 100, params: dict | None = None,
         previews: int = 3) -> list[dict]:
-    from tie_ros.data.bags import write_episode_bag
-    from tie_ros.runtime.twin_build import episode_for_scene
     template, _ = episode_for_scene(template_bag)
     folder = Path(tempfile.mkdtemp(prefix="tie_ros_bench_node_"))
     rows = []

@@ -16,10 +16,11 @@ import numpy as np
 
 
 def measure(checkpoint_name: str, bag: str, precision: str) -> dict:
-    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
+    # torch and the models only when measuring: `benchmark precision --help` stays fast
     from tie_ros.core.metrics import m3se
-    from tie_ros.sim.rollout import rollout, timed_rollout
     from tie_ros.runtime.twin_build import episode_for_scene
+    from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
+    from tie_ros.sim.rollout import rollout, timed_rollout
     ckpt = Checkpoint.load(checkpoint_name)
     episode, _ = episode_for_scene(bag)
     sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(precision=precision))
@@ -37,7 +38,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--domains", default="rice_grip,fluid_shake,box_bath,fluid_fall")
     args = ap.parse_args(argv)
+    # after parsing: see measure
     import torch
+
     from tie_ros.sim.checkpoint import native_bf16
     torch.set_num_threads(args.threads)
     lines = [f"Shipped TIE+ checkpoints on their shipped bags, full rollouts, {args.threads} torch thread(s); "

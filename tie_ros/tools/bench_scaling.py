@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import datetime
 import gc
+import json
 import resource
 import statistics
 import sys
@@ -38,8 +40,9 @@ from pathlib import Path
 
 import torch
 
-from tie_ros.tools.bench_models import MATERIALS, S, STATS, boxbath_scene
 from tie_ros.models import ModelConfig, build_model, count_parameters, make_batch
+from tie_ros.tools import charts
+from tie_ros.tools.bench_models import MATERIALS, S, STATS, boxbath_scene
 
 MEASURES = ("inference ms/step", "training ms/iter, batch 1", "training ms/iter, batch 4")
 DENSE = "TIE+ dense N x N (reference)"
@@ -204,8 +207,6 @@ def run(sizes: list[int], out: Path | None, repeats: int = 3, time_limit: float 
 def write(out: Path, rows: list[dict], meta: dict) -> tuple[Path, Path]:
     """<out>/cost_vs_interactions.csv (every cell), .png (charts.cost_vs_interactions) and
     .json (how the run was made: command, date, threads, limits)."""
-    import json
-    from tie_ros.tools import charts
     out.mkdir(parents=True, exist_ok=True)
     (out / "cost_vs_interactions.json").write_text(json.dumps(meta, indent=1))
     csv_path = out / "cost_vs_interactions.csv"
@@ -235,7 +236,6 @@ def main(argv=None) -> int:
     started = time.perf_counter()
     print(f"cost vs interactions: sizes {sizes}, {args.threads} thread(s), limits {args.time_limit:g} s/call, "
           f"{args.memory_limit_gb:g} GiB; torch {torch.__version__}")
-    import datetime
     meta = {"command": "benchmark scaling " + " ".join(argv if argv is not None else sys.argv[1:]),
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "threads": args.threads, "time_limit": args.time_limit, "memory_limit_gb": args.memory_limit_gb,

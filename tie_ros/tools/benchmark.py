@@ -33,6 +33,8 @@ Timings depend on the machine and its load: compare numbers from one run only.
 from __future__ import annotations
 
 import argparse
+import importlib
+import subprocess
 import sys
 
 
@@ -85,18 +87,17 @@ def main(argv=None) -> int:
                            "timer wake-ups otherwise take milliseconds and dominate latency and rate")
     args, rest = parser.parse_known_args(argv)
     if args.what in SUBTOOLS:   # each parses its own options
-        import importlib
         return importlib.import_module(f"tie_ros.tools.{SUBTOOLS[args.what]}").main([a for a in rest if a != "--"]) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     if args.previews < 1:
         parser.error(f"--previews must be at least 1 (got {args.previews})")
+    # bench_node loads torch, the models and rclpy: benchmark --help stays fast (the subtools load on dispatch too)
     from tie_ros.tools import bench_node
     print(f"predictor node, checkpoint {args.checkpoint}, {args.seconds:.0f} s of 60 Hz poses per size, "
           f"precision {args.precision}, {args.threads} torch thread(s):")
     spinner = None
     if args.keep_awake:
-        import subprocess
         spinner = subprocess.Popen([sys.executable, "-c", KEEP_AWAKE])
         print("keep-awake: a SCHED_IDLE busy loop runs during the measurement")
     try:

@@ -7,10 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from tie_ros.core.constraints import SceneConstraints
+
 os.environ.setdefault("MPLCONFIGDIR", str(Path(__file__).resolve().parents[2] / ".cache" / "matplotlib"))
 
 
 def _plt():
+    # matplotlib (about a second to import) only when a chart is drawn, Agg chosen before pyplot loads
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -40,7 +43,6 @@ VIEWS = (("side", 0, 2, "x (m)", "z (m)"), ("top", 0, 1, "x (m)", "y (m)"))
 
 def _box_outlines(episode, t: int) -> list[np.ndarray]:
     """World corners (8, 3) of every wall and gripper box of `episode` at frame `t`."""
-    from tie_ros.core.constraints import SceneConstraints
     solids = SceneConstraints(episode.container_walls, episode.gripper_shapes, 0.0)
     boxes = solids.solids(episode.container_poses[t], episode.gripper_poses[t])
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
@@ -51,6 +53,7 @@ def _draw_boxes(ax, corners: list[np.ndarray], i: int, j: int, n_walls: int) -> 
     """Each box's outline in the (i, j) view; walls seen face-on (thinnest along the axis
     the view hides: the front and back walls in a side view) are left out, they would
     cover the inside."""
+    # matplotlib and scipy only when drawing (see _plt)
     from matplotlib.patches import Polygon
     from scipy.spatial import ConvexHull
     hidden = ({0, 1, 2} - {i, j}).pop()
@@ -122,7 +125,7 @@ def animation(path: Path, true: np.ndarray, pred: np.ndarray, material: np.ndarr
               title: str = "") -> Path:
     """GIF of truth and prediction side by side."""
     plt = _plt()
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.animation import FuncAnimation, PillowWriter   # see _plt
     lower, upper = _extent(true, pred)
     fig = plt.figure(figsize=(7, 3.6))
     axes = [fig.add_subplot(1, 2, i + 1, projection="3d") for i in range(2)]
@@ -209,7 +212,7 @@ def speed_vs_accuracy(path: Path, rows: list[dict], title: str) -> Path:
                     xytext=(5, 3))
     ax.set_xscale("log")
     ax.set_yscale("log")
-    from matplotlib.ticker import NullFormatter
+    from matplotlib.ticker import NullFormatter   # see _plt
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("inference ms/step (this CPU)")
     ax.set_ylabel("rollout position M3SE (m²)")

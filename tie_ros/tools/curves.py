@@ -14,6 +14,10 @@ import csv
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from tie_ros.sim.checkpoint import Checkpoint
+
 
 def read_log(run: Path) -> dict:
     rows = list(csv.DictReader((run / "train_log.csv").open()))
@@ -24,7 +28,6 @@ def read_log(run: Path) -> dict:
 
 
 def batch_size(run: Path) -> int:
-    from tie_ros.sim.checkpoint import Checkpoint
     for name in ("last.pt", "best.pt"):
         if (run / name).is_file():
             return int((Checkpoint.load(run / name).train_config or {}).get("batch_size") or 4)
@@ -32,10 +35,10 @@ def batch_size(run: Path) -> int:
 
 
 def plot(runs: list[Path], out: Path, title: str) -> None:
+    # matplotlib only when drawing, Agg chosen before pyplot loads (as charts._plt)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for k, run in enumerate(runs):
         log, colour = read_log(run), f"C{k % 10}"

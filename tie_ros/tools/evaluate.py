@@ -17,13 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from tie_ros.core import metrics
 from tie_ros.sim import checkpoint
 from tie_ros.tools import charts
 from tie_ros.core.constraints import SceneConstraints, container_inside
 from tie_ros.core.episode import Episode
-from tie_ros.ros.live import LiveError
+from tie_ros.data.dataset import load_dataset
+from tie_ros.ros.live import LiveError, replay
 from tie_ros.sim.rollout import timed_rollout
 from tie_ros.sim.tracking import ObserveOptions, SyntheticCamera, TrackedSteps, Tracker, TrackingConfig
 
@@ -41,12 +44,13 @@ class EpisodeSource:
 
 def load_sources(inputs: list[str], split: str) -> tuple[list[EpisodeSource], list[str]]:
     """Episodes from bags (folders, .mcap files, folders of bags) or dataset folders."""
+    # the bag reader (rosbags with lz4, zstd, ruamel.yaml, apsw: ~0.2 s) only when sources
+    # are read, as before: evaluate --help does not pay for it
     from tie_ros.data.bags import BagError, find_bags, read_episode
     sources, problems = [], []
     for item in inputs:
         path = Path(item)
         if (path / "dataset.json").is_file():
-            from tie_ros.data.dataset import load_dataset
             dataset = load_dataset(path)
             names = dataset.split(split)
             if not names:
@@ -256,7 +260,6 @@ def evaluate_offline(ckpt: checkpoint.Checkpoint, source: EpisodeSource, steps: 
 def evaluate_live(ckpt: checkpoint.Checkpoint, source: EpisodeSource, steps: int | None, device: str = "cpu",
                   precision: str = "fp32", constraints: str | None = None):
     """Replay the bag into a running predictor node over ROS 2 topics and score what it published."""
-    from tie_ros.ros.live import replay
     if source.bag is None:
         raise EvaluationError(f"{source.name}: live mode replays bags, not dataset episodes")
     if constraints is not None:
@@ -336,6 +339,7 @@ def write_outputs(out: Path, rows: list[dict]) -> None:
 
 
 def plot_error_curves(path: Path, rows: list[dict]) -> None:
+    # matplotlib only when drawing, Agg chosen before pyplot loads (as charts._plt)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -404,7 +408,6 @@ def run_models(args, ckpts, sources, variants):
     rows, pictures = [], {}
     names = model_names([c.path for c in ckpts])
     runs = [(ckpt, name + suffix, variant) for ckpt, name in zip(ckpts, names) for suffix, variant in variants]
-    from tqdm import tqdm
     for ckpt, model_name, variant in runs:
         parameters = ckpt.parameters
         for index, source in enumerate(tqdm(sources, desc=model_name, unit="episode", file=sys.stderr)):
@@ -449,7 +452,6 @@ def main(argv=None) -> int:
         parser.error("--observe rolls out in-process; it does not combine with --live")
     observe = ObserveOptions(args.observe_rate, args.observe_fraction, args.observe_noise, not args.no_occlusion)
     variants = [("", None)] + ([("+tracking", observe)] if args.observe else [])
-    import torch
     if args.threads:
         torch.set_num_threads(args.threads)
     try:

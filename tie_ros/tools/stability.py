@@ -43,8 +43,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from tie_ros.core import metrics
 from tie_ros.core.episode import Episode
+from tie_ros.data import scenes
+from tie_ros.data.bags import read_episode, write_episode_bag
+from tie_ros.runtime import twin, twin_inputs
+from tie_ros.sim.checkpoint import Checkpoint, RuntimeOptions
+from tie_ros.tools import evaluate
 
 REPO = Path(__file__).resolve().parents[2]
 CACHE = REPO / "data" / "stability"
@@ -139,7 +146,6 @@ def _poses_seen(stamps: np.ndarray, poses: np.ndarray, kept: np.ndarray, policy:
         return out
     if policy != "node":
         raise ValueError(f"unknown drop policy {policy!r} (hold | node)")
-    from tie_ros.runtime import twin, twin_inputs
     track = twin_inputs.PoseTrack("input")
     timeout, extrapolation = twin.DEFAULT_INPUT_TIMEOUT_S, twin_inputs.DEFAULT_MAX_EXTRAPOLATION_S
     single = out.ndim == 2   # (T, 7) container vs (T, G, 7) grippers
@@ -193,8 +199,6 @@ def teacher_episode(scene: str, overrides: dict | None, seed: int, frames: int |
                     cache: Path = CACHE, progress=None) -> tuple[Episode, str]:
     """A teacher run, cached as a bag under cache/<scene>_<tag>_<seed>/; returns the episode
     and the bag path. The cache is reused only for the same scene, overrides, seed, frames."""
-    from tie_ros.data import scenes
-    from tie_ros.data.bags import read_episode, write_episode_bag
     cfg = scenes.load_scene(scene, overrides)
     frames = int(frames or cfg.num_frames)
     key = {"scene": scene, "overrides": overrides or {}, "seed": int(seed), "frames": frames}
@@ -227,8 +231,6 @@ def build_cases(domain: str, cases=CASES, bag: Episode | None = None, bag_path: 
                 long_factor: int = 3, log=None) -> list[Case]:
     """The cases that apply to `domain` (base scene name). `bag` is the episode that the
     input-perturbation cases perturb (default: the shipped bag of the domain)."""
-    from tie_ros.data import scenes
-    from tie_ros.data.bags import read_episode
     say = log or (lambda _m: None)
     out: list[Case] = []
     if bag is None and ("pose_noise" in cases or "dropped_inputs" in cases):
@@ -324,8 +326,6 @@ def judge(pred_p: np.ndarray, pred_v: np.ndarray, episode: Episode, spacing: flo
     """The suite's rule for a result: evaluate.score's metrics plus error, time to failure
     and finiteness in one place. `position_m3se` is NaN for a non-finite rollout; then
     `m3se_finite_frames` is the error over the frames before the first non-finite one."""
-    from tie_ros.core import metrics
-    from tie_ros.tools import evaluate
     result = evaluate.score(pred_p, pred_v, episode, list(step_seconds), spacing)
     finite_frames = np.isfinite(pred_p).all(axis=(1, 2))
     upto = int(np.argmin(finite_frames)) if not finite_frames.all() else len(pred_p)
@@ -341,8 +341,6 @@ def judge(pred_p: np.ndarray, pred_v: np.ndarray, episode: Episode, spacing: flo
 def run_case(ckpt, case: Case, steps: int | None = None, device: str = "cpu") -> tuple[dict, np.ndarray]:
     """Roll the checkpoint (a checkpoint.Checkpoint) out on the case and judge it; returns
     the row and predictions."""
-    from tie_ros.sim.checkpoint import RuntimeOptions
-    from tie_ros.tools import evaluate
     episode = case.episode
     evaluate.check_compatible(ckpt, episode, case.label)
     sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, RuntimeOptions(device=device))
@@ -370,8 +368,6 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     parser.add_argument("--steps", type=int, default=None, help="limit every rollout to this many steps")
     args = parser.parse_args(argv)
-    import torch
-    from tie_ros.sim.checkpoint import Checkpoint
     torch.set_num_threads(1)
     unknown = set(args.cases.split(",")) - set(CASES)
     if unknown:

@@ -28,8 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
 
-from tie_ros.core.configs import ConfigError, from_dict, parse_overrides, read_mapping
+from tie_ros.core.configs import ConfigError, describe, from_dict, parse_overrides, read_mapping
+from tie_ros.data.dataset import load_dataset
 from tie_ros.models import ModelConfig, build_model
 from tie_ros.sim import checkpoint
 from tie_ros.sim.rollout import PhysicsConfig
@@ -142,8 +146,7 @@ class Distributed:
         self.check_dir = os.environ.get(CHECK_ENV, "")
         self.samples: list[list[int]] = []
         if self.world > 1:
-            import torch.distributed as dist
-            dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+            torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
             if device.startswith("cuda"):
                 torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
 
@@ -154,15 +157,13 @@ class Distributed:
     def wrap(self, model):
         if self.world == 1:
             return model
-        from torch.nn.parallel import DistributedDataParallel
         return DistributedDataParallel(model, find_unused_parameters=True)
 
     def mean(self, value: float) -> float:
         if self.world == 1:
             return value
-        import torch.distributed as dist
         tensor = torch.tensor([value], dtype=torch.float64)
-        dist.all_reduce(tensor)
+        torch.distributed.all_reduce(tensor)
         return float(tensor.item()) / self.world
 
     def record(self, indices) -> None:
@@ -177,8 +178,7 @@ class Distributed:
 
     def close(self):
         if self.world > 1:
-            import torch.distributed as dist
-            dist.destroy_process_group()
+            torch.distributed.destroy_process_group()
 
 
 def epoch_generators(seed: int, epoch: int, rank: int, world: int):
@@ -234,7 +234,6 @@ class TrainingData:
 
 
 def load_training_data(cfg: TrainConfig) -> TrainingData:
-    from tie_ros.data.dataset import load_dataset
     dataset = load_dataset(cfg.data)
     info = dataset.info
     # the dataset's radius unless the config sets one on purpose (data_summary says which)
@@ -336,7 +335,6 @@ class Trainer:
 
     def train_epoch(self) -> tuple[list[float], bool]:
         """One epoch of steps -> (their losses, whether the step or time budget ran out)."""
-        from tqdm import tqdm
         cfg, dist, train_set = self.cfg, self.dist, self.data.train_set
         self.ddp_model.train()
         order_rng, rng = epoch_generators(cfg.seed, self.progress.epoch, dist.rank, dist.world)
@@ -443,7 +441,6 @@ def train(cfg: TrainConfig) -> dict:
 
 
 def main(argv=None) -> int:
-    from tie_ros.core.configs import describe
     parser = argparse.ArgumentParser(prog="train", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Overrides: key=value for the keys below (model.key=value, "
