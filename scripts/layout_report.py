@@ -4,23 +4,40 @@
     .venv/bin/python scripts/layout_report.py            # tie_ros/
     .venv/bin/python scripts/layout_report.py --max-lines 400 --max-function 60
 
-Prints four lists: cycles in the package's import graph (every import statement
-counts, the ones inside functions too, marked "lazy"), files over --max-lines lines
-and functions over --max-function lines (def line to last line, nested functions
-included in their parent; functions decorated with numba's njit / jit are kernels and
-skipped), and imports that climb the layers (LAYERS: a module may import its own layer
-and those below it). A report only: the exit status is 0 whatever it finds.
+Prints six lists: cycles in the package's import graph (every import statement
+counts, the ones inside functions too, marked "lazy"), imports that climb the layers
+(LAYERS: a module may import its own layer and those below it), files over
+--max-lines lines, functions over --max-function lines (def line to last line, nested
+functions included in their parent; functions decorated with numba's njit / jit are
+kernels and skipped), the lazy imports (import statements inside a function body)
+counted per module, and the lazy imports that do not say why they are lazy.
+
+Why a lazy import is lazy has to be written next to it (imports belong at the top of
+a module unless deferring them is the point: a heavy or optional dependency that the
+module's other callers must not pay for). The check is textual and simple: a lazy
+import is explained when a `#` comment (a real comment token, found with tokenize, not
+a `#` inside a string) sits anywhere from 3 lines above the first import of its run
+down to the import's own last line, and below the `def` line of the function that
+holds it. A run is the import statements that follow one another in one block of
+statements (blank and comment lines between them do not break it), so one comment
+above a function's block of imports explains all of them; a statement between two
+imports starts a new run. test/test_layout.py fails on any unexplained one.
+
+A report only: the exit status is 0 whatever it finds.
 """
 from __future__ import annotations
 
 import argparse
 import ast
+import io
 import sys
+import tokenize
 from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 KERNEL_DECORATORS = {"njit", "jit"}
+COMMENT_REACH = 3   # lines above a run of lazy imports that its comment may sit on
 # the data flow, bottom up: bag -> dataset -> model -> step/checkpoint -> twin -> node -> tools
 LAYERS = ("core", "data", "models", "sim", "runtime", "ros", "tools")
 
@@ -88,6 +105,76 @@ def import_edges(module: str, path: Path, modules: dict[str, Path]) -> list[Edge
         lazy = _inside_function(node, parents)
         edges += [Edge(module, t, node.lineno, lazy) for t in dict.fromkeys(targets) if t and t != module]
     return edges
+
+
+@dataclass(frozen=True)
+class LazyImport:
+    module: str
+    line: int
+    function: str      # the innermost function that holds it (qualified: Class.method)
+    statement: str     # the import's source text, on one line
+    explained: bool    # a comment on its lines or within COMMENT_REACH lines above its run
+
+
+def _comment_lines(source: str) -> set[int]:
+    lines = set()
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            lines.add(token.start[0])
+    return lines
+
+
+def _run_start(node: ast.stmt, parent: ast.AST) -> int:
+    """The first line of the run of import statements that `node` ends (its block's
+    statements just before it that are imports too)."""
+    for _field, value in ast.iter_fields(parent):
+        if isinstance(value, list) and node in value:
+            k = value.index(node)
+            while k > 0 and isinstance(value[k - 1], (ast.Import, ast.ImportFrom)):
+                k -= 1
+            return value[k].lineno
+    return node.lineno
+
+
+def lazy_imports(module: str, path: Path) -> list[LazyImport]:
+    """The import statements inside function bodies, each with whether a comment says why."""
+    source = path.read_text()
+    tree = ast.parse(source, str(path))
+    comments = _comment_lines(source)
+    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
+    found = []
+    for node in ast.walk(tree):
+        if not isinstance(node, (ast.Import, ast.ImportFrom)):
+            continue
+        chain, up = [], node
+        while up in parents:
+            up = parents[up]
+            chain.append(up)
+        functions = [n for n in chain if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+        if not functions:
+            continue
+        names = [n.name for n in reversed(chain) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))]
+        first = max(_run_start(node, parents[node]) - COMMENT_REACH, functions[0].lineno + 1)
+        explained = any(line in comments for line in range(first, node.end_lineno + 1))
+        statement = " ".join(ast.get_source_segment(source, node).split())
+        found.append(LazyImport(module, node.lineno, ".".join(names), statement, explained))
+    return sorted(found, key=lambda i: i.line)
+
+
+def lazy_count_lines(modules: dict[str, Path]) -> list[str]:
+    """`module: count` for every module with lazy imports, most first."""
+    counts = {m: len(lazy_imports(m, p)) for m, p in modules.items()}
+    return [f"  {m}: {n}" for m, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])) if n]
+
+
+def unexplained_lines(modules: dict[str, Path]) -> list[str]:
+    """The lazy imports without a comment saying why, one line each."""
+    lines = []
+    for m, p in modules.items():
+        for i in lazy_imports(m, p):
+            if not i.explained:
+                lines.append(f"  {m}:{i.line} in {i.function}: {i.statement}")
+    return lines
 
 
 def strongly_connected(nodes: list[str], edges: list[Edge]) -> list[list[str]]:
@@ -216,6 +303,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"functions over {args.max_function} lines (numba njit/jit kernels skipped): {'none' if not long else ''}")
     for length, where in long:
         print(f"  {where}: {length}")
+    counts = lazy_count_lines(modules)
+    total = sum(len(lazy_imports(m, p)) for m, p in modules.items())
+    print(f"lazy imports (inside functions): {total} in {len(counts)} modules")
+    print("\n".join(counts)) if counts else None
+    unexplained = unexplained_lines(modules)
+    print(f"lazy imports without a comment on their line or the {COMMENT_REACH} above their run: "
+          f"{'none' if not unexplained else len(unexplained)}")
+    print("\n".join(unexplained)) if unexplained else None
     return 0
 
 

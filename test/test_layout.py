@@ -1,8 +1,11 @@
-"""The package's shape: layers that only import downwards, no import cycle, short files.
+"""The package's shape: layers that only import downwards, no import cycle, short files,
+and every import inside a function saying why it is there.
 Read from the syntax trees by scripts/layout_report.py (nothing is imported)."""
 import importlib.util
 import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,6 +47,79 @@ def test_the_checks_see_a_cycle_and_an_upward_import(tmp_path):
     assert report.cycle_lines(modules)[0].strip() == "tie_ros.core.a <-> tie_ros.tools.b"
     (upward,) = report.upward_lines(modules)
     assert "tie_ros.core.a:1 (core) imports tie_ros.tools.b (tools)" in upward
+
+
+# Changed in parallel when this check came in, their lazy imports not yet commented or
+# hoisted: the check leaves them out, and the strict xfail below fails once they pass,
+# so that this list is emptied then.
+NOT_YET_CHECKED = ("tie_ros.tools.bench_busy", "tie_ros.tools.bench_training")
+
+
+def test_every_lazy_import_says_why():
+    """An import inside a function needs a comment on its line or within the 3 lines
+    above its run of imports (layout_report's docstring says how the check works)."""
+    report = layout_report()
+    modules = report.package_modules(REPO / "tie_ros")
+    checked = {m: p for m, p in modules.items() if m not in NOT_YET_CHECKED}
+    assert report.unexplained_lines(checked) == []
+
+
+@pytest.mark.xfail(strict=True, reason="lazy imports in NOT_YET_CHECKED without a comment")
+def test_the_modules_not_yet_checked():
+    report = layout_report()
+    modules = report.package_modules(REPO / "tie_ros")
+    assert report.unexplained_lines({m: modules[m] for m in NOT_YET_CHECKED}) == []
+
+
+LAZY_SAMPLE = '''import os  # at the top: not lazy
+
+
+def explained():
+    # torch only here: --help stays fast
+    import torch
+
+    import numpy as np
+    from scipy import spatial
+    from tie_ros.core import b
+
+
+def on_its_line():
+    x = 1
+    x += 1
+    x += 1
+    import yaml  # only for YAML text
+
+
+# a comment above the def does not count
+def silent():
+    """# inside a string is no comment"""
+    import json
+
+
+class C:
+    def far(self):
+        # too far: 4 lines above the import
+        x = 1
+        x += 1
+        x += 1
+        import tqdm
+'''
+
+
+def test_the_lazy_import_check(tmp_path):
+    report = layout_report()
+    package = tmp_path / "tie_ros"
+    (package / "core").mkdir(parents=True)
+    for init in (package / "__init__.py", package / "core" / "__init__.py", package / "core" / "b.py"):
+        init.write_text("")
+    (package / "core" / "a.py").write_text(LAZY_SAMPLE)
+    modules = report.package_modules(package)
+    found = report.lazy_imports("tie_ros.core.a", package / "core" / "a.py")
+    assert [(i.function, i.explained) for i in found] == [("explained", True)] * 4 + [
+        ("on_its_line", True), ("silent", False), ("C.far", False)]
+    assert report.lazy_count_lines(modules) == ["  tie_ros.core.a: 7"]
+    assert [line.strip() for line in report.unexplained_lines(modules)] == [
+        "tie_ros.core.a:23 in silent: import json", "tie_ros.core.a:32 in C.far: import tqdm"]
 
 
 def test_no_file_over_500_lines():
