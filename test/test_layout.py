@@ -49,26 +49,12 @@ def test_the_checks_see_a_cycle_and_an_upward_import(tmp_path):
     assert "tie_ros.core.a:1 (core) imports tie_ros.tools.b (tools)" in upward
 
 
-# Changed in parallel when this check came in, their lazy imports not yet commented or
-# hoisted: the check leaves them out, and the strict xfail below fails once they pass,
-# so that this list is emptied then.
-NOT_YET_CHECKED = ("tie_ros.tools.bench_busy", "tie_ros.tools.bench_training")
-
-
 def test_every_lazy_import_says_why():
     """An import inside a function needs a comment on its line or within the 3 lines
-    above its run of imports (layout_report's docstring says how the check works)."""
+    above its group of imports (why it is deferred)."""
     report = layout_report()
     modules = report.package_modules(REPO / "tie_ros")
-    checked = {m: p for m, p in modules.items() if m not in NOT_YET_CHECKED}
-    assert report.unexplained_lines(checked) == []
-
-
-@pytest.mark.xfail(strict=True, reason="lazy imports in NOT_YET_CHECKED without a comment")
-def test_the_modules_not_yet_checked():
-    report = layout_report()
-    modules = report.package_modules(REPO / "tie_ros")
-    assert report.unexplained_lines({m: modules[m] for m in NOT_YET_CHECKED}) == []
+    assert report.unexplained_lines(modules) == []
 
 
 LAZY_SAMPLE = '''import os  # at the top: not lazy

@@ -19,13 +19,24 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import platform
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
+import torch
+
+from tie_ros.core.configs import ConfigError, from_dict, read_mapping
+from tie_ros.data.bags import BagError, read_episode
+from tie_ros.data.dataset import EpisodeStats
+from tie_ros.models import ModelConfig, build_model
+from tie_ros.sim.checkpoint import Checkpoint, CheckpointError
+from tie_ros.sim.rollout import rollout
+from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
 
 ROOT = Path(__file__).resolve().parents[2]
 BUSY = """import os, sys
@@ -45,8 +56,6 @@ while True:
 
 def set_threads(threads: int) -> int:
     """torch (and its BLAS) and numba threads; 0 = torch's default at start-up. Returns the count."""
-    import numba
-    import torch
     count = threads or DEFAULT_THREADS
     torch.set_num_threads(count)
     numba.set_num_threads(min(count, numba.config.NUMBA_NUM_THREADS))
@@ -54,7 +63,6 @@ def set_threads(threads: int) -> int:
 
 
 def _default_threads() -> int:
-    import torch
     return torch.get_num_threads()   # before anyone sets it: what a tool gets without --threads
 
 
@@ -90,9 +98,6 @@ class BusyCore:
 
 def rollout_case(checkpoint_name: str, bag: str, steps: int):
     """-> a callable that times one rollout and returns its median ms/step."""
-    from tie_ros.sim.checkpoint import Checkpoint
-    from tie_ros.data.bags import read_episode
-    from tie_ros.sim.rollout import rollout
     episode, _ = read_episode(bag)
     sim = Checkpoint.load(checkpoint_name).simulator(episode.container_walls, episode.gripper_shapes)
 
@@ -124,12 +129,6 @@ class BagTraining:
 
     @classmethod
     def from_files(cls, config: str, bag: str) -> "BagTraining":
-        # the training stack (torch) only when a training case runs: --help stays light
-        from tie_ros.core.configs import from_dict, read_mapping
-        from tie_ros.data.bags import read_episode
-        from tie_ros.data.dataset import EpisodeStats
-        from tie_ros.models import ModelConfig
-        from tie_ros.tools.train_samples import FrameSampler, model_stats
         episode, _ = read_episode(bag)
         model_config = from_dict(ModelConfig, read_mapping(config).get("model"), "model.")
         radius = float(model_config.radius or episode.meta.get("radius") or 1.8 * episode.spacing)
@@ -140,15 +139,11 @@ class BagTraining:
         return cls(episode, model_config, model_stats(counts.result(), episode.dt), sampler)
 
     def model(self):
-        from tie_ros.models import build_model
         return build_model(self.model_config, [m.name for m in self.episode.materials])
 
 
 def train_case(config: str, bag: str, steps: int):
     """-> a callable that runs `steps` training steps at batch 1 and returns the median ms/step."""
-    import torch   # see BagTraining
-
-    from tie_ros.tools.train_samples import batch_loss
     data = BagTraining.from_files(config, bag)
     episode, model_config, stats, sampler = data.episode, data.model_config, data.stats, data.sampler
     model = data.model()
@@ -207,7 +202,6 @@ def cpu_model() -> str:
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    import platform
     return platform.processor() or "unknown CPU"
 
 
@@ -228,9 +222,6 @@ def main(argv=None) -> int:
         ap.error(f"--threads takes comma-separated integers, got {args.threads!r}")
     if min(settings) < 0 or min(args.steps, args.train_steps, args.repeats) < 1:
         ap.error("--threads must be >= 0 and --steps, --train-steps, --repeats >= 1")
-    from tie_ros.data.bags import BagError
-    from tie_ros.sim.checkpoint import CheckpointError
-    from tie_ros.core.configs import ConfigError
     try:
         cases = {f"rollout {args.checkpoint}": rollout_case(args.checkpoint, args.bag, args.steps),
                  f"train step {Path(args.config).stem}": train_case(args.config, args.train_bag, args.train_steps)}

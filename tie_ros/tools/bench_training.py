@@ -43,16 +43,14 @@ def worker(args) -> None:
     torch.set_num_threads(args.threads)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
-        import torch.distributed as dist
-        dist.init_process_group("gloo")
+        torch.distributed.init_process_group("gloo")
     data = BagTraining.from_files(args.config, args.bag)
     episode, model_config, stats, sampler = data.episode, data.model_config, data.stats, data.sampler
     torch.manual_seed(0)
     model = data.model()
     trained = model
     if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-        trained = DistributedDataParallel(model, find_unused_parameters=True)
+        trained = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
     rng = np.random.default_rng(int(os.environ.get("RANK", "0")))
 
@@ -104,6 +102,7 @@ CASES = [  # label, threads per process, processes, DDP
 
 
 def main(argv=None) -> int:
+    # bench_busy loads torch: the parent process only starts the workers, so it waits until here
     from tie_ros.tools.bench_busy import cpu_model
     ap = argparse.ArgumentParser(prog="benchmark training", description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=20, help="timed steps per process (default 20)")
