@@ -24,7 +24,7 @@ py=.venv/bin/python
 empty=$(mktemp -d)   # no ablation runs: only the two checkpoints below are scored
 $py -m tie_ros.tools.physics_report --runs "$empty" --domains "$domain" --data "$data" \
   --title "Training at scale: the run's checkpoint beside the one shipped before" \
-  --shipped "trained at scale=$run" --before HEAD --out "docs/physics_ablation_${domain}_scale.md"
+  --shipped "trained at scale=$run" --before "$(git rev-parse --short HEAD)" --out "docs/physics_ablation_${domain}_scale.md"
 rmdir "$empty"
 $py -c "import sys; from tie_ros.sim import checkpoint; checkpoint.export(sys.argv[1], sys.argv[2])" \
   "$run" "tie_ros/checkpoints/${domain}_tie_plus.pt"

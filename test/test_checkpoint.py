@@ -186,9 +186,12 @@ def test_save_is_atomic_and_load_keeps_the_one_line_errors(scene, tmp_path):
 def test_export_leaves_out_what_only_resuming_needs(scene, tmp_path):
     cfg, model = tiny_model(scene)
     resume = {"optimizer": {"state": {}, "param_groups": []}, "scheduler": {}, "epoch": 3, "step": 9,
-              "best_valid": 0.1, "best_rollout": 0.2, "train_seconds": 42.0}
+              "best_valid": 0.1, "best_rollout": 0.2, "train_seconds": 42.0,
+              "trained_state_dict": model.state_dict()}     # a weight-averaged run's raw weights
     torch.save(old_layout(cfg, model, scene, bf16=False, metrics={"step": 9}, **resume), tmp_path / "last.pt")
     shipped = Checkpoint.load(checkpoint.export(tmp_path / "last.pt", tmp_path / "out" / "shipped.pt"))
     assert shipped.training == {"epoch": 3, "step": 9, "best_rollout": 0.2}
     assert shipped.metrics == {"step": 9, "train_seconds": 42.0}
     assert shipped.model_config == cfg
+    raw = torch.load(tmp_path / "out" / "shipped.pt", weights_only=True)
+    assert "trained_state_dict" not in raw and "optimizer" not in raw

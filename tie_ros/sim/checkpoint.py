@@ -37,7 +37,9 @@ STORED = ("format", "format_version", "tie_ros_version", "model_config", "physic
           "materials", "domain", "dt", "radius", "spacing", "stats", "data_summary", "metrics")
 # what train keeps to resume: optimizer, scheduler (state dicts), epoch, step, best_valid,
 # best_rollout, train_seconds and, with a weight average, trained_state_dict
-TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds")   # what export leaves out
+# what export leaves out: resuming needs it, running does not (trained_state_dict: the
+# raw weights beside a weight average, as large as the model itself)
+TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds", "trained_state_dict")
 
 
 class CheckpointError(ValueError):
@@ -307,7 +309,7 @@ class Checkpoint:
 
 def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     """A shippable copy: everything needed to run and describe the model, without the
-    optimiser and scheduler state that only resuming needs."""
+    optimiser, scheduler and raw (not averaged) weights that only resuming needs."""
     ckpt = Checkpoint.load(source)
     training = dict(ckpt.training)
     metrics = dict(ckpt.metrics)
