@@ -14,7 +14,8 @@ from ros_helpers import save_test_checkpoint, small_scene
 from tie_ros.sim import checkpoint
 from tie_ros.runtime.twin import Twin
 from tie_ros.runtime.twin_build import build_twin, twin_from_episode
-from tie_ros.runtime.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule, slerp
+from tie_ros.core.kinematics import slerp
+from tie_ros.runtime.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule
 
 DT = 1.0 / 60.0
 torch.set_num_threads(1)  # as the node's default torch_threads: 2 threads on a busy 2-core CPU are ~10x slower

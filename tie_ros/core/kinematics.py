@@ -62,6 +62,34 @@ def quat_multiply(a, b) -> np.ndarray:
     ], axis=-1)
 
 
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """v rotated by [qx, qy, qz, qw] q (unit), both broadcasting over leading axes."""
+    q = np.asarray(q, float)
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """The conjugate (the inverse of a unit quaternion)."""
+    return q * np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u) -> np.ndarray:
+    """Spherical interpolation along the shortest arc; u outside [0, 1] extrapolates."""
+    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
+    u = np.asarray(u, np.float64)
+    q1 = np.where((np.sum(q0 * q1, axis=-1) < 0)[..., None], -q1, q1)
+    rel = quat_multiply(quat_conj(q0), q1)
+    v, w = rel[..., :3], rel[..., 3]
+    n = np.linalg.norm(v, axis=-1)
+    half = np.arctan2(n, w) * u
+    scale = np.where(n > 1e-12, np.sin(half) / np.maximum(n, 1e-12), u)
+    step = np.concatenate([v * scale[..., None], np.cos(half)[..., None]], axis=-1)
+    out = quat_multiply(q0, step)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
 def transform_points(points_local, pose7) -> np.ndarray:
     """Map (P, 3) local points by pose [x, y, z, qx, qy, qz, qw] -> (P, 3)."""
     pose = np.asarray(pose7, dtype=np.float64).reshape(7)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tie_ros.core.kinematics import quat_multiply as quat_mul
+from tie_ros.core.kinematics import slerp
 
 QUAT_TOLERANCE = 1e-3          # |‖q‖ - 1| up to this is normalised, beyond it rejected
 DEFAULT_MAX_EXTRAPOLATION_S = 0.1
@@ -51,25 +51,6 @@ class SceneError(ValueError):
 
 
 # ---------------------------------------------------------------- poses and quaternions
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, u) -> np.ndarray:
-    """Spherical interpolation along the shortest arc; u outside [0, 1] extrapolates."""
-    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
-    u = np.asarray(u, np.float64)
-    q1 = np.where((np.sum(q0 * q1, axis=-1) < 0)[..., None], -q1, q1)
-    rel = quat_mul(quat_conj(q0), q1)
-    v, w = rel[..., :3], rel[..., 3]
-    n = np.linalg.norm(v, axis=-1)
-    half = np.arctan2(n, w) * u
-    scale = np.where(n > 1e-12, np.sin(half) / np.maximum(n, 1e-12), u)
-    step = np.concatenate([v * scale[..., None], np.cos(half)[..., None]], axis=-1)
-    out = quat_mul(q0, step)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
 
 def interpolate_poses(p0: np.ndarray, p1: np.ndarray, u: float) -> np.ndarray:
     """Poses [x y z qx qy qz qw] (..., 7) at fraction u from p0 to p1 (u may exceed 1)."""

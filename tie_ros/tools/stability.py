@@ -47,6 +47,7 @@ import torch
 
 from tie_ros.core import metrics
 from tie_ros.core.episode import Episode
+from tie_ros.core.kinematics import quat_multiply
 from tie_ros.data import scenes
 from tie_ros.data.bags import read_episode, write_episode_bag
 from tie_ros.runtime import twin, twin_inputs
@@ -80,16 +81,6 @@ class Case:
 
 # ----------------------------------------------------------------- episode transforms
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of [x, y, z, w] quaternions (broadcasting)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
 def _noisy(poses: np.ndarray, rng: np.random.Generator, std_position: float, std_angle: float) -> np.ndarray:
     """poses (..., 7) with N(0, std_position^2) per axis added to the position and the
     orientation rotated by N(0, std_angle^2) radians about a uniformly random axis."""
@@ -102,7 +93,7 @@ def _noisy(poses: np.ndarray, rng: np.random.Generator, std_position: float, std
     axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
     angle = rng.normal(0.0, std_angle, size=shape + (1,))
     dq = np.concatenate([axis * np.sin(angle / 2), np.cos(angle / 2)], axis=-1)
-    q = _quat_mul(dq, out[..., 3:])
+    q = quat_multiply(dq, out[..., 3:])
     out[..., 3:] = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return out
 

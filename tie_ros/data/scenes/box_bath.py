@@ -22,7 +22,8 @@ import dataclasses
 import numpy as np
 
 from tie_ros.core.episode import Material
-from tie_ros.data.scenes.common import Setup, box_walls, lattice, quat_rotate, uniform, yaw_quat
+from tie_ros.core.kinematics import quat_rotate
+from tie_ros.data.scenes.common import Setup, box_walls, lattice, uniform, yaw_quat
 
 MATERIALS = [Material("water", "fluid"), Material("rigid", "rigid")]
 SHAPES = ("cube", "ball", "lshape", "ring")

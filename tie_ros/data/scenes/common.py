@@ -47,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 from tie_ros.core.episode import BoxShape, Episode, Material
-from tie_ros.core.kinematics import quat_multiply as quat_mul
+from tie_ros.core.kinematics import quat_multiply, quat_rotate
 from tie_ros.data.scenes.mpm_stepping import RigidShape, Substepper, solver_config
 
 PACKAGE_DIR = Path(__file__).resolve().parents[2]
@@ -114,17 +114,10 @@ def _quiet_init(wp) -> None:
 # ----------------------------------------------------------------- geometry
 
 
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, float)
-    u, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pose a * b for [x, y, z, qx, qy, qz, qw] poses."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    return np.concatenate([a[..., :3] + quat_rotate(a[..., 3:], b[..., :3]), quat_mul(a[..., 3:], b[..., 3:])], axis=-1)
+    return np.concatenate([a[..., :3] + quat_rotate(a[..., 3:], b[..., :3]), quat_multiply(a[..., 3:], b[..., 3:])], axis=-1)
 
 
 def yaw_quat(theta: float) -> list[float]:

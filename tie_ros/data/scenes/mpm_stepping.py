@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from tie_ros.core.kinematics import quat_multiply as quat_mul
+from tie_ros.core.kinematics import quat_multiply
 from tie_ros.core.rigid import fit_rigid
 
 # SolverSettings fields copied unchanged onto SolverImplicitMPM.Config (names, strings, flags)
@@ -37,7 +37,7 @@ def body_twists(p0: np.ndarray, p1: np.ndarray, h: float) -> np.ndarray:
     lin = (p1[:, :3] - p0[:, :3]) / h
     q0 = p0[:, 3:].copy()
     q0[:, :3] *= -1.0
-    dq = quat_mul(p1[:, 3:], q0)
+    dq = quat_multiply(p1[:, 3:], q0)
     dq *= np.where(dq[:, 3:4] < 0.0, -1.0, 1.0)
     ang = 2.0 * dq[:, :3] / h
     return np.concatenate([lin, ang], axis=1)
