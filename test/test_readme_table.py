@@ -55,7 +55,9 @@ def repo(tmp_path):
         physics_row("features (both run, constraints off)", 0.072, failed=20),   # same weights, constraints off
         physics_row("shipped at abc1234, constraints project", 0.01006, step=2250, valid=0.0031, failed=17)]},
         age=300)
-    write(tmp_path / "docs" / "shipped_accuracy.json", {"fluid_shake": {"full_m3se": 0.005501228890515909}}, age=0)
+    digest = Checkpoint.load(tmp_path / "tie_ros" / "checkpoints" / "fluid_shake_tie_plus.pt").weights_digest
+    write(tmp_path / "docs" / "shipped_accuracy.json",
+          {"fluid_shake": {"full_m3se": 0.005501228890515909, "weights": digest}}, age=0)
     (tmp_path / "README.md").write_text("# x\n\n<!-- results:begin -->\nold\n<!-- results:end -->\ntail\n")
     (tmp_path / "docs" / "history.md").write_text("<!-- shipped-before:begin -->\n<!-- shipped-before:end -->\n")
     return tmp_path
@@ -109,10 +111,11 @@ def test_the_newest_file_that_scored_it_wins_and_other_runs_do_not_count(repo):
 
 
 def test_scores_of_an_older_checkpoint_are_not_shown(repo):
-    write(repo / "docs" / "shipped_accuracy.json", {"fluid_shake": {"full_m3se": 0.0055}}, age=2000)
+    write(repo / "docs" / "shipped_accuracy.json",   # measured with other weights
+          {"fluid_shake": {"full_m3se": 0.0055, "weights": "0123456789abcdef"}}, age=2000)
     write(repo / "docs" / "physics_ablation.json", {"fluid_shake": [physics_row("both", 0.01, step=2250)]}, age=0)
     c = cells(repo)
-    assert c["bundled bag M3SE, m²"] == "not scored"          # written before the checkpoint
+    assert c["bundled bag M3SE, m²"] == "not scored"          # not these weights
     assert c["full-length test M3SE, m²: mean (min-max)"] == "not scored"
     assert c["test scores from"] == "no score file has it"
 

@@ -14,6 +14,7 @@ RuntimeOptions given at build time and never stored."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -237,6 +238,17 @@ class Checkpoint:
     @property
     def parameters(self) -> int:
         return sum(v.numel() for v in self.state_dict.values())
+
+    @property
+    def weights_digest(self) -> str:
+        """16 hex digits of sha256 over the weights (names, dtypes, shapes, values): what
+        says whether a score was measured with these weights, whatever the file's date."""
+        digest = hashlib.sha256()
+        for name in sorted(self.state_dict):
+            tensor = self.state_dict[name].detach().cpu().contiguous()
+            digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+            digest.update(tensor.numpy().tobytes() if tensor.dtype != torch.bfloat16 else tensor.float().numpy().tobytes())
+        return digest.hexdigest()[:16]
 
     # ---- writing
 

@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     for domain in args.domains.split(","):
         ckpt, episode = shipped(domain)
         out[domain] = measure(ckpt, episode) | {"checkpoint": f"tie_ros/checkpoints/{domain}_tie_plus.pt",
-                                                   "bag": f"bags/{domain}"}
+                                                   "bag": f"bags/{domain}", "weights": ckpt.weights_digest}
         print(domain, out[domain], file=sys.stderr)
     args.write.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
     lines = ["# Shipped checkpoints on the bundled bags", "",

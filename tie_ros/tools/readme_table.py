@@ -10,8 +10,8 @@ model and its training particles. Its test scores are the row that scored it, wi
 own constraints, in the most recently written of docs/physics_ablation*.json
 (physics_report) and docs/results.json (report): a row scored it when the optimiser step
 and validation-rollout M3SE it lists are the ones the checkpoint records. The bundled-bag
-M3SE is docs/shipped_accuracy.json's (accuracy) unless that file is older than the
-checkpoint. "Written" is the file's last commit, or its mtime when it differs from the
+M3SE is docs/shipped_accuracy.json's (accuracy) when its entry names the checkpoint's
+weights_digest. "Written" is a file's last commit, or its mtime when it differs from the
 commit. Every number is printed as the tool that wrote the file prints it in its own
 markdown.
 """
@@ -141,12 +141,14 @@ def scores_of(repo: Path, domain: str, ckpt: Checkpoint) -> list[Score]:
     return sorted(scores, key=lambda s: (s.written, s.source), reverse=True)
 
 
-def bag_m3se(repo: Path, domain: str, checkpoint_path: Path) -> str:
+def bag_m3se(repo: Path, domain: str, ckpt: Checkpoint) -> str:
+    """accuracy's bundled-bag M3SE when it was measured with these weights (its entries name
+    their weights_digest), else NOT_SCORED."""
     path = repo / "docs" / "shipped_accuracy.json"
-    if not path.is_file() or written_at(path, repo) < written_at(checkpoint_path, repo):
+    entry = json.loads(path.read_text()).get(domain) if path.is_file() else None
+    if entry is None or entry.get("weights") != ckpt.weights_digest:
         return NOT_SCORED
-    entry = json.loads(path.read_text()).get(domain)
-    return NOT_SCORED if entry is None else f"{entry['full_m3se']:.3g}"   # as accuracy.py prints it
+    return f"{entry['full_m3se']:.3g}"   # as accuracy.py prints it
 
 
 def model_name(ckpt: Checkpoint, repo: Path) -> str:
@@ -174,16 +176,16 @@ def render_results(repo: Path = REPO) -> list[str]:
              "| domain | model | particles (training episodes) | full-length test M3SE, m²: mean (min-max) "
              "| failed (strict) | outside / in gripper, max | ms/step | bundled bag M3SE, m² | test scores from |",
              "|---" * 9 + "|"]
-    for domain, path, ckpt in shipped(repo):
+    for domain, _, ckpt in shipped(repo):
         scores = scores_of(repo, domain, ckpt)
         low, high = ckpt.data_summary.get("particles", ["?", "?"])
         cells = [TITLES[domain], model_name(ckpt, repo), str(low) if low == high else f"{low}-{high}"]
         if scores:
             s = scores[0]
-            cells += [s.m3se, s.failed, s.leaks, s.ms, bag_m3se(repo, domain, path),
+            cells += [s.m3se, s.failed, s.leaks, s.ms, bag_m3se(repo, domain, ckpt),
                       f"`{s.source}`, row `{s.label}`, {s.episodes} episodes"]
         else:
-            cells += [NOT_SCORED] * 4 + [bag_m3se(repo, domain, path), "no score file has it"]
+            cells += [NOT_SCORED] * 4 + [bag_m3se(repo, domain, ckpt), "no score file has it"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Model and particles: the checkpoint `tie_ros/checkpoints/<domain>_tie_plus.pt` (its model "
               "config as in `config/models/`, the particle counts of its training episodes). Test scores: "
