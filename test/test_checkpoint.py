@@ -135,7 +135,7 @@ def test_runtime_options_are_checked_resolved_and_never_stored(scene, tmp_path):
     assert RuntimeOptions(precision="bf16").bf16
     auto = RuntimeOptions(precision="auto").resolved()
     assert auto.precision == checkpoint.resolve_precision("auto") and auto.bf16 is checkpoint.native_bf16()
-    assert RuntimeOptions("cuda", "auto").resolved().precision == "fp32"
+    assert checkpoint.resolve_precision("auto", "cuda") == "fp32"      # bf16 GEMMs only where a CPU has them
     options = RuntimeOptions(device="cpu", precision="bf16", threads=3)
     assert RuntimeOptions.from_json(options.to_json()) == options
     before = torch.get_num_threads()
@@ -195,3 +195,17 @@ def test_export_leaves_out_what_only_resuming_needs(scene, tmp_path):
     assert shipped.model_config == cfg
     raw = torch.load(tmp_path / "out" / "shipped.pt", weights_only=True)
     assert "trained_state_dict" not in raw and "optimizer" not in raw
+
+
+def test_a_device_this_machine_lacks_is_one_line_naming_it():
+    assert checkpoint.device_problem("cpu") is None
+    assert checkpoint.device_problem("tpu") == "device must be cpu, cuda or cuda:N, got 'tpu'"
+    if torch.cuda.is_available():
+        assert checkpoint.device_problem("cuda") is None
+        assert "CUDA device(s)" in checkpoint.device_problem(f"cuda:{torch.cuda.device_count()}")
+    else:
+        for device in ("cuda", "cuda:1"):
+            problem = checkpoint.device_problem(device)
+            assert problem.startswith(f"device {device} requested but torch.cuda.is_available() is False")
+            with pytest.raises(ValueError, match="is_available"):
+                RuntimeOptions(device=device)

@@ -109,7 +109,7 @@ def test_machine_checks_refuse_what_this_machine_lacks():
     from tie_ros.sim.checkpoint import native_bf16
     cuda = validate_value("device", "cuda")
     assert (cuda is None) == torch.cuda.is_available()
-    assert cuda in (None, "device cuda requested but torch.cuda.is_available() is False")
+    assert cuda is None or cuda.startswith("device cuda requested but torch.cuda.is_available() is False")
     bf16 = validate_value("precision", "bf16")
     assert (bf16 is None) == native_bf16("cpu")
     assert validate_value("precision", "fp32") is None and validate_value("device", "cpu") is None

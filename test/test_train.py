@@ -134,6 +134,12 @@ def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
                             capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 2 and "unknown config key 'bogus'" in result.stderr
     assert "Traceback" not in result.stderr
+    if not torch.cuda.is_available():   # a GPU this machine lacks: one line, before any work
+        result = subprocess.run([sys.executable, "-m", "tie_ros.tools.train", "--data", str(dataset), "device=cuda"],
+                                capture_output=True, text=True, cwd=REPO)
+        assert result.returncode == 2 and "Traceback" not in result.stderr
+        assert result.stderr.strip().splitlines() == [
+            "train: device cuda requested but torch.cuda.is_available() is False (no CUDA build or GPU here); use cpu"]
 
 
 def test_ddp_two_gloo_processes(dataset, tmp_path):

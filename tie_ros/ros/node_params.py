@@ -16,8 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import torch
-
 from tie_ros.runtime.preview_service import PLAN_QUEUE_DEPTH  # noqa: F401 - the plan subscription's depth too
 from tie_ros.sim.tracking import TrackingConfig
 
@@ -43,8 +41,9 @@ def _bf16_supported(value: str) -> str | None:
 
 def _cuda_available(value: str) -> str | None:
     if value == "cuda":
-        if not torch.cuda.is_available():
-            return "device cuda requested but torch.cuda.is_available() is False"
+        # the checkpoint module loads the models: only when a cuda device is asked for
+        from tie_ros.sim.checkpoint import device_problem
+        return device_problem(value)
     return None
 
 

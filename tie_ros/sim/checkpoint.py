@@ -17,6 +17,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,6 +92,20 @@ def native_bf16(device: str = "cpu") -> bool:
                 or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
 
 
+def device_problem(device: str) -> str | None:
+    """Why torch cannot run on `device` on this machine ("cpu", "cuda" or "cuda:N"), or None."""
+    if device == "cpu":
+        return None
+    if not re.fullmatch(r"cuda(:\d+)?", device):
+        return f"device must be cpu, cuda or cuda:N, got {device!r}"
+    if not torch.cuda.is_available():
+        return f"device {device} requested but torch.cuda.is_available() is False (no CUDA build or GPU here); use cpu"
+    index = int(device.partition(":")[2] or 0)
+    if index >= torch.cuda.device_count():
+        return f"device {device} requested but this machine has {torch.cuda.device_count()} CUDA device(s)"
+    return None
+
+
 def resolve_precision(precision: str, device: str = "cpu") -> str:
     """'auto' -> 'bf16' on a CPU with native bfloat16, else 'fp32'."""
     if precision not in PRECISIONS:
@@ -114,6 +129,9 @@ class RuntimeOptions:
 
     def __post_init__(self):
         resolve_precision(self.precision, self.device)   # ValueError naming the choices
+        problem = device_problem(self.device)
+        if problem:
+            raise ValueError(problem)
 
     @property
     def bf16(self) -> bool:

@@ -450,6 +450,8 @@ def main(argv=None) -> int:
         parser.error("--observe-rate must be > 0, --observe-fraction in (0, 1], --observe-noise >= 0")
     if args.observe and args.live:
         parser.error("--observe rolls out in-process; it does not combine with --live")
+    if checkpoint.device_problem(args.device):
+        parser.error(checkpoint.device_problem(args.device))
     observe = ObserveOptions(args.observe_rate, args.observe_fraction, args.observe_noise, not args.no_occlusion)
     variants = [("", None)] + ([("+tracking", observe)] if args.observe else [])
     if args.threads:

@@ -126,6 +126,9 @@ def load_config(config_path: str | None, data: str | None, overrides: list[str])
     cfg = from_dict(TrainConfig, raw)
     if not cfg.data:
         raise ConfigError("no dataset given: pass --data DATASET (a folder written by bag2data)")
+    problem = checkpoint.device_problem(cfg.device)
+    if problem:
+        raise ConfigError(problem)
     return cfg
 
 
