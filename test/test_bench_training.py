@@ -21,8 +21,8 @@ def test_every_case_trains_and_is_compared_with_one_thread():
         match = re.match(r"(.+?)\s+([\d.]+)\s+([\d.]+)x$", line)
         if match:
             rows[match.group(1).strip()] = (float(match.group(2)), float(match.group(3)))
-    assert set(rows) == {"one process, 1 thread", "one process, 2 threads", "two runs at once, 1 thread each",
-                         "DDP, 2 ranks of 1 thread"}, proc.stdout
+    assert set(rows) == {"one process, 1 thread", "1 thread, a row per kinematic token", "one process, 2 threads",
+                         "two runs at once, 1 thread each", "DDP, 2 ranks of 1 thread"}, proc.stdout
     assert rows["one process, 1 thread"][1] == 1.0
     assert all(rate > 0 for rate, _ in rows.values())
     assert re.search(r"best use of the cores: .+ \([\d.]+ samples/s\)", proc.stdout), proc.stdout

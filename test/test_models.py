@@ -379,3 +379,41 @@ def test_ell_row_chunks_equal_one_table(monkeypatch):
         ref = model(b)
         monkeypatch.setattr(common, "ELL_CHUNK_ROWS", 7)
         torch.testing.assert_close(model(b), ref)
+
+
+@pytest.mark.parametrize("bag", ["box_bath", "fluid_shake"])
+def test_training_shares_one_row_of_v_per_distinct_kinematic_row(bag, monkeypatch):
+    """Walls and grippers receive no edges, so their v depends on their input row alone:
+    the training forward runs it once per distinct row. Same loss, gradients to rounding,
+    on the bundled bags' real batches, and fewer rows than tokens."""
+    from pathlib import Path
+
+    from tie_ros.models.tie import TIE
+    from tie_ros.tools.bench_busy import BagTraining
+    from tie_ros.tools.train_samples import batch_loss
+    repo = Path(__file__).resolve().parents[1]
+    data = BagTraining.from_files(str(repo / "config" / "models" / "tie_plus_small.yaml"), str(repo / "bags" / bag))
+    torch.manual_seed(0)
+    model = data.model()
+    seen = []
+    shared_rows = TIE.shared_rows
+    monkeypatch.setattr(TIE, "shared_rows", staticmethod(lambda x, b: seen.append((x.shape[0], b)) or
+                                                        shared_rows(x, b)))
+    results = []
+    for share in (False, True):
+        monkeypatch.setattr(TIE, "share_kinematic_rows", share)
+        model.zero_grad()
+        loss = batch_loss(model, data.sampler, [3, 30, 60, 90], data.stats, data.model_config,
+                          len(data.episode.materials), "cpu", np.random.default_rng(0))
+        loss.backward()
+        results.append((loss.item(), torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])))
+    (loss_each, grad_each), (loss_shared, grad_shared) = results
+    assert loss_shared == pytest.approx(loss_each, rel=1e-6)
+    assert float((grad_shared - grad_each).norm() / grad_each.norm()) < 1e-5
+    (tokens, batch), = seen                      # called in the shared run only
+    token_row, first = shared_rows(model.input_tokens(batch), batch)
+    assert len(first) < 0.8 * tokens and token_row.max() == len(first) - 1
+    kinematic = batch.token_kind == KINEMATIC
+    assert bool((batch.token_kind[first[token_row]] == batch.token_kind).all())
+    x = model.input_tokens(batch)
+    assert torch.equal(x[first[token_row]][kinematic], x[kinematic])   # each token's row is its own input

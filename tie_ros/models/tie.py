@@ -73,8 +73,11 @@ class TIEBlock(nn.Module):
         self.ln2 = nn.LayerNorm(D)
         self.ffn = nn.Sequential(nn.Linear(D, Fh), nn.ReLU(), nn.Linear(Fh, D))
 
-    def forward(self, v, r, s, graph, has_edges, pos, mask=None, bf16: bool = False):
-        M, D = v.shape
+    def forward(self, v, r, s, graph, has_edges, pos, mask=None, bf16: bool = False, rows=None):
+        """rows (implicit modes): (token -> row of v, a token per row of v) when tokens with
+        the same input row share one row of v (see TIE.shared_rows); r and s keep a row per
+        token."""
+        M, D = (v.shape[0], v.shape[1]) if rows is None else (r.shape[0], v.shape[1])
         lp = bf16
         H = self.heads
         d = D // H
@@ -94,6 +97,8 @@ class TIEBlock(nn.Module):
                 att = att + has_edges[:, None, None] * pv.reshape(M, H, d)
         else:
             qrs = linear(self.w_qrs, v, lp).float()
+            if rows is not None:
+                qrs = qrs[rows[0]]
             q = qrs[:, :D]
             wr, ws = (qrs[:, D:] + self.b_rs).chunk(2, -1)
             m = linear(self.w_m, torch.cat([r, s], 0), lp).float()
@@ -108,7 +113,10 @@ class TIEBlock(nn.Module):
                 att = graph_attention(self.mode, qh, rh, sh, graph, self.cfg.eps)
             else:
                 att = dense_implicit_attention(qh, rh, sh, mask, normalise, self.cfg.eps)
-        att = torch.addcmul(self.affine_b, att.reshape(M, D), self.affine_w)
+        att = att.reshape(M, D)
+        if rows is not None:
+            att = att[rows[1]]
+        att = torch.addcmul(self.affine_b, att, self.affine_w)
         v = self.ln1(v + linear(self.proj, att, lp).float())
         h = F.relu(linear(self.ffn[0], v, lp))
         v = self.ln2(v + linear(self.ffn[2], h, lp).float())
@@ -370,7 +378,9 @@ class TIE(nn.Module):
         with ctx:
             x = self.input_tokens(batch)
             pos = batch.rel_positions
-            v = F.relu(self.v0(x))
+            rows = self.shared_rows(x, batch) if self.implicit and mask is None and self.share_kinematic_rows \
+                else None
+            v = F.relu(self.v0(x if rows is None else x[rows[1]]))
             r = s = None
             if self.implicit:
                 r, s = self.w_r0(x).float(), self.w_s0(x).float()
@@ -378,6 +388,31 @@ class TIE(nn.Module):
                     wp = self.w_p(pos).float()
                     r, s = r + wp, s - wp
             for blk in self.blocks:
-                v, r, s = blk(v, r, s, graph, has_edges, pos, mask, self.bf16)
-            out = self.head(v[batch.dynamic])
+                v, r, s = blk(v, r, s, graph, has_edges, pos, mask, self.bf16, rows)
+            dynamic = torch.nonzero(batch.dynamic).flatten()
+            out = self.head(v[dynamic if rows is None else rows[0][dynamic]])
         return out.float()
+
+    share_kinematic_rows = True   # False: a row of v per token (the reference the tests compare with)
+
+    @staticmethod
+    def shared_rows(x: torch.Tensor, batch: StepBatch):
+        """(token -> row, a token per row) that gives kinematic tokens with equal input rows
+        one row of v, or None when none repeat. They receive no edges, so their v is a
+        function of that row alone through every block (their r and s, which carry the
+        position term, stay per token): the GEMMs, norms and FFN of v then run once per
+        distinct wall or gripper motion instead of once per surface sample (43-50 % of a
+        training batch's tokens). Exact: each row is what every token that shares it gets."""
+        kinematic = torch.nonzero(batch.token_kind == KINEMATIC).flatten()
+        if len(kinematic) < 2:
+            return None
+        unique, inverse = torch.unique(x[kinematic].detach(), dim=0, return_inverse=True)
+        if len(unique) == len(kinematic):
+            return None
+        own = torch.nonzero(batch.token_kind != KINEMATIC).flatten()
+        token_row = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
+        token_row[own] = torch.arange(len(own), device=x.device)
+        token_row[kinematic] = len(own) + inverse
+        first = torch.full((len(unique),), x.shape[0], dtype=torch.long, device=x.device)
+        first = first.scatter_reduce(0, inverse, kinematic, reduce="amin")
+        return token_row, torch.cat([own, first])

@@ -1,6 +1,8 @@
 """benchmark training: training throughput (samples per second) on this machine's cores,
 side by side in one run: one process at 1 thread and at 2 threads, two independent runs
-at once (1 thread each), and one DDP run of 2 ranks (gloo, 1 thread each).
+at once (1 thread each), and one DDP run of 2 ranks (gloo, 1 thread each); and one thread
+with a row of v per kinematic token, as training ran before it shared one row per distinct
+wall or gripper motion (TIE.shared_rows).
 
     benchmark training [--steps 20] [--batch 4] [--bag bags/box_bath] [--config tie_plus_small.yaml]
 
@@ -41,6 +43,9 @@ def worker(args) -> None:
     from tie_ros.tools.train_samples import batch_loss
 
     torch.set_num_threads(args.threads)
+    if args.row_per_token:   # the training forward before kinematic rows were shared
+        from tie_ros.models.tie import TIE
+        TIE.share_kinematic_rows = False
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
         torch.distributed.init_process_group("gloo")
@@ -75,10 +80,11 @@ def worker(args) -> None:
         torch.distributed.destroy_process_group()
 
 
-def run_case(args, threads: int, processes: int, ddp: bool) -> float:
+def run_case(args, threads: int, processes: int, ddp: bool, row_per_token: bool = False) -> float:
     """Samples per second of `processes` workers started together (all of them counted)."""
     command = [sys.executable, "-m", "tie_ros.tools.bench_training", "--worker", "--threads", str(threads),
-               "--steps", str(args.steps), "--batch", str(args.batch), "--bag", args.bag, "--config", args.config]
+               "--steps", str(args.steps), "--batch", str(args.batch), "--bag", args.bag, "--config", args.config] \
+        + (["--row-per-token"] if row_per_token else [])
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(ROOT)}
     if ddp:
         env.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE=str(processes))
@@ -93,11 +99,12 @@ def run_case(args, threads: int, processes: int, ddp: bool) -> float:
     return sum(r["samples"] for r in results) / max(r["seconds"] for r in results)
 
 
-CASES = [  # label, threads per process, processes, DDP
-    ("one process, 1 thread", 1, 1, False),
-    ("one process, 2 threads", 2, 1, False),
-    ("two runs at once, 1 thread each", 1, 2, False),
-    ("DDP, 2 ranks of 1 thread", 1, 2, True),
+CASES = [  # label, threads per process, processes, DDP, a row of v per kinematic token (as before)
+    ("one process, 1 thread", 1, 1, False, False),
+    ("1 thread, a row per kinematic token", 1, 1, False, True),
+    ("one process, 2 threads", 2, 1, False, False),
+    ("two runs at once, 1 thread each", 1, 2, False, False),
+    ("DDP, 2 ranks of 1 thread", 1, 2, True, False),
 ]
 
 
@@ -111,6 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "config" / "models" / "tie_plus_small.yaml"))
     ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--row-per-token", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if min(args.steps, args.batch, args.threads) < 1:
         ap.error("--steps and --batch must be at least 1")
@@ -125,15 +133,15 @@ def main(argv=None) -> int:
           f"{Path(args.bag).name}, batch {args.batch}, {args.steps} timed steps per process")
     print(f"{'case':<34} {'samples/s':>10} {'vs 1 thread':>12}")
     rates = {}
-    for label, threads, processes, ddp in CASES:
+    for label, threads, processes, ddp, row_per_token in CASES:
         try:
-            rates[label] = run_case(args, threads, processes, ddp)
+            rates[label] = run_case(args, threads, processes, ddp, row_per_token)
         except RuntimeError as err:
             print(f"{label:<34} failed: {err}")
             continue
         base = rates.get(CASES[0][0])
         print(f"{label:<34} {rates[label]:10.2f} {rates[label] / base:11.2f}x" if base else f"{label:<34} failed")
-    both = {k: v for k, v in rates.items() if k != CASES[0][0]}
+    both = {k: v for k, v in rates.items() if k not in (CASES[0][0], CASES[1][0])}
     if both:
         best = max(both, key=both.get)
         print(f"best use of the cores: {best} ({both[best]:.2f} samples/s)")
