@@ -66,7 +66,7 @@ def test_precision_auto_is_bf16_exactly_on_cpus_with_native_bf16(tiny, scene):
     ckpt = Checkpoint.load(tiny)
     assert ckpt.build_model(RuntimeOptions(precision="auto")).bf16 is native
     assert RuntimeOptions(precision="auto").resolved().precision == expected
-    twin = twin_from_episode(ckpt, scene, precision="auto")        # the node's default
+    twin = twin_from_episode(ckpt, scene, options=RuntimeOptions(precision="auto"))   # the node's default
     assert twin.status(0.0)["precision"] == expected
     assert checkpoint.resolve_precision("auto", "cuda") == "fp32"     # native_bf16 is about CPUs
     assert [checkpoint.resolve_precision(p) for p in ("fp32", "bf16")] == ["fp32", "bf16"]

@@ -244,13 +244,14 @@ def test_the_preview_worker_steps_through_the_constraints(leaky, tmp_path):
     from tie_ros.runtime.twin_build import twin_from_episode
     ckpt, episode = leaky
     bag = write_episode_bag(episode, tmp_path / "leaky_bag")
-    worker = PreviewWorker(ckpt.path, str(bag), options=RuntimeOptions(precision="fp32", threads=1))
+    worker = PreviewWorker(ckpt.path, str(bag), RuntimeOptions(precision="fp32", threads=1))
     try:
         deadline = time.monotonic() + 60
         while not worker.ready() and worker.state == "starting" and time.monotonic() < deadline:
             time.sleep(0.05)
         assert worker.ready(), worker.state
-        twin = twin_from_episode(ckpt, episode, scene_name="leaky", model_name="leaky", precision="fp32")
+        twin = twin_from_episode(ckpt, episode, scene_name="leaky", model_name="leaky",
+                                 options=RuntimeOptions(precision="fp32"))
         plan = [PlanPoint(10 * episode.dt, episode.gripper_poses[-1])]
         there = twin.preview(plan, 20, worker=worker)
         assert twin.events["preview_worker_lost"] == 0      # the worker rolled it out

@@ -70,8 +70,9 @@ def scene_files(tmp_path_factory):
 PARENT = """
 import sys, time
 from tie_ros.runtime.preview_worker import PreviewWorker
+from tie_ros.sim.checkpoint import RuntimeOptions
 checkpoint, scene, wait = sys.argv[1:]
-worker = PreviewWorker(checkpoint, scene, precision="fp32", torch_threads=1)
+worker = PreviewWorker(checkpoint, scene, RuntimeOptions(precision="fp32", threads=1))
 print("worker", worker._proc.pid, flush=True)
 if wait == "ready":
     end = time.monotonic() + 120

@@ -16,9 +16,12 @@ from tie_ros.runtime.twin import Twin
 from tie_ros.runtime.twin_build import build_twin, twin_from_episode
 from tie_ros.core.kinematics import slerp
 from tie_ros.runtime.twin_inputs import InputRejected, PlanPoint, PoseTrack, SceneError, interpolate_poses, plan_schedule
+from tie_ros.sim.checkpoint import RuntimeOptions
 
 DT = 1.0 / 60.0
 torch.set_num_threads(1)  # as the node's default torch_threads: 2 threads on a busy 2-core CPU are ~10x slower
+
+FP32 = RuntimeOptions(precision="fp32")
 
 
 @pytest.fixture(scope="module")
@@ -341,8 +344,8 @@ def wait_ready(worker, seconds=60.0):
 
 def test_preview_in_worker_process_equals_preview_here(ckpt, scene_bag):
     from tie_ros.runtime.preview_worker import PreviewWorker
-    twin = build_twin(ckpt.path, scene_bag, precision="fp32")
-    worker = PreviewWorker(ckpt.path, scene_bag, precision="fp32")
+    twin = build_twin(ckpt.path, scene_bag, FP32)
+    worker = PreviewWorker(ckpt.path, scene_bag, FP32)
     try:
         assert wait_ready(worker), worker.state
         import tie_ros   # the child runs the same copy of the package as this process
@@ -366,8 +369,8 @@ def test_preview_in_worker_process_equals_preview_here(ckpt, scene_bag):
 
 def test_preview_goes_on_here_when_the_worker_dies(ckpt, scene_bag):
     from tie_ros.runtime.preview_worker import PreviewWorker
-    twin = build_twin(ckpt.path, scene_bag, precision="fp32")
-    worker = PreviewWorker(ckpt.path, scene_bag, precision="fp32")
+    twin = build_twin(ckpt.path, scene_bag, FP32)
+    worker = PreviewWorker(ckpt.path, scene_bag, FP32)
     assert wait_ready(worker), worker.state
     twin.tick(1.0)
     plan = [PlanPoint(300 * DT, grippers_at(0.03))]   # more states than the socket buffers: the worker is mid-plan
@@ -382,7 +385,7 @@ def test_preview_goes_on_here_when_the_worker_dies(ckpt, scene_bag):
     assert worker.state.startswith("failed")
     np.testing.assert_allclose(result.states[-1].positions, here.states[-1].positions, atol=1e-9)
     # a worker that cannot start says why and is never used
-    bad = PreviewWorker(ckpt.path + ".missing", scene_bag)
+    bad = PreviewWorker(ckpt.path + ".missing", scene_bag, FP32)
     assert not wait_ready(bad) and "not found" in bad.state.lower(), bad.state
     bad.close()
 

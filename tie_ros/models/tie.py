@@ -77,7 +77,7 @@ class TIEBlock(nn.Module):
         """rows (implicit modes): (token -> row of v, a token per row of v) when tokens with
         the same input row share one row of v (see TIE.shared_rows); r and s keep a row per
         token."""
-        M, D = (v.shape[0], v.shape[1]) if rows is None else (r.shape[0], v.shape[1])
+        M, D = v.shape[0] if rows is None else r.shape[0], v.shape[1]
         lp = bf16
         H = self.heads
         d = D // H

@@ -261,7 +261,8 @@ def build(p: dict):
     ValueError (CheckpointError, SceneError, a refused setting) says why not."""
     # twin_build loads the models and the bag reader: when the node builds, not for --help
     from tie_ros.runtime.twin_build import build_twin
-    twin = build_twin(p["checkpoint"], p["scene"], device=p["device"], precision=p["precision"],
+    from tie_ros.sim.checkpoint import RuntimeOptions
+    twin = build_twin(p["checkpoint"], p["scene"], RuntimeOptions(device=p["device"], precision=p["precision"]),
                       max_particles=p["max_particles"])   # a larger scene is refused here
     reason = apply_live_settings(p, twin)
     if reason:

@@ -12,6 +12,7 @@ from typing import Callable
 from tie_ros.runtime.preview_worker import PreviewWorker
 from tie_ros.runtime.previews import run_preview
 from tie_ros.runtime.twin_inputs import InputRejected
+from tie_ros.sim.checkpoint import RuntimeOptions
 
 PLAN_QUEUE_DEPTH = 5   # plans waiting for the preview thread (as the plan subscription's depth)
 
@@ -92,7 +93,8 @@ class PreviewService:
         new, error = None, None
         if p["preview_worker"]:
             try:
-                new = PreviewWorker(p["checkpoint"], p["scene"], p["device"], p["precision"], p["torch_threads"])
+                options = RuntimeOptions(device=p["device"], precision=p["precision"], threads=p["torch_threads"])
+                new = PreviewWorker(p["checkpoint"], p["scene"], options)
             except OSError as err:
                 error = f"preview worker not started ({err}); previews run on a node thread"
         old, self.worker = self.worker, new

@@ -37,14 +37,9 @@ class PreviewWorker:
     """Start the child at once; it reports ready in the background (a few seconds:
     imports, kernels, model).  Until `ready()` the caller rolls previews out itself."""
 
-    def __init__(self, checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto",
-                 torch_threads: int = 1, *, options=None):
-        """`options` (a checkpoint.RuntimeOptions: device, precision, threads) replaces
-        device, precision and torch_threads when given."""
-        # sim.checkpoint loads torch and the models: this module stays light for the node
-        # (preview_service imports it) and for the child, which ignores SIGINT before they load
-        from tie_ros.sim.checkpoint import RuntimeOptions
-        options = options or RuntimeOptions(device=device, precision=precision, threads=int(torch_threads))
+    def __init__(self, checkpoint: str, scene: str, options):
+        """options: the checkpoint.RuntimeOptions (device, precision, threads) the child
+        builds its twin with."""
         parent, child = socket.socketpair()
         self._conn = Connection(os.dup(parent.fileno()))
         parent.close()

@@ -49,19 +49,19 @@ def shipped_bag_dirs() -> list[Path]:
     return dirs + [Path(__file__).resolve().parents[2] / "bags"]
 
 
-def build_twin(checkpoint: str, scene: str, device: str = "cpu", precision: str = "auto", *,
-               options=None, **twin_options) -> Twin:
+NODE_OPTIONS = RuntimeOptions(precision="auto")   # the node's defaults: cpu, bf16 where native
+
+
+def build_twin(checkpoint: str, scene: str, options: RuntimeOptions = NODE_OPTIONS, **twin_options) -> Twin:
     """Load a checkpoint (CheckpointError) and a scene (SceneError), check they match,
-    and return the Twin at the scene's first frame. `options` (a
-    checkpoint.RuntimeOptions) replaces device and precision when given."""
+    and return the Twin at the scene's first frame, its model run with `options`."""
     ckpt = Checkpoint.load(checkpoint)
     episode, label = episode_for_scene(scene)
-    return twin_from_episode(ckpt, episode, device=device, precision=precision, options=options, scene_name=label,
-                             model_name=ckpt.name, **twin_options)
+    return twin_from_episode(ckpt, episode, scene_name=label, model_name=ckpt.name, options=options, **twin_options)
 
 
-def twin_from_episode(ckpt, episode, device: str = "cpu", scene_name: str = "", model_name: str = "",
-                      precision: str = "auto", *, options=None, **twin_options) -> Twin:
+def twin_from_episode(ckpt, episode, scene_name: str = "", model_name: str = "",
+                      options: RuntimeOptions = NODE_OPTIONS, **twin_options) -> Twin:
     """A Twin of a loaded checkpoint.Checkpoint at the episode's first frame (SceneError
     where the scene does not fit it)."""
     known = ckpt.material_names
@@ -74,7 +74,6 @@ def twin_from_episode(ckpt, episode, device: str = "cpu", scene_name: str = "", 
         raise SceneError(f"scene {scene_name} has {episode.num_particles} particles > max_particles {max_particles}")
     if episode.num_particles == 0:
         raise SceneError(f"scene {scene_name} has no particles")
-    options = options or RuntimeOptions(device=device, precision=precision)
     sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, options)
     state = sim.initial_state(episode, 0)
     names = [g.name for g in episode.gripper_shapes]

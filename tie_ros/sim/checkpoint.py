@@ -37,10 +37,9 @@ SOURCE_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
 # state below, or anything a newer writer added) is kept in Checkpoint.training
 STORED = ("format", "format_version", "tie_ros_version", "model_config", "physics", "train_config", "state_dict",
           "materials", "domain", "dt", "radius", "spacing", "stats", "data_summary", "metrics")
-# what train keeps to resume: optimizer, scheduler (state dicts), epoch, step, best_valid,
-# best_rollout, train_seconds and, with a weight average, trained_state_dict
-# what export leaves out: resuming needs it, running does not (trained_state_dict: the
-# raw weights beside a weight average, as large as the model itself)
+# train's resume state also holds epoch, step and best_rollout (kept by export); what
+# export leaves out is what only resuming needs (trained_state_dict: the raw weights
+# beside a weight average, as large as the model itself)
 TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds", "trained_state_dict")
 
 

@@ -36,6 +36,7 @@ from tie_ros.data.bags import read_episode, write_episode_bag
 from tie_ros.ros.live import PredictorSession, _pose
 from tie_ros.ros.ros_convert import seconds_to_stamp, stamp_to_seconds
 from tie_ros.runtime.twin_build import build_twin, episode_for_scene
+from tie_ros.sim.checkpoint import RuntimeOptions
 
 
 def block_episode(template, n: int):
@@ -60,7 +61,7 @@ def block_episode(template, n: int):
 def alone_rollout(bag: Path, checkpoint: str, precision: str = "auto"):
     """(simulator, start state) of the bag's scene, built in this process as the node
     builds its own: what rollout_alone_ms times."""
-    twin = build_twin(checkpoint, str(bag), precision=precision)
+    twin = build_twin(checkpoint, str(bag), RuntimeOptions(precision=precision))
     return twin.sim, twin.state
 
 

@@ -24,7 +24,7 @@ from tie_ros.runtime.twin_build import episode_for_scene, twin_from_episode
 
 def run_twin(ckpt: checkpoint.Checkpoint, episode, every: int | None, seed: int = 0) -> dict:
     """Per-step seconds of one pass over the episode (every: observation period in steps)."""
-    twin = twin_from_episode(ckpt, episode, precision="fp32")
+    twin = twin_from_episode(ckpt, episode, options=checkpoint.RuntimeOptions(precision="fp32"))
     camera = None
     if every:
         camera = SyntheticCamera(episode.positions.astype(np.float64), twin.sim.material_index(episode), every,
