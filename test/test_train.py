@@ -44,7 +44,7 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     assert ckpt.material_names == ["dough", "water"]   # the dataset's order
     assert ckpt.model_config.hidden == 16 and ckpt.train_config["batch_size"] == 2
     assert sorted(ckpt.training) == ["best_rollout", "best_valid", "epoch", "optimizer", "scheduler", "step",
-                                     "train_seconds"]
+                                     "train_cpu_seconds", "train_seconds"]
     ckpt.build_model()  # rebuilt from the file alone
     assert any("abstract" in k for k in ckpt.state_dict)
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
@@ -233,6 +233,22 @@ def test_cosine_schedule_warms_up_decays_to_min_lr_and_resumes(dataset, tmp_path
         run_train(dataset, tmp_path / "x", "schedule=cosine")
     with pytest.raises(ConfigError, match="plateau or cosine"):
         run_train(dataset, tmp_path / "y", "schedule=linear")
+
+
+def test_cpu_budget_counts_this_process_and_resumes(dataset, tmp_path):
+    """budget_clock=cpu: max_minutes counts the run's own CPU time (what a busy machine
+    cannot take away), carried over a resume; an unknown clock is a one-line error."""
+    budget = 0.02    # minutes: 1.2 CPU seconds, a few epochs of TINY
+    _, result = run_train(dataset, tmp_path / "run", "epochs=1000", f"max_minutes={budget}", "budget_clock=cpu")
+    first = Checkpoint.load(tmp_path / "run" / "last.pt").training
+    assert 1 < result["epochs"] < 1000 and first["train_cpu_seconds"] >= 60 * budget
+    _, more = run_train(dataset, tmp_path / "run", "epochs=1000", f"max_minutes={2 * budget}", "budget_clock=cpu",
+                        f"resume={tmp_path / 'run' / 'last.pt'}")
+    second = Checkpoint.load(tmp_path / "run" / "last.pt").training
+    assert more["epochs"] > result["epochs"] and 120 * budget <= second["train_cpu_seconds"] < 240 * budget
+    assert second["train_seconds"] > first["train_seconds"]
+    with pytest.raises(ConfigError, match="wall or cpu"):
+        run_train(dataset, tmp_path / "bad", "budget_clock=sundial")
 
 
 def test_weight_average_is_validated_saved_and_resumed(dataset, tmp_path):

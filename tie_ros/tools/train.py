@@ -48,7 +48,9 @@ class TrainConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)   # pushforward and validation rollouts step with it
     epochs: int = 5                   # passes (or steps_per_epoch chunks) over the training frames
     max_steps: int = 0                # stop after this many optimiser steps (0: no limit)
-    max_minutes: float = 0.0          # stop after this wall time (0: no limit); same budget for every method
+    max_minutes: float = 0.0          # stop after this much time (0: no limit); same budget for every method
+    budget_clock: str = "wall"        # what max_minutes counts: "wall" | "cpu" (this process's CPU time: equal
+                                      # budgets on a shared machine, where other work takes wall time)
     batch_size: int = 4               # scenes per step
     lr: float = 8e-4                  # Adam, as the paper
     lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
@@ -265,6 +267,7 @@ class Progress:
     best_valid: float = math.inf
     best_rollout: float = math.inf
     seconds_before: float = 0.0     # training seconds of the run(s) this one resumes
+    cpu_seconds_before: float = 0.0  # and their CPU seconds
 
 
 class Trainer:
@@ -287,7 +290,9 @@ class Trainer:
         self.out = Path(cfg.out)
         self.log_path = self.out / "train_log.csv"
         self.summary = data.summary(cfg)
-        self.started = time.perf_counter()
+        if cfg.budget_clock not in ("wall", "cpu"):
+            raise ConfigError(f"budget_clock must be wall or cpu, got {cfg.budget_clock!r}")
+        self.started, self.cpu_started = time.perf_counter(), time.process_time()
 
     def resume(self, path: str) -> None:
         """Weights, optimiser, schedule and progress from a last.pt this trainer wrote."""
@@ -301,7 +306,8 @@ class Trainer:
         self.optimiser.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.progress = Progress(state["epoch"], state["step"], state["best_valid"],
-                                 state.get("best_rollout", math.inf), state.get("train_seconds", 0.0))
+                                 state.get("best_rollout", math.inf), state.get("train_seconds", 0.0),
+                                 state.get("train_cpu_seconds", 0.0))
 
     def start(self) -> None:
         """The run folder and its log (kept and appended to by a resumed run); the clock."""
@@ -309,14 +315,21 @@ class Trainer:
         if self.dist.main and not self.log_path.exists():
             self.log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
         self.started = time.perf_counter() - self.progress.seconds_before
+        self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
 
     def seconds(self) -> float:
         return time.perf_counter() - self.started
 
+    def cpu_seconds(self) -> float:
+        return time.process_time() - self.cpu_started
+
+    def budget_seconds(self) -> float:
+        return self.cpu_seconds() if self.cfg.budget_clock == "cpu" else self.seconds()
+
     def out_of_budget(self) -> bool:
         cfg = self.cfg
         return bool((cfg.max_steps and self.progress.step >= cfg.max_steps)
-                    or (cfg.max_minutes and self.seconds() >= 60 * cfg.max_minutes))
+                    or (cfg.max_minutes and self.budget_seconds() >= 60 * cfg.max_minutes))
 
     def train_step(self, chunk, rng) -> float:
         """One optimiser step on the samples `chunk` -> its loss."""
@@ -406,7 +419,7 @@ class Trainer:
         cfg, data, p = self.cfg, self.data, self.progress
         training = {"optimizer": self.optimiser.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "epoch": p.epoch, "step": p.step, "best_valid": p.best_valid, "best_rollout": p.best_rollout,
-                    "train_seconds": self.seconds(),
+                    "train_seconds": self.seconds(), "train_cpu_seconds": self.cpu_seconds(),
                     # with averaging, the trained weights themselves (to resume from)
                     **({"trained_state_dict": self.model.state_dict()} if self.average else {})}
         checkpoint.Checkpoint.of_model(
