@@ -44,13 +44,14 @@ predictor:
     # fraction of the registered move applied per observation
     tracking_gain: 1.0   # range 1e-06..1.0
     # registration iterations per observation (coarse to fine)
-    tracking_iterations: 4   # range 1..20
+    tracking_iterations: 6   # range 1..20
     # length scale of the first iteration, in particle spacings
-    tracking_coarse_spacings: 3.0   # range 1.0..10.0
-    # only particles this near an observed point move (spacings): occluded parts keep the prediction
-    tracking_support_spacings: 2.0   # range 0.5..100.0
-    # an observed point with no particle near pulls its nearest one from this far (spacings)
-    tracking_reach_spacings: 8.0   # range 0.0..100.0
+    tracking_coarse_spacings: 5.0   # range 1.0..10.0
+    # only particles this near an observed point move (spacings), less the farther they are;
+    #   occluded parts beyond it keep the prediction
+    tracking_support_spacings: 10.0   # range 0.5..100.0
+    # an observed point farther than this from every particle is ignored as an outlier (spacings)
+    tracking_reach_spacings: 10.0   # range 0.0..100.0
     # largest move of a particle per observation (spacings)
     tracking_max_correction_spacings: 2.0   # range 0.0..100.0
     # fraction of move / time since the last correction added to the velocities

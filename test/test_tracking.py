@@ -75,15 +75,21 @@ def test_config_rejects_bad_values_naming_the_key():
             TrackingConfig(**bad)
 
 
-def test_an_exact_observation_moves_almost_nothing(sim, state):
-    """Observed points right on the particles (edges included): the edge bias is removed."""
+def test_an_exact_observation_moves_nothing_and_a_noisy_one_little(sim, state):
+    """Observed points right on the particles (edges included) leave no residual; 30 % of
+    them with 2 mm noise move the particles by less than the noise."""
     new, report = Tracker(TrackingConfig(), S).correct(sim, state, observed(state.positions, state.material))
-    assert np.abs(new.positions - state.positions).max() < 0.15 * S
+    np.testing.assert_array_equal(new.positions, state.positions)
     assert report.discrepancy_before == pytest.approx(0.0, abs=1e-12)
+    noisy = observed(state.positions, state.material, fraction=0.3, noise=0.002)
+    new, _ = Tracker(TrackingConfig(), S).correct(sim, state, noisy)
+    assert np.sqrt(((new.positions - state.positions) ** 2).sum(1).mean()) < 0.002
 
 
 def test_a_shifted_partial_noisy_observation_pulls_the_water_toward_it(sim, state):
-    truth = state.positions + [0.02, 0.0, 0.01]
+    """A shift of 0.4 spacings (a good model's error between two observations at 10 Hz);
+    on a regular lattice one beyond half a spacing aliases to a neighbour's place."""
+    truth = state.positions + [0.008, 0.0, 0.004]
     obs = observed(truth, state.material, fraction=0.3, noise=0.002)
     tracker = Tracker(TrackingConfig(), S)
     new, report = tracker.correct(sim, state, obs)
@@ -98,29 +104,39 @@ def test_a_shifted_partial_noisy_observation_pulls_the_water_toward_it(sim, stat
     np.testing.assert_allclose(new.velocities[w], 0.3 * move / sim.dt, atol=1e-9)
 
 
-def test_an_occluded_half_keeps_its_prediction(sim, state):
-    truth = state.positions + [0.015, 0.0, 0.0]
+def test_an_occluded_part_follows_its_seen_neighbours_less_with_distance(sim, state):
+    """The hidden part moves with the smooth correction of the seen one, less the farther
+    it is; beyond support_spacings of every observed point it keeps its prediction."""
+    truth = state.positions + [0.008, 0.0, 0.0]
     seen = state.positions[:, 0] < -0.02          # only the left part is observed
     obs = observed(truth[seen], state.material[seen])
     new, _ = Tracker(TrackingConfig(), S).correct(sim, state, obs)
-    support = TrackingConfig().support_spacings * S
-    far = state.positions[:, 0] > -0.02 + support + S   # out of support of every observed point
-    assert far.sum() > 50
-    np.testing.assert_array_equal(new.positions[far], state.positions[far])
-    inner = state.positions[:, 0] < -0.02 - 2 * S     # observed, away from the occluder's edge
-    # followed in part only: next to an occluder the edge-bias estimate is itself biased
-    assert (new.positions[inner, 0] - state.positions[inner, 0]).mean() > 0.3 * 0.015
+    shift = new.positions[:, 0] - state.positions[:, 0]
+    w = water(state)
+    inner = w & (state.positions[:, 0] < -0.02 - 2 * S)      # observed, away from the occluder's edge
+    near = w & ~seen & (state.positions[:, 0] < -0.02 + 3 * S)
+    far = w & (state.positions[:, 0] > -0.02 + 5 * S)
+    assert shift[inner].mean() > 0.6 * 0.008
+    assert shift[inner].mean() > shift[near].mean() > shift[far].mean() > 0
+    narrow = TrackingConfig(support_spacings=2.0)
+    new, _ = Tracker(narrow, S).correct(sim, state, obs)
+    beyond = state.positions[:, 0] > -0.02 + narrow.support_spacings * S + S   # out of support of every point
+    assert beyond.sum() > 50
+    np.testing.assert_array_equal(new.positions[beyond], state.positions[beyond])
 
 
 def test_a_rigid_body_moves_as_a_whole(sim, state):
     cube = state.material == 1
     truth = state.positions.copy()
-    truth[cube] += [0.0, 0.015, 0.0]
+    truth[cube] += [0.0, 0.008, 0.0]
     new, _ = Tracker(TrackingConfig(), S).correct(sim, state, observed(truth, state.material, fraction=0.6))
     body = new.positions[cube]
     shift = body - state.positions[cube]
-    np.testing.assert_allclose(shift, shift.mean(0)[None].repeat(len(shift), 0), atol=1e-6)  # one translation
-    assert shift.mean(0)[1] > 0.008
+    rest = state.positions[cube]
+    pairwise = lambda x: np.linalg.norm(x[:, None] - x[None], axis=-1)   # noqa: E731
+    np.testing.assert_allclose(pairwise(body), pairwise(rest), atol=1e-9)   # one rigid motion
+    np.testing.assert_allclose(shift, shift.mean(0)[None].repeat(len(shift), 0), atol=1e-5)
+    assert shift.mean(0)[1] > 0.004
 
 
 def test_corrections_respect_the_container(sim, state):

@@ -110,9 +110,9 @@ TRACKING_HELP = {
     "gain": "fraction of the registered move applied per observation",
     "iterations": "registration iterations per observation (coarse to fine)",
     "coarse_spacings": "length scale of the first iteration, in particle spacings",
-    "support_spacings": "only particles this near an observed point move (spacings): occluded parts keep the "
-                        "prediction",
-    "reach_spacings": "an observed point with no particle near pulls its nearest one from this far (spacings)",
+    "support_spacings": "only particles this near an observed point move (spacings), less the farther they are; "
+                        "occluded parts beyond it keep the prediction",
+    "reach_spacings": "an observed point farther than this from every particle is ignored as an outlier (spacings)",
     "max_correction_spacings": "largest move of a particle per observation (spacings)",
     "velocity_gain": "fraction of move / time since the last correction added to the velocities",
     "reinit_spacings": "observed points this far (mean, spacings) from the particles count toward a "

@@ -4,22 +4,17 @@ An observation is what a perception pipeline gives: a partial, noisy cloud with 
 number of points and no correspondence to the particles, optionally labelled by
 material. `Tracker.correct` turns it into a correction of one TwinState:
 
-1. Registration, per material, a few iterations on a working copy of the positions:
-   * every observed point spreads a unit of mass over the particles within two length
-     scales (Gaussian weights, normalised per point, so an observed surface is claimed
-     by the particles nearest to it rather than pulling the whole neighbourhood), and
-     a point with no particle that near pulls its nearest particle from up to `reach`
-     (the water is where the prediction has not got to yet);
-   * each particle's target is the mass-weighted mean of its points, less what the same
-     estimate gives with the (supported) particles themselves as the observation: at the
-     edge of the observed region points lie on one side only and pull inward whether the
-     prediction is right or not; that bias goes;
-   * the displacements are smoothed over neighbouring particles with a prior of zero
-     displacement, so a particle moves with its well-observed neighbours, and only
-     particles within `support` of an observed point move: an occluded region keeps
-     its prediction.
+1. Registration, per material, a few iterations on a working copy of the positions (a
+   non-rigid ICP): every observed point's residual is its offset from its nearest
+   particle, and each particle moves by the Gaussian-weighted mean of the residuals
+   anchored around it, shrunk toward no move by a prior. Sensor noise averages out,
+   a right prediction stays where it is, and a wrong one follows the smooth field of
+   its observed neighbourhood; a point with no particle within `reach` is an outlier.
    The length scale goes from `coarse_spacings` to one spacing over the iterations
-   (coarse first catches moves larger than a spacing).
+   (coarse first: the errors of a good model are smooth, and an occluded region next
+   to an observed one shares them). Only particles within `support` of an observed
+   point move, weighted down with their distance from it by the prior; farther ones
+   keep the prediction.
 2. The prediction is blended toward the registered positions with `gain`, each
    particle's move clipped to `max_correction`; a rigid body moves as a whole (the
    best rigid fit of its particles' moves).
@@ -45,7 +40,7 @@ from scipy.spatial import cKDTree
 from tie_ros.core.neighbours import grid_neighbours
 from tie_ros.core.rigid import project_rigid
 
-PRIOR_MASS = 0.3     # zero-displacement prior in the smoothing, in units of one observed point's mass
+PRIOR_MASS = 1.0     # zero-move prior in the smoothing, in units of one observed point's weight
 MIN_RIGID_POINTS = 3  # a rigid body needs this many observed particles for a rigid fit
 KERNEL_REACH = 2.0    # Gaussian weights are cut off at this many sigmas (exp(-2) = 0.14 there)
 
@@ -55,10 +50,10 @@ class TrackingConfig:
     """How observations correct the twin (lengths in model particle spacings)."""
 
     gain: float = 1.0                    # fraction of the registered move applied, (0, 1]
-    iterations: int = 4                  # registration iterations per observation, coarse to fine
-    coarse_spacings: float = 3.0         # length scale of the first iteration (the last one's is 1)
-    support_spacings: float = 2.0        # only particles this near an observed point move
-    reach_spacings: float = 8.0          # an unexplained point pulls its nearest particle from this far
+    iterations: int = 6                  # registration iterations per observation, coarse to fine
+    coarse_spacings: float = 5.0         # length scale of the first iteration (the last one's is 1)
+    support_spacings: float = 10.0       # only particles this near an observed point move
+    reach_spacings: float = 10.0         # a point farther than this from every particle is ignored
     max_correction_spacings: float = 2.0  # largest move of one particle per observation
     velocity_gain: float = 0.3           # fraction of move / time-since-last-correction added to velocities
     reinit_spacings: float = 4.0         # discrepancy that counts toward a re-initialisation
@@ -154,43 +149,27 @@ def _kernel_sums(recv, src, values, weights, sigma, radius):
     return _csr_sums(*csr, recv, src, np.ascontiguousarray(values), np.ascontiguousarray(weights, np.float64), sigma)
 
 
-def _spread(p: np.ndarray, q: np.ndarray, sigma: float, radius: float):
-    """Each observed point q[j] spreads a unit of mass over the particles within
-    `radius` (Gaussian weights normalised per point) -> (mass (n,), mass-weighted sum
-    of the points (n, 3), has-a-particle per point (m,))."""
-    per_point, _ = _kernel_sums(q, p, q[:, :1], np.ones(len(p)), sigma, radius)
-    found = per_point > 0
-    mass, pull = _kernel_sums(p, q, q, np.where(found, 1.0 / np.maximum(per_point, 1e-300), 0.0), sigma, radius)
-    return mass, pull, found
-
-
 def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float, sigma: float,
               config: TrackingConfig) -> np.ndarray:
     """One registration pass of particles p (n, 3) to observed points q (m, 3) at length
-    scale sigma -> displacement (n, 3), zero where `movable` (n,) is False."""
-    p, q, support = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64), KERNEL_REACH * sigma
-    mass, pull, found = _spread(p, q, sigma, support)
-    lonely = np.flatnonzero(~found)
-    if len(lonely) and config.reach_spacings > 0:
-        distance, nearest = cKDTree(p).query(q[lonely], k=1, distance_upper_bound=config.reach_spacings * spacing)
-        hit = np.isfinite(distance)
-        np.add.at(mass, nearest[hit], 1.0)
-        np.add.at(pull, nearest[hit], q[lonely[hit]])
-    held = np.flatnonzero(mass > 0)   # only particles with observed mass carry a move to smooth
-    own = pull[held] / mass[held, None] - p[held]
-    # the same estimate with the movable particles as the observation is what the shape of
-    # the observed region alone pulls (inward at its edges, where points lie on one side only;
-    # measured against the particles within one spacing instead: 4.2x better M3SE on BoxBath
-    # with 30 % of the points seen, not 9.2x)
-    mass0, pull0, _ = _spread(p, np.ascontiguousarray(p[movable]), sigma, support)
-    own -= np.where(mass0[held, None] > 0, pull0[held] / np.maximum(mass0[held, None], 1e-12) - p[held], 0.0)
-    # smooth over neighbouring particles, each weighted by its observed mass, with a prior of no move
+    scale sigma -> displacement (n, 3), zero where `movable` (n,) is False.
+
+    Each observed point's residual is its offset from its nearest particle; a particle's
+    move is the Gaussian-weighted mean of the residuals anchored near it, shrunk toward
+    zero by PRIOR_MASS. A prediction that is right leaves only the sensor noise as
+    residuals, so it stays put (matching each particle to the mean of the points around
+    it instead moved a perfect prediction by 9 mm RMS on BoxBath, 30 % of points seen)."""
+    p, q = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64)
+    distance, nearest = cKDTree(p).query(q, k=1, distance_upper_bound=config.reach_spacings * spacing)
+    hit = np.isfinite(distance)   # a point farther than reach from every particle is an outlier
+    anchors = np.ascontiguousarray(p[nearest[hit]])
+    residuals = np.ascontiguousarray(q[hit] - anchors)
     move = np.zeros_like(p)
     rows = np.flatnonzero(movable)
-    if len(held) and len(rows):
-        weight, moved = _kernel_sums(np.ascontiguousarray(p[rows]), np.ascontiguousarray(p[held]),
-                                     np.ascontiguousarray(own), mass[held], sigma, support)
-        move[rows] = moved / (weight + PRIOR_MASS)[:, None]
+    if len(rows) and len(anchors):
+        weight, pulled = _kernel_sums(np.ascontiguousarray(p[rows]), anchors, residuals, np.ones(len(anchors)),
+                                      sigma, KERNEL_REACH * sigma)
+        move[rows] = pulled / (weight + PRIOR_MASS)[:, None]
     return move
 
 
