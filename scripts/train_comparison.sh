@@ -5,6 +5,8 @@
 # so other work on the machine does not shorten a run), one torch thread, seeds SEEDS
 # (default "0 1"). One run at a time, queued; the same command resumes the queue where it
 # stopped (a run with a `done` file is skipped, an interrupted one resumes from last.pt).
+# Each run also keeps what a 10-minute run would have selected (best_rollout_10min.pt: the
+# small-budget point of the same comparison, snapshot_minutes=10).
 #
 #   DATA_ROOT=data_now scripts/train_comparison.sh fluid_shake box_bath
 #
@@ -38,7 +40,7 @@ for seed in ${SEEDS:-0 1}; do
       [ -f "$out/last.pt" ] && resume=(resume="$out/last.pt")
       echo "train_comparison: $(date -Is) ${resume[*]:-start} $out" | tee -a ".cache/compare/$name.log"
       nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config "config/models/$model.yaml" --data "$data" \
-        seed="$seed" max_minutes="$minutes" budget_clock=cpu ema_decay=0.999 epochs=100000 steps_per_epoch=500 \
+        seed="$seed" max_minutes="$minutes" budget_clock=cpu snapshot_minutes=10 ema_decay=0.999 epochs=100000 steps_per_epoch=500 \
         valid_rollouts=8 valid_rollout_steps=1000 threads=1 log_every=100 out="$out" "${extra[@]}" "${resume[@]}" \
         >> ".cache/compare/$name.log" 2>&1
       touch "$out/done"

@@ -12,7 +12,7 @@ import torch
 from conftest import make_dataset
 from tie_ros.sim import checkpoint
 from tie_ros.sim.checkpoint import Checkpoint
-from tie_ros.tools import train
+from tie_ros.tools import train, train_dist
 from tie_ros.core.configs import ConfigError
 from tie_ros.models import normalise_target
 
@@ -144,10 +144,10 @@ def test_unknown_key_and_bad_checkpoint_are_one_line_errors(dataset, tmp_path):
 
 def test_ddp_two_gloo_processes(dataset, tmp_path):
     """Two gloo ranks end with the same weights (gradients averaged every step) after
-    training on disjoint samples (train.CHECK_ENV makes each rank write what it did)."""
+    training on disjoint samples (train_dist.CHECK_ENV makes each rank write what it did)."""
     torchrun = Path(sys.executable).parent / "torchrun"
     check = tmp_path / "check"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", train.CHECK_ENV: str(check)}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", train_dist.CHECK_ENV: str(check)}
     result = subprocess.run(   # --standalone: the rendezvous takes a free port itself
         [str(torchrun), "--standalone", "--nproc-per-node", "2",
          "-m", "tie_ros.tools.train", "--data", str(dataset), f"out={tmp_path / 'ddp'}", "epochs=1", *TINY],
@@ -247,6 +247,14 @@ def test_cpu_budget_counts_this_process_and_resumes(dataset, tmp_path):
     second = Checkpoint.load(tmp_path / "run" / "last.pt").training
     assert more["epochs"] > result["epochs"] and 120 * budget <= second["train_cpu_seconds"] < 240 * budget
     assert second["train_seconds"] > first["train_seconds"]
+    # the smaller budget's selection, kept on the way: what a run of that budget selected
+    _, snapped = run_train(dataset, tmp_path / "snap", "epochs=1000", f"max_minutes={2 * budget}", "budget_clock=cpu",
+                           f"snapshot_minutes={budget}")
+    kept = Checkpoint.load(tmp_path / "snap" / f"best_rollout_{budget:g}min.pt")
+    assert kept.training["train_cpu_seconds"] < 120 * budget     # selected by then (maybe earlier)
+    assert kept.training["step"] < snapped["steps"]
+    with pytest.raises(ConfigError, match="valid_rollouts"):
+        run_train(dataset, tmp_path / "nosnap", "snapshot_minutes=1", "valid_rollouts=0")
     with pytest.raises(ConfigError, match="wall or cpu"):
         run_train(dataset, tmp_path / "bad", "budget_clock=sundial")
 

@@ -20,7 +20,7 @@ import argparse
 import copy
 import dataclasses
 import math
-import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -28,8 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed
-from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from tie_ros.core.configs import ConfigError, describe, from_dict, parse_overrides, read_mapping
@@ -37,6 +35,7 @@ from tie_ros.data.dataset import load_dataset
 from tie_ros.models import ModelConfig, build_model
 from tie_ros.sim import checkpoint
 from tie_ros.sim.rollout import PhysicsConfig
+from tie_ros.tools.train_dist import Distributed, epoch_generators
 from tie_ros.tools.train_samples import FrameSampler, Pusher, batch_loss, model_stats, rollout_error
 
 
@@ -49,6 +48,9 @@ class TrainConfig:
     epochs: int = 5                   # passes (or steps_per_epoch chunks) over the training frames
     max_steps: int = 0                # stop after this many optimiser steps (0: no limit)
     max_minutes: float = 0.0          # stop after this much time (0: no limit); same budget for every method
+    snapshot_minutes: float = 0.0     # also keep what a run of this smaller budget would have selected: there
+                                      # the epoch ends early and is validated, and best_rollout.pt is copied
+                                      # to best_rollout_<N>min.pt (one long run gives the short point too)
     budget_clock: str = "wall"        # what max_minutes counts: "wall" | "cpu" (this process's CPU time: equal
                                       # budgets on a shared machine, where other work takes wall time)
     batch_size: int = 4               # scenes per step
@@ -132,67 +134,6 @@ def load_config(config_path: str | None, data: str | None, overrides: list[str])
     if problem:
         raise ConfigError(problem)
     return cfg
-
-
-CHECK_ENV = "TIE_ROS_DDP_CHECK"
-
-
-class Distributed:
-    """torchrun sets RANK/WORLD_SIZE; without them this is a single process.
-
-    With TIE_ROS_DDP_CHECK=FOLDER in the environment each rank also writes
-    FOLDER/rank<k>.pt at the end ({"state_dict", "samples": the training sample indices
-    of each of its steps}), so a test can check that the ranks ended with the same
-    weights and trained on disjoint samples."""
-
-    def __init__(self, device: str):
-        self.world = int(os.environ.get("WORLD_SIZE", "1"))
-        self.rank = int(os.environ.get("RANK", "0"))
-        self.check_dir = os.environ.get(CHECK_ENV, "")
-        self.samples: list[list[int]] = []
-        if self.world > 1:
-            torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-            if device.startswith("cuda"):
-                torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def wrap(self, model):
-        if self.world == 1:
-            return model
-        return DistributedDataParallel(model, find_unused_parameters=True)
-
-    def mean(self, value: float) -> float:
-        if self.world == 1:
-            return value
-        tensor = torch.tensor([value], dtype=torch.float64)
-        torch.distributed.all_reduce(tensor)
-        return float(tensor.item()) / self.world
-
-    def record(self, indices) -> None:
-        if self.check_dir:
-            self.samples.append([int(k) for k in indices])
-
-    def write_check(self, model) -> None:
-        if self.check_dir:
-            state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-            Path(self.check_dir).mkdir(parents=True, exist_ok=True)
-            torch.save({"state_dict": state, "samples": self.samples}, Path(self.check_dir) / f"rank{self.rank}.pt")
-
-    def close(self):
-        if self.world > 1:
-            torch.distributed.destroy_process_group()
-
-
-def epoch_generators(seed: int, epoch: int, rank: int, world: int):
-    """The epoch's data order (one permutation for all ranks, each takes its own slice,
-    so the ranks train on disjoint samples) and this rank's noise and pushforward
-    generator. Both depend on (seed, epoch, rank) alone, so a run resumed at an epoch
-    draws exactly what the uninterrupted run would have, with no state to store."""
-    order_seed, *rank_seeds = np.random.SeedSequence([seed, epoch]).spawn(1 + world)
-    return np.random.default_rng(order_seed), np.random.default_rng(rank_seeds[rank])
 
 
 class WeightAverage:
@@ -290,6 +231,8 @@ class Trainer:
         self.out = Path(cfg.out)
         self.log_path = self.out / "train_log.csv"
         self.summary = data.summary(cfg)
+        if cfg.snapshot_minutes and not cfg.valid_rollouts:
+            raise ConfigError("snapshot_minutes keeps a best_rollout.pt: it needs valid_rollouts > 0")
         if cfg.budget_clock not in ("wall", "cpu"):
             raise ConfigError(f"budget_clock must be wall or cpu, got {cfg.budget_clock!r}")
         self.started, self.cpu_started = time.perf_counter(), time.process_time()
@@ -316,6 +259,7 @@ class Trainer:
             self.log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
         self.started = time.perf_counter() - self.progress.seconds_before
         self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
+        self.snapshot_kept = self.snapshot_path().is_file()
 
     def seconds(self) -> float:
         return time.perf_counter() - self.started
@@ -325,6 +269,21 @@ class Trainer:
 
     def budget_seconds(self) -> float:
         return self.cpu_seconds() if self.cfg.budget_clock == "cpu" else self.seconds()
+
+    def snapshot_path(self) -> Path:
+        return self.out / f"best_rollout_{self.cfg.snapshot_minutes:g}min.pt"
+
+    def snapshot_due(self) -> bool:
+        """The budget clock has passed snapshot_minutes and the snapshot is not kept yet."""
+        return bool(self.cfg.snapshot_minutes and not self.snapshot_kept
+                    and self.budget_seconds() >= 60 * self.cfg.snapshot_minutes)
+
+    def keep_snapshot(self) -> None:
+        if not self.snapshot_due():
+            return
+        if self.dist.main:
+            shutil.copyfile(self.out / "best_rollout.pt", self.snapshot_path())
+        self.snapshot_kept = True
 
     def out_of_budget(self) -> bool:
         cfg = self.cfg
@@ -366,6 +325,8 @@ class Trainer:
                 bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
             if self.out_of_budget():
                 budget_hit = True
+                break
+            if self.snapshot_due():   # validated and kept as the smaller budget's selection (train())
                 break
         bar.close()
         return losses, budget_hit
@@ -429,19 +390,12 @@ class Trainer:
             training=training).save(self.out / name)
 
 
-def run_device(cfg: TrainConfig, dist: Distributed) -> str:
-    """cfg.device; under DDP on CUDA each rank's own GPU."""
-    if cfg.device.startswith("cuda") and dist.world > 1:
-        return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-    return cfg.device
-
-
 def train(cfg: TrainConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     dist = Distributed(cfg.device)
-    device = run_device(cfg, dist)
+    device = dist.device(cfg.device)
     trainer = Trainer(cfg, load_training_data(cfg), dist, device)
     if cfg.resume:
         trainer.resume(cfg.resume)
@@ -450,6 +404,7 @@ def train(cfg: TrainConfig) -> dict:
     while trainer.progress.epoch < cfg.epochs and not budget_hit:
         losses, budget_hit = trainer.train_epoch()
         trainer.end_epoch(losses, *trainer.validate())
+        trainer.keep_snapshot()
     dist.write_check(trainer.model)
     dist.close()
     p = trainer.progress
