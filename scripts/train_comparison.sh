@@ -12,7 +12,8 @@
 # SET=compare: TIE+, TIE, the Transformer (A), implicit edges (B, FluidShake: the A-D
 #   ablation) and GNS at the small size, seeds SEEDS (default "0 1").
 # SET=sweep: TIE+ around the regime below, seed 0: width (tiny), pushforward off on
-#   FluidShake / on (3 steps) elsewhere, input noise x0.5 and x2 (model.input_noise).
+#   FluidShake / on (3 steps) elsewhere, input noise x0.5 and x2 (model.input_noise),
+#   mirror augmentation (augment=mirror: x -> -x, y -> -y at random).
 # Regime (as scripts/train_at_scale.sh, with a time budget in place of a step count):
 # weight average 0.999, Adam 8e-4 with the plateau schedule, selection on full-length
 # rollouts of 8 validation episodes every 500 steps; FluidShake adds pushforward (3 steps).
@@ -38,7 +39,8 @@ jobs() {  # domain
       if [ "$d" = fluid_shake ]; then echo "${d}_tie_plus_small_nopush_seed0 tie_plus_small 0 pushforward_steps=0"
       else echo "${d}_tie_plus_small_push_seed0 tie_plus_small 0 pushforward_steps=3"; fi
       echo "${d}_tie_plus_small_noisehalf_seed0 tie_plus_small 0 $push model.input_noise=$(.venv/bin/python -c "print($noise / 2)")"
-      echo "${d}_tie_plus_small_noisedouble_seed0 tie_plus_small 0 $push model.input_noise=$(.venv/bin/python -c "print($noise * 2)")" ;;
+      echo "${d}_tie_plus_small_noisedouble_seed0 tie_plus_small 0 $push model.input_noise=$(.venv/bin/python -c "print($noise * 2)")"
+      echo "${d}_tie_plus_small_mirror_seed0 tie_plus_small 0 $push augment=mirror" ;;
     *) echo "train_comparison: SET must be compare or sweep, got '$SET'" >&2; exit 2 ;;
   esac
 }

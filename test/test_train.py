@@ -12,7 +12,9 @@ import torch
 from conftest import make_dataset
 from tie_ros.sim import checkpoint
 from tie_ros.sim.checkpoint import Checkpoint
-from tie_ros.tools import train, train_dist
+from tie_ros.core import symmetry
+from tie_ros.data.dataset import load_dataset
+from tie_ros.tools import train, train_dist, train_samples
 from tie_ros.core.configs import ConfigError
 from tie_ros.models import normalise_target
 
@@ -276,3 +278,41 @@ def test_weight_average_is_validated_saved_and_resumed(dataset, tmp_path):
     run_train(dataset, tmp_path / "plain", "epochs=1")
     with pytest.raises(ConfigError, match="without ema_decay"):
         run_train(dataset, tmp_path / "plain", "epochs=2", "ema_decay=0.9", f"resume={tmp_path / 'plain' / 'last.pt'}")
+
+
+def sorted_rows(x):
+    x = np.round(np.asarray(x, dtype=np.float64), 9)
+    return x[np.lexsort(x.T[::-1])]
+
+
+def test_an_augmented_sample_is_the_mapped_scene(dataset):
+    """augment=dihedral: a sample drawn under a symmetry map is the original sample with
+    every position, velocity, kinematic surface sample, boundary feature and target mapped
+    (grippers and walls included); validation samples (no rng) are never mapped."""
+    ds = load_dataset(dataset)
+    cfg = train.load_config(None, str(dataset), [*TINY, "model.boundary_features=true"])
+    names = ds.split("train")
+    plain = train_samples.FrameSampler(ds, names, cfg.model, 0.06, 0.0)
+    mapped = train_samples.FrameSampler(ds, names, cfg.model, 0.06, 0.0, augment="dihedral")
+    k = 3
+    base, base_target = plain.sample(k, None)
+    seen = set()
+    for seed in range(40):
+        j = int(np.random.default_rng(seed).integers(8))   # the sampler's first draw picks the map
+        scene, target = mapped.sample(k, np.random.default_rng(seed))
+        a = symmetry.AUGMENTS["dihedral"][j]
+        seen.add(j)
+        np.testing.assert_allclose(scene.positions, symmetry.map_points(a, base.positions), atol=1e-12)
+        np.testing.assert_allclose(scene.velocity_history, symmetry.map_points(a, base.velocity_history), atol=1e-12)
+        np.testing.assert_allclose(target, symmetry.map_points(a, base_target), atol=1e-9)
+        np.testing.assert_allclose(sorted_rows(scene.kin_positions), sorted_rows(symmetry.map_points(a, base.kin_positions)),
+                                   atol=1e-8)
+        np.testing.assert_allclose(scene.boundary[:, :3], symmetry.map_points(a, base.boundary[:, :3]), atol=1e-9)
+        np.testing.assert_allclose(scene.boundary[:, 3], base.boundary[:, 3], atol=1e-9)
+    assert seen == set(range(8)) and len(base.kin_positions) > 0 and (base.boundary[:, 3] > 0).any()
+    again, _ = mapped.sample(k, None)
+    np.testing.assert_array_equal(again.positions, base.positions)
+    _, result = run_train(dataset, dataset.parent / "augmented", "epochs=1", "augment=mirror")
+    assert result["steps"] == 3
+    with pytest.raises(ConfigError, match="augment must be one of"):
+        run_train(dataset, dataset.parent / "bad_augment", "augment=rotate")

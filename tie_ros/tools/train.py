@@ -31,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from tie_ros.core.configs import ConfigError, describe, from_dict, parse_overrides, read_mapping
+from tie_ros.core.symmetry import AUGMENTS
 from tie_ros.data.dataset import load_dataset
 from tie_ros.models import ModelConfig, build_model
 from tie_ros.sim import checkpoint
@@ -77,6 +78,8 @@ class TrainConfig:
     # to steer back to the true frame t+1. 0: off (input noise only).
     pushforward_steps: int = 0        # up to this many model steps before a sample (0: off)
     pushforward_share: float = 0.5    # share of the samples that are pushed forward
+    augment: str = "none"             # symmetry of each training sample about gravity (core.symmetry): "none",
+                                      # "mirror" (x -> -x, y -> -y at random) or "dihedral" (also x <-> y)
 
 
 def cosine_factor(step: int, warmup: int, total: int, floor: float) -> float:
@@ -189,8 +192,10 @@ def load_training_data(cfg: TrainConfig) -> TrainingData:
     stats = model_stats(dataset.stats, info["dt"])
     if cfg.pushforward_steps < 0 or not 0.0 <= cfg.pushforward_share <= 1.0:
         raise ConfigError("pushforward_steps must be >= 0 and pushforward_share in [0, 1]")
+    if cfg.augment not in AUGMENTS:
+        raise ConfigError(f"augment must be one of {', '.join(AUGMENTS)}, got {cfg.augment!r}")
     train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise,
-                             cfg.pushforward_steps, cfg.pushforward_share)
+                             cfg.pushforward_steps, cfg.pushforward_share, cfg.augment)
     valid_names = dataset.split("valid") or dataset.split("train")[:1]
     valid_set = FrameSampler(dataset, valid_names, model_config, radius, 0.0)
     valid_rng = np.random.default_rng(cfg.seed + 1)

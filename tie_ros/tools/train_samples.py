@@ -3,11 +3,13 @@ and targets (with input noise and pushforward), the model's own steps for pushfo
 the one-step loss of a batch and the validation rollouts' error."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import torch
 
+from tie_ros.core import symmetry
 from tie_ros.core.metrics import m3se
 from tie_ros.models import SceneInput, make_batch, normalise_target
 from tie_ros.sim.rollout import (KinematicGeometry, Simulator, history_length, rollout, scene_input,
@@ -18,10 +20,12 @@ class FrameSampler:
     """Builds model inputs and normalised targets for (episode, frame) pairs."""
 
     def __init__(self, dataset, names: list[str], model_config, radius: float, noise_std: float,
-                 pushforward_steps: int = 0, pushforward_share: float = 0.0):
+                 pushforward_steps: int = 0, pushforward_share: float = 0.0, augment: str = "none"):
         self.episodes = [dataset.episode(n) for n in names]
         self.geometry = [KinematicGeometry.from_shapes(e.container_walls, e.gripper_shapes, e.spacing)
                          for e in self.episodes]
+        self.maps = symmetry.AUGMENTS[augment]
+        self.mapped_geometry: dict[tuple[int, int], KinematicGeometry] = {}
         self.boundary = bool(model_config.boundary_features)
         self.index = [(i, t) for i, e in enumerate(self.episodes) for t in range(e.num_frames - 1)]
         self.model_config = model_config
@@ -54,10 +58,29 @@ class FrameSampler:
             walk = np.cumsum(rng.normal(0.0, step_std, size=state.velocity_history.shape), axis=0)
             state.velocity_history = state.velocity_history + walk
             state.positions = state.positions + walk.sum(axis=0) * episode.dt
-        scene = scene_input(self.geometry[i], state, episode.container_poses[t + 1], episode.gripper_poses[t + 1],
-                            episode.dt, self.radius, self.boundary)
         next_velocity = (episode.positions[t + 1] - state.positions) / episode.dt
+        poses = episode.container_poses[t + 1], episode.gripper_poses[t + 1]
+        geometry = self.geometry[i]
+        if rng is not None and len(self.maps) > 1:
+            k = int(rng.integers(len(self.maps)))
+            if k:
+                geometry, state, poses, next_velocity = self._mapped(i, k, state, poses, next_velocity)
+        scene = scene_input(geometry, state, *poses, episode.dt, self.radius, self.boundary)
         return scene, next_velocity
+
+    def _mapped(self, i: int, k: int, state, poses, next_velocity):
+        """The sample under symmetry map k (core.symmetry): the same physics, another scene."""
+        a = self.maps[k]
+        if (i, k) not in self.mapped_geometry:
+            e = self.episodes[i]
+            self.mapped_geometry[i, k] = KinematicGeometry.from_shapes(
+                symmetry.map_shapes(a, e.container_walls), symmetry.map_shapes(a, e.gripper_shapes), e.spacing)
+        state = dataclasses.replace(state, positions=symmetry.map_points(a, state.positions),
+                                    velocity_history=symmetry.map_points(a, state.velocity_history),
+                                    container_pose=symmetry.map_poses(a, state.container_pose),
+                                    gripper_poses=symmetry.map_poses(a, state.gripper_poses))
+        poses = tuple(symmetry.map_poses(a, pose) for pose in poses)
+        return self.mapped_geometry[i, k], state, poses, symmetry.map_points(a, next_velocity)
 
 
 def model_stats(dataset_stats: dict, dt: float) -> dict:
