@@ -1,6 +1,7 @@
 """report end to end on a tiny run (two tiny checkpoints trained for a few steps on a
 synthetic dataset, the shipped RiceGrip bag, short rollouts), its generated sentences,
-and bench_scaling at tiny sizes."""
+its grouping of seeds (run folders ..._seed<N> with a best_rollout_10min.pt) and
+bench_scaling at tiny sizes."""
 import csv
 import json
 
@@ -81,7 +82,7 @@ def test_run_names_and_generated_sentences():
         e = report_checkpoints.Entry("fluid_shake", family, "small", f"fluid_shake_{family}_small", "x.pt", 1000)
         rows = [{"position_m3se": v, "one_step_m3se": v / 100, "ms_per_step_median": ms, "failure_step": None}
                 for v in m3se]
-        return report_text.Summary(e, rows)
+        return report_text.Group([report_text.Summary(e, rows)])
 
     ours, gns = summary("tie_plus", [2e-3, 3e-3], 10.0), summary("gns", [1e-3, 1.2e-3], 20.0)
     text = " ".join(report_text.loss_sentences("FluidShake", [ours, gns]))

@@ -190,33 +190,70 @@ def error_vs_step(path: Path, title: str, series: list[dict], long_title: str | 
     return path
 
 
-MARKERS = {"tiny": "v", "small": "o", "default": "s", "paper": "D", "shipped": "*"}
+BUDGET_MARKERS = ("s", "o", "^", "D", "v", "P")   # smallest budget first
+
+
+def _model_colours(plt, n: int) -> list:
+    """n colours, no two alike: tab10, tab20, or evenly spaced along turbo beyond 20."""
+    if n <= 20:
+        palette = plt.get_cmap("tab10" if n <= 10 else "tab20")
+        return [palette(k) for k in range(n)]
+    return [plt.get_cmap("turbo")(k / (n - 1)) for k in range(n)]
+
+
+def _error_bars(ax, r: dict, colour) -> None:
+    """The min-max over seeds around a point, where the row has them."""
+    x, y = r["ms_per_step"], r["m3se"]
+    xr, yr = r.get("ms_range"), r.get("m3se_range")
+    if xr is None or yr is None or not np.isfinite([*xr, *yr]).all():
+        return
+    ax.errorbar([x], [y], xerr=[[x - xr[0]], [xr[1] - x]], yerr=[[y - yr[0]], [yr[1] - y]], fmt="none",
+                ecolor=colour, elinewidth=1, capsize=3, alpha=0.8, zorder=2)
 
 
 def speed_vs_accuracy(path: Path, rows: list[dict], title: str) -> Path:
-    """rows: {family, size, params, ms_per_step, m3se}; log-log, one colour per model
-    family (the same family, the same colour in every chart), one marker per size, each
-    point labelled with its family, size and parameter count."""
+    """rows: {family, params, ms_per_step, m3se} and, where known, size, seeds, budget (its
+    label), budget_minutes, ms_range and m3se_range ((min, max) over seeds). Log-log; one
+    colour per model (family, size, parameters; no two models share one), one marker per
+    budget, a line joining a model's budgets, error bars for the min-max over seeds; each
+    model labelled once with its family, size and parameter count."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 5))
-    palette = plt.get_cmap("tab10")
-    families = sorted({r["family"] for r in rows})
-    for r in rows:
-        colour = palette(families.index(r["family"]) % 10)
-        size = r.get("size", "default")
-        ax.scatter(r["ms_per_step"], r["m3se"], color=colour, s=55, marker=MARKERS.get(size, "P"),
-                   edgecolor="k", linewidth=0.4)
-        name = r["family"] if size == "default" else f"{r['family']} {size}"
-        ax.annotate(f"{name} ({r['params'] / 1e6:.2f}M)",
-                    (r["ms_per_step"], r["m3se"]), fontsize=7, color=colour, textcoords="offset points",
-                    xytext=(5, 3))
+    # matplotlib only when drawing (see _plt)
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import NullFormatter
+    fig, ax = plt.subplots(figsize=(7.5, 5.2))
+    key = lambda r: (r["family"], r.get("size", "default"), r["params"])  # noqa: E731
+    models = list(dict.fromkeys(key(r) for r in rows))
+    colours = _model_colours(plt, len(models))
+    order = lambda r: r.get("budget_minutes") or 0  # noqa: E731
+    budgets = list(dict.fromkeys(r.get("budget", "") for r in sorted(rows, key=order)))
+    markers = {b: BUDGET_MARKERS[i % len(BUDGET_MARKERS)] for i, b in enumerate(budgets)}
+    handles = []
+    for model, colour in zip(models, colours):
+        mine = sorted((r for r in rows if key(r) == model), key=order)
+        if len(mine) > 1:
+            ax.plot([r["ms_per_step"] for r in mine], [r["m3se"] for r in mine], "-", color=colour, lw=1, alpha=0.7)
+        for r in mine:
+            _error_bars(ax, r, colour)
+            ax.scatter(r["ms_per_step"], r["m3se"], color=colour, s=55, marker=markers[r.get("budget", "")],
+                       edgecolor="k", linewidth=0.4, zorder=3)
+        family, size, params = model
+        name = family if size == "default" else f"{family} {size}"
+        size_text = f"{params / 1e6:.2f}M" if params >= 1e5 else f"{params / 1e3:.1f}k"
+        ax.annotate(f"{name} ({size_text})", (mine[-1]["ms_per_step"], mine[-1]["m3se"]), fontsize=7,
+                    color=colour, textcoords="offset points", xytext=(5, 3))
+        handles.append(Line2D([], [], color=colour, marker="o", ls="-", label=name))
+    if len(budgets) > 1 or budgets[0]:
+        handles += [Line2D([], [], color="0.4", marker=m, ls="", label=b or "no budget") for b, m in markers.items()]
+    ax.legend(handles=handles, fontsize=7, loc="best")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    from matplotlib.ticker import NullFormatter   # see _plt
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("inference ms/step (this CPU)")
     ax.set_ylabel("rollout position M3SE (m²)")
-    ax.set_title(title + "\ncolour: model family; marker: size (v tiny, o small, s default)", fontsize=9)
+    seeds = max((r.get("seeds", 1) for r in rows), default=1)
+    ax.set_title(title + "\ncolour: model; marker: training budget" + (
+        f"; bars: min–max over seeds (up to {seeds}), points: seed means" if seeds > 1 else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

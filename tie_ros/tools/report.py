@@ -4,11 +4,18 @@ pictures, all from one run.
     python -m tie_ros.tools.report --out docs                 # the published results
     python -m tie_ros.tools.report --out /tmp/r --quick       # a few minutes: shipped bags only, short rollouts
 
-Checkpoints are found by name: <runs>/<domain>_<model>[_<size>]/best_rollout.pt (the
+Checkpoints are found by name: <runs>/<domain>_<model>[_<size>][_seed<N>]/best_rollout.pt (the
 epoch with the best validation rollouts) or else best.pt, e.g. runs/fluid_shake_tie_plus_small/
 (model: tie_plus, tie, implicit, transformer, gns; --runs may repeat), plus the shipped
-tie_ros/checkpoints/<domain>_<model>.pt. Test episodes per domain: the shipped bag bags/<domain> (held-
-out seed 9000) and the first --test-episodes of the test split of data/<domain>.
+tie_ros/checkpoints/<domain>_<model>.pt. A run's best_rollout_<N>min.pt (train's snapshot_minutes=N:
+what an N-minute run selected) is evaluated as a checkpoint of its own, at that budget (--budgets).
+Runs that differ only in _seed<N> are one configuration: the tables give the mean over seeds and
+the min-max range, and the sentences call two models indistinguishable where those ranges overlap.
+Test episodes per domain: the shipped bag bags/<domain> (held-out seed 9000) and the first
+--test-episodes of the test split of data/<domain>.
+
+    python -m tie_ros.tools.report --runs runs_compare --no-shipped --domains fluid_shake,box_bath \
+        --data data_now --test-episodes 8 --out docs/compare --jobs 2    # the 2-seed, 10/30-min comparison
 
 Every checkpoint is rolled out (tie_ros.tools.stability.safe_rollout: rollout.Simulator.step,
 the node's stepping code) on its domain's test episodes, on the generalisation
@@ -44,6 +51,7 @@ from tie_ros.tools.report_checkpoints import CHECKPOINT_FILES, DOMAINS, REPO, En
 from tie_ros.tools.report_figures import draw_figures
 from tie_ros.tools.report_jobs import Settings, plan_jobs, run_jobs
 from tie_ros.tools.report_markdown import build_markdown
+from tie_ros.tools.report_text import Summary, group_summaries
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -68,8 +76,25 @@ def _parser() -> argparse.ArgumentParser:
                         help="file names tried in each run folder, in order (default best_rollout.pt,best.pt)")
     parser.add_argument("--no-shipped", action="store_true", help="leave out the shipped checkpoints")
     parser.add_argument("--exclude", action="append", default=[],
-                        help="run folder name to leave out (e.g. one still training); repeatable")
+                        help="run folder name to leave out (e.g. one still training), its snapshots too; repeatable")
+    parser.add_argument("--budgets", default="all", help="which best_rollout_<N>min.pt snapshots of each run to "
+                        "evaluate: all (default), none, or minutes, comma-separated (e.g. 10)")
     return parser
+
+
+def _budgets(parser: argparse.ArgumentParser, text: str):
+    """--budgets: None (every snapshot), () (none) or the minutes asked for."""
+    if text == "all":
+        return None
+    if text == "none":
+        return ()
+    try:
+        minutes = tuple(float(m) for m in text.split(",") if m)
+    except ValueError:
+        minutes = ()
+    if not minutes or not all(0 < m < float("inf") for m in minutes):
+        parser.error(f"--budgets {text!r}: give all, none or positive minutes, comma-separated (e.g. 10)")
+    return minutes
 
 
 def _settings(parser: argparse.ArgumentParser, args) -> Settings:
@@ -105,6 +130,19 @@ def _json_default(x):
     return str(x)
 
 
+def _group_rows(entries: list[Entry], test: dict) -> list[dict]:
+    """Table 1's numbers per configuration over its seeds: mean and min-max over seeds."""
+    out = []
+    for g in group_summaries([Summary(e, test[e.name]) for e in entries if test.get(e.name)]):
+        row = {"domain": g.entry.domain, "model": g.entry.label, "budget": g.entry.budget_label,
+               "checkpoints": [s.entry.name for s in g.members], "seeds": [s.entry.seed for s in g.members],
+               "rollouts": len(g.rows), "failed": g.failures}
+        for key in ("position_m3se", "one_step_m3se", "ms_per_step_median"):
+            row[key] = {"mean": g.mean(key), "per_seed": g.per_seed(key), "min_max": g.spread(key)}
+        out.append(row)
+    return out
+
+
 def _write_rows(out: Path, entries: list[Entry], test: dict, stab: dict, command: str, started: str,
                 notes: list[str]) -> None:
     """results.json and results.csv: every row of the run, one per checkpoint and episode or case."""
@@ -114,10 +152,11 @@ def _write_rows(out: Path, entries: list[Entry], test: dict, stab: dict, command
             e = next(e for e in entries if e.name == name)
             for r in rs:
                 flat.append({"kind": kind, "checkpoint": name, "domain": e.domain, "model": e.label,
-                             "parameters": e.parameters, **{k: v for k, v in r.items() if k != "per_step_m3se"}})
+                             "seed": e.seed, "budget": e.budget_label, "parameters": e.parameters,
+                             **{k: v for k, v in r.items() if k != "per_step_m3se"}})
     (out / "results.json").write_text(json.dumps(
         {"command": command, "date": started, "checkpoints": [e.__dict__ for e in entries], "rows": flat,
-         "notes": notes}, indent=1, default=_json_default))
+         "groups": _group_rows(entries, test), "notes": notes}, indent=1, default=_json_default))
     keys = list(dict.fromkeys(k for r in flat for k, v in r.items() if not isinstance(v, (dict, list))))
     with (out / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
@@ -136,11 +175,11 @@ def main(argv=None) -> int:
 
     # collect: the checkpoints, then every rollout of each in a job
     entries, notes = discover(args.runs or [REPO / "runs"], settings.domains, tuple(args.checkpoint_files.split(",")),
-                              not args.no_shipped)
+                              not args.no_shipped, _budgets(parser, args.budgets))
     for name in args.exclude:
-        if any(e.name == name for e in entries):
+        if any(name in (e.name, e.run) for e in entries):
             notes.append(f"{name}: left out of this report (--exclude)")
-    entries = [e for e in entries if e.name not in args.exclude]
+    entries = [e for e in entries if e.name not in args.exclude and e.run not in args.exclude]
     log(f"{len(entries)} checkpoint(s): " + ", ".join(e.name for e in entries))
     jobs, sources_info = plan_jobs(entries, settings, notes, log)
     log(f"{len(jobs)} evaluation job(s), {args.jobs} process(es)")

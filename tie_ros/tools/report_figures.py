@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tie_ros.tools import charts
 from tie_ros.tools.report_checkpoints import FAMILIES, TITLES, Entry
-from tie_ros.tools.report_text import Summary
+from tie_ros.tools.report_text import Summary, group_summaries
 
 GIF_LIMIT_BYTES = 1_500_000
 
@@ -23,14 +23,21 @@ def make_gif(path: Path, true, pred, material, title: str, max_frames: int = 24)
         every = math.ceil(every * 1.5)
 
 
-def _speed_chart(out: Path, domain: str, mine: list[Entry], summaries: list[Summary]) -> str | None:
-    pts = [{"family": FAMILIES.get(e.family, (e.family, None))[0], "size": e.size or "default",
-            "params": e.parameters, "ms_per_step": s.ms, "m3se": s.rollout}
-           for e, s in zip(mine, summaries) if s.ms and s.rollout and math.isfinite(s.rollout)]
+def _speed_chart(out: Path, domain: str, summaries: list[Summary]) -> str | None:
+    """One point per configuration and budget: the seed means, with the min-max over seeds
+    as error bars."""
+    groups = group_summaries(summaries)
+    pts = [{"family": FAMILIES.get(g.entry.family, (g.entry.family, None))[0], "size": g.entry.size or "default",
+            "params": g.entry.parameters, "ms_per_step": g.ms, "m3se": g.rollout, "seeds": g.seeds,
+            "budget": g.entry.budget_label, "budget_minutes": g.entry.budget_facts.get("budget_minutes"),
+            "ms_range": g.spread("ms_per_step_median") if g.seeds > 1 else None,
+            "m3se_range": g.spread("position_m3se") if g.seeds > 1 else None}
+           for g in groups if g.ms and g.rollout and math.isfinite(g.rollout)]
     if not pts:
         return None
     name = f"speed_vs_accuracy_{domain}.png"
-    charts.speed_vs_accuracy(out / name, pts, f"{TITLES[domain]}: speed vs accuracy ({len(mine)} model(s), this CPU)")
+    models = len({(p["family"], p["size"], p["params"]) for p in pts})
+    charts.speed_vs_accuracy(out / name, pts, f"{TITLES[domain]}: speed vs accuracy ({models} model(s), this CPU)")
     return name
 
 
@@ -39,7 +46,7 @@ def _error_chart(out: Path, domain: str, summaries: list[Summary], long_rows: di
     series = []
     for s in summaries:
         row = long_rows.get(s.entry.name)
-        series.append({"label": s.entry.label, "runs": [(r["per_step_m3se"], r["failure_step"]) for r in s.rows],
+        series.append({"label": s.entry.run_label, "runs": [(r["per_step_m3se"], r["failure_step"]) for r in s.rows],
                        "long": None if row is None else (row["per_step_m3se"], row["failure_step"])})
     first = next(iter(long_rows.values()), None)
     name = f"error_vs_step_{domain}.png"
@@ -77,7 +84,7 @@ def draw_figures(out: Path, domains: list[str], entries: list[Entry], test: dict
         if not mine:
             continue
         summaries = [Summary(e, test[e.name]) for e in mine]
-        speed = _speed_chart(out, d, mine, summaries)
+        speed = _speed_chart(out, d, summaries)
         if speed:
             figures[(d, "speed_vs_accuracy")] = speed
         long_rows = {e.name: r for e in mine for r in stab.get(e.name, []) if r["case"] == "long_3x"}

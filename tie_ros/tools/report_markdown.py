@@ -9,8 +9,9 @@ import math
 import numpy as np
 
 from tie_ros.tools.report_checkpoints import DOMAINS, FAMILIES, TITLES, Entry
-from tie_ros.tools.report_text import (Summary, budget_sentences, case_legend, loss_sentences, mean, overlap, pct, rank, sci,
-                                 shown, table)
+from tie_ros.tools.report_text import (Group, Summary, budget_change_sentences, budget_sentences, by_budget, case_legend,
+                                       group_summaries, loss_sentences, mean, overlap, pct, rank, sci, seed_range,
+                                       seeds_overlap, shown, table, trained_text)
 
 TABLE1_FAMILIES = ("tie_plus", "tie", "transformer", "gns")
 ABLATION = {"A": ("transformer", "no", "no", "no"), "B": ("implicit", "yes", "no", "no"),
@@ -22,8 +23,9 @@ DEFINITIONS = ["## Definitions", "",
                "one-step M3SE is the error of a single step from the true state.",
                "- M3SE @10: the error at rollout step 10. Chamfer and EMD (exact matching) at the last frame, in "
                "metres.",
-               "- Speed-vs-accuracy charts plot ms/step (x, log) against rollout M3SE (y, log); labels are parameter "
-               "counts. Only the model sizes that were trained appear.", ""]
+               "- Speed-vs-accuracy charts plot ms/step (x, log) against rollout M3SE (y, log): one colour per model, "
+               "one marker per training budget, a line joining a model's budgets, the seed mean with bars for the "
+               "min–max over seeds; labels are parameter counts. Only the model sizes that were trained appear.", ""]
 
 
 def build_markdown(ctx: dict) -> str:
@@ -33,8 +35,9 @@ def build_markdown(ctx: dict) -> str:
     test = ctx["test"]
     summaries = {d: [Summary(e, test.get(e.name, [])) for e in entries if e.domain == d and test.get(e.name)]
                  for d in ctx["domains"]}
+    groups = {d: group_summaries(summaries[d], ctx["notes"]) for d in ctx["domains"]}   # notes before _checkpoints
     L = _intro(ctx) + _checkpoints(ctx) + _episodes(ctx)
-    L += _table1(ctx, summaries) + _table2(ctx) + _table3(summaries) + _table4(ctx)
+    L += _table1(ctx, groups) + _table2(ctx) + _table3(groups) + _table4(ctx)
     L += _scaling(ctx) + _figures(ctx) + DEFINITIONS
     return "\n".join(L) + "\n"
 
@@ -55,7 +58,7 @@ def _checkpoints(ctx: dict) -> list[str]:
     entries: list[Entry] = ctx["entries"]
     doms = ctx["domains"]
     L = ["## Checkpoints and training budgets", ""]
-    rows = [[TITLES[e.domain], e.label, f"`{shown(e.path, ctx['root'])}`", e.arch,
+    rows = [[TITLES[e.domain], e.run_label, f"`{shown(e.path, ctx['root'])}`", e.arch,
              f"{e.parameters:,}", e.budget, sci(e.budget_facts.get("valid_loss"))] for e in entries]
     L += table(["domain", "model", "checkpoint", "network", "parameters", "training budget (from the checkpoint)",
                 "best valid loss"], rows) if rows else ["No checkpoints found."]
@@ -89,40 +92,66 @@ def _episodes(ctx: dict) -> list[str]:
     return L
 
 
-def _table1(ctx: dict, summaries: dict) -> list[str]:
-    """Table 1: one-step and rollout M3SE per domain and model, with the generated comparisons."""
+SEED_NOTE = ("With several seeds of one configuration (run folders ..._seed<N>), a number is the mean over seeds "
+             "of each seed's mean over the test episodes, and (min–max) is its range over the seeds; failed counts "
+             "the failed rollouts over seeds x episodes. A budget is the run's time budget as stored "
+             "(train_config max_minutes and budget_clock, threads); a snapshot's is the N of its "
+             "best_rollout_<N>min.pt. Trained: the optimiser steps and minutes (on the budget's clock) in each run's "
+             "last.pt; for a snapshot, the step and time its checkpoint was saved at.")
+
+
+def _pivot(ctx: dict, groups: dict) -> list[list]:
+    """Table 1's overview: one row per model, size and budget, one cell per domain."""
     entries: list[Entry] = ctx["entries"]
     doms = ctx["domains"]
-    L: list[str] = []
-    L += ["## Table 1: one-step and rollout position M3SE (m²) per domain", ""]
+    budgets = list(dict.fromkeys(e.budget_label for e in entries))
     fams = [f for f in FAMILIES if f in TABLE1_FAMILIES or any(e.family == f for e in entries)]
     pivot = []
     for f in fams:
         for size in sorted({e.size for e in entries if e.family == f} or {""}):
-            cells = []
-            for d in doms:
-                s = next((s for s in summaries[d] if s.entry.family == f and s.entry.size == size), None)
-                cells.append("not trained" if s is None else f"{sci(s.one_step)} / {sci(s.rollout)}")
-            label = FAMILIES[f][0] + (f" ({size})" if size else "")
-            pivot.append([label] + cells)
-    L += ["One-step / full-rollout M3SE, mean over the test episodes:", ""]
-    L += table(["model"] + [TITLES[d] for d in doms], pivot) + [""]
-    detail = []
-    for d in doms:
-        for s in summaries[d]:
-            r = s.rows
-            detail.append([TITLES[d], s.entry.label, f"{s.entry.parameters:,}", len(r), sci(s.one_step),
-                           sci(mean(s.values("position_h10"))), sci(s.rollout), sci(mean(s.values("velocity_m3se"))),
-                           sci(mean(s.values("chamfer_last"))), sci(mean(s.values("emd_last"))),
-                           f"{s.failures}/{len(r)}", "n/a" if s.ms is None else f"{s.ms:.1f}",
-                           sci(mean(s.values("particle_steps_per_s")))])
-    L += table(["domain", "model", "params", "episodes", "one-step M3SE", "M3SE @10", "rollout M3SE",
-                "velocity M3SE", "Chamfer (m, last)", "EMD (m, last)", "failed", "ms/step", "particle-steps/s"],
-               detail) + [""]
+            for budget in [b for b in budgets if any(e.family == f and e.size == size and e.budget_label == b
+                                                     for e in entries)] or [""]:
+                cells = []
+                for d in doms:
+                    g = next((g for g in groups[d] if (g.entry.family, g.entry.size, g.entry.budget_label)
+                              == (f, size, budget)), None)
+                    cells.append("not trained" if g is None else f"{sci(g.one_step)} / {sci(g.rollout)}"
+                                 + (f" ({g.seeds} seeds)" if g.seeds > 1 else ""))
+                label = FAMILIES[f][0] + (f" ({size})" if size else "") + (f", {budget}" if len(budgets) > 1 and budget
+                                                                            else "")
+                pivot.append([label] + cells)
+    return pivot
+
+
+def _detail_row(d: str, g: Group) -> list:
+    episodes = sorted({len(s.rows) for s in g.members})
+    ms = lambda v: f"{v:.1f}"  # noqa: E731
+    return [TITLES[d], g.entry.label, g.entry.budget_label, trained_text(g), f"{g.entry.parameters:,}", g.seeds,
+            ", ".join(map(str, episodes)), g.cell("one_step_m3se"), sci(g.mean("position_h10")),
+            g.cell("position_m3se"), sci(g.mean("velocity_m3se")), sci(g.mean("chamfer_last")),
+            sci(g.mean("emd_last")), g.failed(), g.cell("ms_per_step_median", ms), sci(g.mean("particle_steps_per_s"))]
+
+
+def _table1(ctx: dict, groups: dict) -> list[str]:
+    """Table 1: one-step and rollout M3SE per domain, model and budget (over seeds), with
+    the generated comparisons."""
+    doms = ctx["domains"]
+    L = ["## Table 1: one-step and rollout position M3SE (m²) per domain", ""]
+    L += ["One-step / full-rollout M3SE, mean over the test episodes (and over seeds where there are several):", ""]
+    L += table(["model"] + [TITLES[d] for d in doms], _pivot(ctx, groups)) + [""]
+    if any(g.seeds > 1 or g.entry.snapshot_minutes is not None for d in doms for g in groups[d]):
+        L += [SEED_NOTE, ""]
+    L += table(["domain", "model", "budget", "trained (over seeds)", "params", "seeds", "episodes per seed",
+                "one-step M3SE", "M3SE @10",
+                "rollout M3SE", "velocity M3SE", "Chamfer (m, last)", "EMD (m, last)", "failed", "ms/step",
+                "particle-steps/s"], [_detail_row(d, g) for d in doms for g in groups[d]]) + [""]
     sentences = []
     for d in doms:
-        sentences += loss_sentences(TITLES[d], summaries[d])
-        sentences += budget_sentences(TITLES[d], [s.entry for s in summaries[d]])
+        at_budget = by_budget(groups[d])
+        for budget, gs in at_budget.items():
+            where = TITLES[d] + (f" [{budget}]" if len(at_budget) > 1 else "")
+            sentences += loss_sentences(where, gs) + budget_sentences(where, gs)
+        sentences += budget_change_sentences(TITLES[d], groups[d])
     L += [f"- {s}" for s in sentences] + [""]
     return L
 
@@ -145,7 +174,7 @@ def _table2(ctx: dict) -> list[str]:
             base = [np.nanmean(np.asarray(t["per_step_m3se"][1:n + 1], dtype=np.float64))
                     for t in test.get(e.name, []) if len(t["per_step_m3se"]) > n]
             b = mean(base)
-            rows2.append([r["label"], TITLES[e.domain], e.label, r["particles"], n, sci(r["position_m3se"]),
+            rows2.append([r["label"], TITLES[e.domain], e.run_label, r["particles"], n, sci(r["position_m3se"]),
                           sci(b), ("n/a" if rank(b) == math.inf or rank(r["position_m3se"]) == math.inf or b == 0
                                else f"{r['position_m3se'] / b:.3g}x"),
                           r["failure_step"] if r["failure_step"] is not None else "none",
@@ -155,51 +184,74 @@ def _table2(ctx: dict) -> list[str]:
                  "ratio", "failure step", "finite"], rows2) if rows2 else ["No variant results (no checkpoints or bags)."])
     L += [""]
     s2 = []
-    for variant, group in var_summaries.items():
-        s2 += [s for s in loss_sentences(f"{variant}", group) if "ms/step" not in s and "one-step" not in s]
+    for variant, summaries in var_summaries.items():
+        at_budget = by_budget(group_summaries(summaries))
+        for budget, gs in at_budget.items():
+            where = variant + (f" [{budget}]" if len(at_budget) > 1 else "")
+            s2 += [s for s in loss_sentences(where, gs) if "ms/step" not in s and "one-step" not in s]
     L += [f"- {s}" for s in s2] + [""]
     return L
 
 
-def _table3(summaries: dict) -> list[str]:
-    """Table 3: the A-D ablation on FluidShake at one network size."""
+def _table3(groups: dict) -> list[str]:
+    """Table 3: the A-D ablation on FluidShake at one network size, per budget (over seeds)."""
     L = ["## Table 3: ablation A-D on FluidShake", "",
          "A = masked Transformer, B = + implicit edges, C = + normalisation (TIE), D = + abstract particles (TIE+). "
-         "Networks and budgets as stored in the checkpoints (see above).", ""]
-    rows3, abl = [], {}
-    fs = summaries.get("fluid_shake", [])
-    of = lambda fam, size: next((s for s in fs if s.entry.family == fam and s.entry.size == size), None)  # noqa: E731
+         "Networks and budgets as stored in the checkpoints (see above); numbers over seeds as in Table 1.", ""]
+    fs = groups.get("fluid_shake", [])
     fams = [fam for fam, *_ in ABLATION.values()]
+    has = lambda fam, z: any(g.entry.family == fam and g.entry.size == z for g in fs)  # noqa: E731
     # one network size for all four configurations: the one most of them were trained at (small first)
-    size = max(dict.fromkeys(s.entry.size for s in fs if s.entry.family in fams),
-               key=lambda z: (sum(of(f, z) is not None for f in fams), z == "small"), default="")
-    for letter, (fam, implicit, norm, abstract) in ABLATION.items():
-        s = of(fam, size)
-        if s is None:
-            rows3.append([letter, FAMILIES[fam][0], implicit, norm, abstract, "not trained", "", "", "", ""])
-            continue
-        abl[letter] = s
-        rows3.append([letter, s.entry.label, implicit, norm, abstract, f"{s.entry.parameters:,}", sci(s.one_step),
-                      sci(s.rollout), f"{s.failures}/{len(s.rows)}", "n/a" if s.ms is None else f"{s.ms:.1f}"])
-    L += table(["config", "model", "implicit edges", "normalisation", "abstract particles", "params",
-                "one-step M3SE", "rollout M3SE", "failed", "ms/step"], rows3) + [""]
-    L += [f"- {s}" for s in _ablation_sentences(abl)] + [""]
+    size = max(dict.fromkeys(g.entry.size for g in fs if g.entry.family in fams),
+               key=lambda z: (sum(has(f, z) for f in fams), z == "small"), default="")
+    at_budget = by_budget([g for g in fs if g.entry.size == size and g.entry.family in fams]) or {"": []}
+    rows3, sentences = [], []
+    for budget, gs in at_budget.items():
+        abl = {}
+        for letter, (fam, implicit, norm, abstract) in ABLATION.items():
+            g = next((g for g in gs if g.entry.family == fam), None)
+            if g is None:
+                rows3.append([letter, FAMILIES[fam][0], budget, implicit, norm, abstract, "not trained", "", "", "",
+                              "", ""])
+                continue
+            abl[letter] = g
+            rows3.append([letter, g.entry.label, budget, implicit, norm, abstract, f"{g.entry.parameters:,}", g.seeds,
+                          g.cell("one_step_m3se"), g.cell("position_m3se"), g.failed(),
+                          g.cell("ms_per_step_median", lambda v: f"{v:.1f}")])
+        prefix = f"[{budget}] " if len(at_budget) > 1 else ""
+        sentences += [prefix + s for s in _ablation_sentences(abl)]
+    L += table(["config", "model", "budget", "implicit edges", "normalisation", "abstract particles", "params",
+                "seeds", "one-step M3SE", "rollout M3SE", "failed", "ms/step"], rows3) + [""]
+    L += [f"- {s}" for s in sentences] + [""]
     return L
+
+
+def _step_sentence(prev: str, cur: str, a: Group, b: Group) -> str | None:
+    """What one step of the ablation changes (no verdict where the seed ranges overlap)."""
+    x, y = a.rollout, b.rollout
+    if rank(x) == math.inf or rank(y) == math.inf:
+        return None
+    if seeds_overlap(a, b):
+        return (f"{prev} -> {cur}: rollout M3SE {sci(x)} -> {sci(y)}; the seed ranges overlap "
+                f"({seed_range(a, 'position_m3se')}; {seed_range(b, 'position_m3se')}): these seeds cannot tell "
+                "whether the step changes it.")
+    change = "lowers" if y < x else "**raises**"
+    return (f"{prev} -> {cur}: rollout M3SE {sci(x)} -> {sci(y)} ({change} it, {pct(x, y)}"
+            + ("; per-episode ranges overlap" if a.seeds == b.seeds == 1 and overlap(a.members[0], b.members[0])
+               else "") + ").")
 
 
 def _ablation_sentences(abl: dict) -> list[str]:
     """What each step A -> B -> C -> D changes, and whether D is the best configuration."""
-    s3 = []
     letters = [x for x in "ABCD" if x in abl]
-    for prev, cur in zip(letters, letters[1:]):
-        a, b = abl[prev].rollout, abl[cur].rollout
-        if rank(a) < math.inf and rank(b) < math.inf:
-            change = "lowers" if b < a else "**raises**"
-            s3.append(f"{prev} -> {cur}: rollout M3SE {sci(a)} -> {sci(b)} ({change} it, {pct(a, b)}"
-                      + ("; per-episode ranges overlap" if overlap(abl[prev], abl[cur]) else "") + ").")
+    s3 = [t for prev, cur in zip(letters, letters[1:]) if (t := _step_sentence(prev, cur, abl[prev], abl[cur]))]
     if "D" in abl and len(abl) > 1:
         best = min(abl.items(), key=lambda kv: rank(kv[1].rollout))
-        if best[0] != "D":
+        tied = [x for x in letters if x != "D" and seeds_overlap(abl[x], abl["D"])]
+        if tied and (best[0] == "D" or best[0] in tied):
+            s3.append(f"The lowest mean rollout M3SE is {best[0]}'s ({sci(best[1].rollout)}), but the seed ranges of "
+                      f"TIE+ (D) and {', '.join(tied)} overlap: these seeds cannot tell which configuration is best.")
+        elif best[0] != "D":
             s3.append(f"**TIE+ (D) is not the best configuration on FluidShake**: {best[0]} "
                       f"({best[1].entry.label}) has the lowest rollout M3SE ({sci(best[1].rollout)} vs {sci(abl['D'].rollout)}).")
         else:
@@ -222,7 +274,7 @@ def _stability_rows(entries: list[Entry], stab: dict) -> tuple[list[list], dict]
                 err += f" ({sci(r.get('m3se_finite_frames'))})"
             fail = "none" if r["failure_step"] is None else f"{r['failure_step']} ({r['failure_reason']})"
             rows4.append(((DOMAINS.index(e.domain), CASE_ORDER.get(r["case"], 9), r["label"], entries.index(e)),
-                          [TITLES[e.domain], r["label"], e.label, r["frames"] - 1, err, fail,
+                          [TITLES[e.domain], r["label"], e.run_label, r["frames"] - 1, err, fail,
                            "yes" if r["finite"] else "**no**"]))
             stab_groups.setdefault((e.domain, r["label"]), []).append((e, r))
     return [r for _, r in sorted(rows4, key=lambda kv: kv[0])], stab_groups
@@ -260,21 +312,32 @@ def _tie_plus_stability(stab_groups: dict) -> list[str]:
     does better."""
     s4 = []
     for (d, label), group in stab_groups.items():
-        ours = [(e, r) for e, r in group if e.family == "tie_plus"][:1]
-        for e, r in ours:
-            if r["failure_step"] is not None:
-                s4.append(f"{TITLES[d]}, {label}: **TIE+ fails** at step {r['failure_step']} ({r['failure_reason']}).")
-            if not r["finite"]:
-                s4.append(f"{TITLES[d]}, {label}: **TIE+ went non-finite** (at frame {r['finite_frames']}).")
-            for e2, r2 in group:
-                if e2.family == "tie_plus":
-                    continue
-                if r2["failure_step"] is None and r["failure_step"] is not None:
-                    s4.append(f"{TITLES[d]}, {label}: {e2.label} does not fail where TIE+ does.")
-                a, b = r["position_m3se"], r2["position_m3se"]
-                if rank(b) < rank(a):
-                    s4.append(f"{TITLES[d]}, {label}: **TIE+ loses** to {e2.label} ({sci(a)} vs {sci(b)}).")
+        # one TIE+ per seed and budget, against the models of that seed and budget
+        runs = lambda e: (e.seed, e.snapshot_minutes)  # noqa: E731
+        for run in dict.fromkeys(runs(e) for e, _ in group):
+            mine = [(e, r) for e, r in group if runs(e) == run]
+            for e, r in [(e, r) for e, r in mine if e.family == "tie_plus"][:1]:
+                s4 += _stability_against(f"{TITLES[d]}, {label}", e, r, mine)
     return s4
+
+
+def _stability_against(where: str, e, r: dict, group: list) -> list[str]:
+    """One TIE+ row of a stability case against the other models' rows."""
+    ours = "TIE+" if e.seed is None and e.snapshot_minutes is None else e.run_label
+    out = []
+    if r["failure_step"] is not None:
+        out.append(f"{where}: **{ours} fails** at step {r['failure_step']} ({r['failure_reason']}).")
+    if not r["finite"]:
+        out.append(f"{where}: **{ours} went non-finite** (at frame {r['finite_frames']}).")
+    for e2, r2 in group:
+        if e2.family == "tie_plus":
+            continue
+        if r2["failure_step"] is None and r["failure_step"] is not None:
+            out.append(f"{where}: {e2.run_label} does not fail where {ours} does.")
+        a, b = r["position_m3se"], r2["position_m3se"]
+        if rank(b) < rank(a):
+            out.append(f"{where}: **{ours} loses** to {e2.run_label} ({sci(a)} vs {sci(b)}).")
+    return out
 
 
 def _input_sensitivity(entries: list[Entry], test: dict, stab: dict) -> list[str]:
@@ -284,7 +347,7 @@ def _input_sensitivity(entries: list[Entry], test: dict, stab: dict) -> list[str
         base = mean([r["position_m3se"] for r in test.get(e.name, []) if r.get("shipped")])
         for r in stab.get(e.name, []):
             if r["case"] in ("pose_noise", "dropped_inputs") and base:
-                clean.setdefault(e.label + " on " + TITLES[e.domain], []).append(
+                clean.setdefault(e.run_label + " on " + TITLES[e.domain], []).append(
                     f"{r['label']}: {r['position_m3se'] / base:.3g}x" if r["position_m3se"] is not None and
                     math.isfinite(r["position_m3se"]) else f"{r['label']}: non-finite")
     return [f"Input sensitivity, {who} (error relative to the clean shipped bag): " + "; ".join(items) + "."
