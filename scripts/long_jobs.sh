@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Every long job of the training-at-scale work, in two lanes of one core each, in order;
+# the same command resumes both lanes where they stopped (each job resumes or is skipped
+# when done). Start it at the beginning of a session, under nice, and develop beside it:
+#
+#   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
+#
+# Lane 1: the comparison queue (scripts/train_comparison.sh: 2 seeds of TIE+, TIE, A, B,
+#         GNS on FluidShake and BoxBath), then its sweep (SET=sweep).
+# Lane 2: the long runs (scripts/train_at_scale.sh) of FluidShake and BoxBath, then the
+#         rest of the RiceGrip and FluidFall recordings (scripts/record_datasets.sh, one
+#         recorder) and their long runs.
+# FluidShake and BoxBath train on DATA_ROOT (default data_now: their complete datasets,
+# converted with bag2data --split-by-folder while the recording of the others went on).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root=${DATA_ROOT:-data_now}
+
+long_run() {  # domain data: one long run, skipped once it has reached its 50,000 steps
+  local out=runs_scale/${1}_seed0
+  [ -f "$out/done" ] && return 0
+  DATA=$2 scripts/train_at_scale.sh "$1"
+  .venv/bin/python -c "import sys; from tie_ros.sim.checkpoint import Checkpoint; \
+sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)" && touch "$out/done"
+}
+
+lane_1() {
+  DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
+  SET=sweep DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
+}
+
+lane_2() {
+  long_run fluid_shake "$root/fluid_shake"
+  long_run box_bath "$root/box_bath"
+  JOBS=1 scripts/record_datasets.sh rice_grip fluid_fall
+  long_run rice_grip data/rice_grip
+  long_run fluid_fall data/fluid_fall
+}
+
+echo "long_jobs: $(date -Is) start"
+lane_1 > .cache/long_jobs_lane1.log 2>&1 &
+lane_2 > .cache/long_jobs_lane2.log 2>&1 &
+wait
+echo "long_jobs: $(date -Is) both lanes done"
