@@ -26,9 +26,10 @@ FULL, SMALL = "30 CPU-min, 1 thread", "10 CPU-min, 1 thread (snapshot of a 30-mi
 
 
 def _used_the_budget(run, seed: int) -> None:
-    """last.pt as a finished 30 CPU-minute run leaves it."""
+    """last.pt as a finished 30 CPU-minute run leaves it (its validation not counted)."""
     last = checkpoint.Checkpoint.load(run / "last.pt")
-    dataclasses.replace(last, training={**last.training, "train_cpu_seconds": 1800.0 + seed}).save(run / "last.pt")
+    dataclasses.replace(last, training={**last.training, "train_cpu_seconds": 2100.0 + seed,
+                                        "validation_cpu_seconds": 300.0}).save(run / "last.pt")
 
 
 def _snapshot(run, seed: int) -> None:

@@ -46,7 +46,7 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     assert ckpt.material_names == ["dough", "water"]   # the dataset's order
     assert ckpt.model_config.hidden == 16 and ckpt.train_config["batch_size"] == 2
     assert sorted(ckpt.training) == ["best_rollout", "best_valid", "epoch", "optimizer", "scheduler", "step",
-                                     "train_cpu_seconds", "train_seconds"]
+                                     "train_cpu_seconds", "train_seconds", "validation_cpu_seconds"]
     ckpt.build_model()  # rebuilt from the file alone
     assert any("abstract" in k for k in ckpt.state_dict)
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
@@ -238,22 +238,26 @@ def test_cosine_schedule_warms_up_decays_to_min_lr_and_resumes(dataset, tmp_path
 
 
 def test_cpu_budget_counts_this_process_and_resumes(dataset, tmp_path):
-    """budget_clock=cpu: max_minutes counts the run's own CPU time (what a busy machine
-    cannot take away), carried over a resume; an unknown clock is a one-line error."""
+    """budget_clock=cpu: max_minutes counts the run's own CPU time in training steps (what a
+    busy machine cannot take away; validation not charged), carried over a resume; an
+    unknown clock is a one-line error."""
     budget = 0.02    # minutes: 1.2 CPU seconds, a few epochs of TINY
     _, result = run_train(dataset, tmp_path / "run", "epochs=1000", f"max_minutes={budget}", "budget_clock=cpu")
     first = Checkpoint.load(tmp_path / "run" / "last.pt").training
-    assert 1 < result["epochs"] < 1000 and first["train_cpu_seconds"] >= 60 * budget
+    assert 1 < result["epochs"] < 1000 and first["validation_cpu_seconds"] > 0
+    assert first["train_cpu_seconds"] - first["validation_cpu_seconds"] >= 60 * budget
     _, more = run_train(dataset, tmp_path / "run", "epochs=1000", f"max_minutes={2 * budget}", "budget_clock=cpu",
                         f"resume={tmp_path / 'run' / 'last.pt'}")
     second = Checkpoint.load(tmp_path / "run" / "last.pt").training
-    assert more["epochs"] > result["epochs"] and 120 * budget <= second["train_cpu_seconds"] < 240 * budget
+    trained = second["train_cpu_seconds"] - second["validation_cpu_seconds"]
+    assert more["epochs"] > result["epochs"] and 120 * budget <= trained < 240 * budget
+    assert second["validation_cpu_seconds"] > first["validation_cpu_seconds"]
     assert second["train_seconds"] > first["train_seconds"]
     # the smaller budget's selection, kept on the way: what a run of that budget selected
     _, snapped = run_train(dataset, tmp_path / "snap", "epochs=1000", f"max_minutes={2 * budget}", "budget_clock=cpu",
                            f"snapshot_minutes={budget}")
     kept = Checkpoint.load(tmp_path / "snap" / f"best_rollout_{budget:g}min.pt")
-    assert kept.training["train_cpu_seconds"] < 120 * budget     # selected by then (maybe earlier)
+    assert kept.training["train_cpu_seconds"] - kept.training["validation_cpu_seconds"] < 120 * budget  # by then
     assert kept.training["step"] < snapped["steps"]
     with pytest.raises(ConfigError, match="valid_rollouts"):
         run_train(dataset, tmp_path / "nosnap", "snapshot_minutes=1", "valid_rollouts=0")

@@ -40,7 +40,8 @@ STORED = ("format", "format_version", "tie_ros_version", "model_config", "physic
 # train's resume state also holds epoch, step and best_rollout (kept by export); what
 # export leaves out is what only resuming needs (trained_state_dict: the raw weights
 # beside a weight average, as large as the model itself)
-TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds", "train_cpu_seconds", "trained_state_dict")
+TRAINING_STATE = ("optimizer", "scheduler", "best_valid", "train_seconds", "train_cpu_seconds",
+                  "validation_cpu_seconds", "trained_state_dict")
 
 
 class CheckpointError(ValueError):
@@ -342,7 +343,7 @@ def export(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     ckpt = Checkpoint.load(source)
     training = dict(ckpt.training)
     metrics = dict(ckpt.metrics)
-    for key in ("train_seconds", "train_cpu_seconds"):
+    for key in ("train_seconds", "train_cpu_seconds", "validation_cpu_seconds"):
         if key in training:
             metrics[key] = training[key]
     for key in TRAINING_STATE:

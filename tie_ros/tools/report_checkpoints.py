@@ -115,7 +115,7 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
              "budget_minutes": snapshot_minutes or tc.get("max_minutes") or None,
              "snapshot_of": tc.get("max_minutes") if snapshot_minutes else None,
              "train_seconds": ckpt.training.get("train_seconds") or met.get("train_seconds"),
-             "train_cpu_seconds": ckpt.training.get("train_cpu_seconds") or met.get("train_cpu_seconds"),
+             "train_cpu_seconds": _training_cpu(ckpt),
              "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
              "valid_rollout_steps": met.get("valid_rollout_steps"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
@@ -124,8 +124,17 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
         lm = last.metrics
         facts["trained_steps"] = lm.get("step", last.training.get("step"))
         facts["trained_seconds"] = last.training.get("train_seconds") or lm.get("train_seconds") or 0.0
-        facts["trained_cpu_seconds"] = last.training.get("train_cpu_seconds") or lm.get("train_cpu_seconds")
+        facts["trained_cpu_seconds"] = _training_cpu(last)
     return facts
+
+
+def _training_cpu(ckpt: checkpoint.Checkpoint) -> float | None:
+    """CPU seconds in training steps, what budget_clock=cpu counts: the run's CPU time
+    less its validation's."""
+    def stored(key):
+        return ckpt.training.get(key) or ckpt.metrics.get(key)
+    total = stored("train_cpu_seconds")
+    return None if total is None else total - (stored("validation_cpu_seconds") or 0.0)
 
 
 def _trained_text(facts: dict) -> str:

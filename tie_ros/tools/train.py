@@ -52,8 +52,9 @@ class TrainConfig:
     snapshot_minutes: float = 0.0     # also keep what a run of this smaller budget would have selected: there
                                       # the epoch ends early and is validated, and best_rollout.pt is copied
                                       # to best_rollout_<N>min.pt (one long run gives the short point too)
-    budget_clock: str = "wall"        # what max_minutes counts: "wall" | "cpu" (this process's CPU time: equal
-                                      # budgets on a shared machine, where other work takes wall time)
+    budget_clock: str = "wall"        # what max_minutes counts: "wall" (everything) | "cpu" (this process's CPU
+                                      # time in training steps: equal budgets on a shared machine, and a model
+                                      # that is slow to validate is not charged for its validation)
     batch_size: int = 4               # scenes per step
     lr: float = 8e-4                  # Adam, as the paper
     lr_factor: float = 0.8            # ReduceLROnPlateau on validation loss, as the paper
@@ -214,6 +215,7 @@ class Progress:
     best_rollout: float = math.inf
     seconds_before: float = 0.0     # training seconds of the run(s) this one resumes
     cpu_seconds_before: float = 0.0  # and their CPU seconds
+    validation_cpu_before: float = 0.0  # of which validating
 
 
 class Trainer:
@@ -255,7 +257,7 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.progress = Progress(state["epoch"], state["step"], state["best_valid"],
                                  state.get("best_rollout", math.inf), state.get("train_seconds", 0.0),
-                                 state.get("train_cpu_seconds", 0.0))
+                                 state.get("train_cpu_seconds", 0.0), state.get("validation_cpu_seconds", 0.0))
 
     def start(self) -> None:
         """The run folder and its log (kept and appended to by a resumed run); the clock."""
@@ -264,6 +266,7 @@ class Trainer:
             self.log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
         self.started = time.perf_counter() - self.progress.seconds_before
         self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
+        self.validation_cpu = self.progress.validation_cpu_before
         self.snapshot_kept = self.snapshot_path().is_file()
 
     def seconds(self) -> float:
@@ -273,7 +276,7 @@ class Trainer:
         return time.process_time() - self.cpu_started
 
     def budget_seconds(self) -> float:
-        return self.cpu_seconds() if self.cfg.budget_clock == "cpu" else self.seconds()
+        return self.cpu_seconds() - self.validation_cpu if self.cfg.budget_clock == "cpu" else self.seconds()
 
     def snapshot_path(self) -> Path:
         return self.out / f"best_rollout_{self.cfg.snapshot_minutes:g}min.pt"
@@ -340,6 +343,7 @@ class Trainer:
         """The one-step loss on the fixed validation frames (mean over the ranks) and the
         validation rollouts' M3SE (the main rank's; NaN on the others or when off)."""
         cfg, data = self.cfg, self.data
+        started = time.process_time()
         self.ddp_model.eval()
         with torch.no_grad():
             losses = [float(batch_loss(self.evaluated, data.valid_set, data.valid_indices[j:j + cfg.batch_size],
@@ -348,6 +352,7 @@ class Trainer:
             rollout_m3se = (rollout_error(self.evaluated, data.valid_set, data.stats, data.model_config,
                                           data.materials, cfg.physics, cfg.valid_rollout_steps, cfg.valid_rollouts)
                             if cfg.valid_rollouts and self.dist.main else math.nan)
+        self.validation_cpu += time.process_time() - started
         return self.dist.mean(float(np.mean(losses))), rollout_m3se
 
     def end_epoch(self, losses: list[float], valid_loss: float, valid_rollout: float) -> None:
@@ -386,6 +391,7 @@ class Trainer:
         training = {"optimizer": self.optimiser.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "epoch": p.epoch, "step": p.step, "best_valid": p.best_valid, "best_rollout": p.best_rollout,
                     "train_seconds": self.seconds(), "train_cpu_seconds": self.cpu_seconds(),
+                    "validation_cpu_seconds": self.validation_cpu,
                     # with averaging, the trained weights themselves (to resume from)
                     **({"trained_state_dict": self.model.state_dict()} if self.average else {})}
         checkpoint.Checkpoint.of_model(
