@@ -7,9 +7,10 @@
 #
 # Lane 1: the comparison queue (scripts/train_comparison.sh: 2 seeds of TIE+, TIE, A, B,
 #         GNS on FluidShake and BoxBath), then its sweep (SET=sweep).
-# Lane 2: the long runs (scripts/train_at_scale.sh) of FluidShake and BoxBath, then the
-#         rest of the RiceGrip and FluidFall recordings (scripts/record_datasets.sh, one
-#         recorder) and their long runs.
+# Lane 2: the rest of the RiceGrip and FluidFall recordings (scripts/record_datasets.sh,
+#         one recorder) and their long runs (scripts/train_at_scale.sh: they have none
+#         yet), then the long runs of FluidShake and BoxBath continue.
+# LANES (default "1 2") runs only the lanes named.
 # FluidShake and BoxBath train on DATA_ROOT (default data_now: their complete datasets,
 # converted with bag2data --split-by-folder while the recording of the others went on).
 set -euo pipefail
@@ -30,15 +31,17 @@ lane_1() {
 }
 
 lane_2() {
-  long_run fluid_shake "$root/fluid_shake"
-  long_run box_bath "$root/box_bath"
   JOBS=1 scripts/record_datasets.sh rice_grip fluid_fall
   long_run rice_grip data/rice_grip
   long_run fluid_fall data/fluid_fall
+  long_run fluid_shake "$root/fluid_shake"
+  long_run box_bath "$root/box_bath"
 }
 
-echo "long_jobs: $(date -Is) start"
-lane_1 > .cache/long_jobs_lane1.log 2>&1 &
-lane_2 > .cache/long_jobs_lane2.log 2>&1 &
+echo "long_jobs: $(date -Is) start (lanes ${LANES:-1 2})"
+for lane in ${LANES:-1 2}; do
+  case $lane in 1 | 2) "lane_$lane" >> ".cache/long_jobs_lane$lane.log" 2>&1 & ;;
+    *) echo "long_jobs: LANES names lanes 1 and 2, got '$lane'" >&2; exit 2 ;; esac
+done
 wait
-echo "long_jobs: $(date -Is) both lanes done"
+echo "long_jobs: $(date -Is) done (lanes ${LANES:-1 2})"
