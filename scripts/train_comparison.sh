@@ -34,7 +34,7 @@ jobs() {  # domain
         for m in $models; do echo "${d}_${m}_seed$seed $m $seed $push"; done
       done ;;
     sweep)
-      noise=$(.venv/bin/python -c "from tie_ros.models import ModelConfig; print(ModelConfig().input_noise)")
+      noise=$(.venv/bin/python -c "import yaml; print(yaml.safe_load(open('config/models/tie_plus_small.yaml'))['model']['input_noise'])")
       echo "${d}_tie_plus_tiny_seed0 tie_plus_tiny 0 $push"
       if [ "$d" = fluid_shake ]; then echo "${d}_tie_plus_small_nopush_seed0 tie_plus_small 0 pushforward_steps=0"
       else echo "${d}_tie_plus_small_push_seed0 tie_plus_small 0 pushforward_steps=3"; fi
