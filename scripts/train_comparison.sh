@@ -14,6 +14,8 @@
 # SET=sweep: TIE+ around the regime below, seed 0: width (tiny), pushforward off on
 #   FluidShake / on (3 steps) elsewhere, input noise x0.5 and x2 (model.input_noise),
 #   mirror augmentation (augment=mirror: x -> -x, y -> -y at random).
+# Every model gets the same inputs and physics: boundary features on (as TIE+ small has
+# them; model.boundary_features=true) and the default hard constraints.
 # Regime (as scripts/train_at_scale.sh, with a time budget in place of a step count):
 # weight average 0.999, Adam 8e-4 with the plateau schedule, selection on full-length
 # rollouts of 8 validation episodes every 500 steps; FluidShake adds pushforward (3 steps).
@@ -64,6 +66,7 @@ while read -r domain name model seed overrides; do
   nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config "config/models/$model.yaml" \
     --data "${DATA_ROOT:-data}/$domain" seed="$seed" max_minutes="$minutes" budget_clock=cpu snapshot_minutes=10 \
     ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
-    log_every=100 out="$out" $overrides "${resume[@]}" >> ".cache/compare/$name.log" 2>&1 < /dev/null
+    log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
+    >> ".cache/compare/$name.log" 2>&1 < /dev/null
   touch "$out/done"
 done <<< "$queue"
