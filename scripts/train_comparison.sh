@@ -19,7 +19,8 @@
 # Regime (as scripts/train_at_scale.sh, with a time budget in place of a step count):
 # weight average 0.999, Adam 8e-4 with the plateau schedule, selection on full-length
 # rollouts of 8 validation episodes every 500 steps; FluidShake adds pushforward (3 steps).
-# Runs: runs_compare/<domain>_<model>[_<variant>]_seed<N>/; logs: .cache/compare/<same>.log.
+# Runs: $RUNS (default runs_compare)/<domain>_<model>[_<variant>]_seed<N>/; logs: $LOGS
+# (default .cache/compare)/<same>.log.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 1 ] || { echo "usage: [SET=compare|sweep] scripts/train_comparison.sh DOMAIN [DOMAIN ...]" >&2; exit 2; }
@@ -54,19 +55,20 @@ for domain in "$@"; do
     echo "train_comparison: no dataset in ${DATA_ROOT:-data}/$domain (scripts/record_datasets.sh $domain)" >&2; exit 2; }
 done
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1 TQDM_MININTERVAL=60
-mkdir -p .cache/compare runs_compare
+runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare}
+mkdir -p "$logs" "$runs"
 queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort -s -k4,4n)   # seed 0 of all first
 while read -r domain name model seed overrides; do
-  out=runs_compare/$name
+  out=$runs/$name
   [ -f "$out/done" ] && continue
   resume=()
   [ -f "$out/last.pt" ] && resume=(resume="$out/last.pt")
-  echo "train_comparison: $(date -Is) ${resume[*]:-start} $out" | tee -a ".cache/compare/$name.log"
+  echo "train_comparison: $(date -Is) ${resume[*]:-start} $out" | tee -a "$logs/$name.log"
   # shellcheck disable=SC2086  # the overrides are separate key=value words
   nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config "config/models/$model.yaml" \
     --data "${DATA_ROOT:-data}/$domain" seed="$seed" max_minutes="$minutes" budget_clock=cpu snapshot_minutes=10 \
     ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
     log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
-    >> ".cache/compare/$name.log" 2>&1 < /dev/null
+    >> "$logs/$name.log" 2>&1 < /dev/null
   touch "$out/done"
 done <<< "$queue"
