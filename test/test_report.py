@@ -56,6 +56,14 @@ def test_report_on_a_tiny_run(runs, tmp_path):
     # every M3SE in Table 1 is one of the numbers in results.json (no hand-typed values)
     tie = [r for r in data["rows"] if r["kind"] == "test" and r["checkpoint"] == "rice_grip_tie_plus_tiny"]
     assert report_text.sci(np.mean([r["position_m3se"] for r in tie])) in text
+    # leaks and strict failures (the constraints must not hide a wrong rollout) in Tables 1 and 4
+    assert "| strict failed | outside / in gripper (max) |" in text and "strict failed: a frame's M3SE" in text
+    strict = sum(r["strict_failure_step"] is not None for r in tie)
+    row = next(line for line in text.splitlines()
+               if line.startswith("| RiceGrip | TIE+ (tiny) |") and f" of {len(tie)} |" in line)   # Table 1's
+    leaks = f"{max(r['outside_container_max'] for r in tie)} / {max(r['inside_gripper_max'] for r in tie)}"
+    assert f"| {strict} of {len(tie)} | {leaks} |" in row
+    assert "| finite | outside / in gripper (max) |" in text
 
 
 def test_discovery_prefers_rollout_selected_checkpoints(runs):

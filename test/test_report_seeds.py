@@ -135,10 +135,13 @@ def _check_groups(reported):
         rows = [r for r in data["rows"] if r["kind"] == "test" and r["checkpoint"] in g["checkpoints"]]
         assert row[13] == f"{sum(r['failure_step'] is not None for r in rows)} of {len(rows)}" == \
             f"{g['failed']} of {g['rollouts']}"                  # summed over seeds x episodes
+        assert row[14] == f"{sum(r['strict_failure_step'] is not None for r in rows)} of {len(rows)}"
+        assert row[15] == (f"{max(r['outside_container_max'] for r in rows)} / "
+                           f"{max(r['inside_gripper_max'] for r in rows)}")   # the worst frame of any rollout
         assert row[3] == {FULL: "3 steps, 30.0 CPU-min", SMALL: "selected at step 3, 0.0 CPU-min"}.get(
             budget, "3 steps, 0.0 min")                          # last.pt: 1800 and 1801 CPU-s
         for key, cell, fmt in (("position_m3se", 9, report_text.sci), ("one_step_m3se", 7, report_text.sci),
-                               ("ms_per_step_median", 14, lambda v: f"{v:.1f}")):
+                               ("ms_per_step_median", 16, lambda v: f"{v:.1f}")):
             per_seed = _per_seed(data, g["checkpoints"], key)
             assert np.allclose(g[key]["per_seed"], per_seed, rtol=1e-12, equal_nan=True)
             mean = float(np.mean(per_seed))
@@ -243,3 +246,12 @@ def test_ablation_rows_and_sentences_over_seeds():
     assert ("- [30 CPU-min, 1 thread] The lowest mean rollout M3SE is C's (0.0015), but the seed ranges of TIE+ (D) "
             "and C overlap: these seeds cannot tell which configuration is best.") in text
     assert "TIE+ (D) is not the best" not in text
+
+
+def test_the_water_front_table_is_the_seed_mean_of_each_frames_ratio():
+    group = _group("tie_plus", [[1e-3], [2e-3]])
+    for member, ratios in zip(group.members, ([0.9, 0.8, 1.0], [0.7, 1.0, 0.9])):
+        member.rows[0].update({f"fluid_front_ratio_f{f}": r for f, r in zip((25, 50, 150), ratios)})
+    lines = report_markdown._fronts(["fluid_shake"], {"fluid_shake": [group]})
+    assert "| FluidShake | TIE+ (small) | 30 CPU-min, 1 thread | 0.80 | 0.90 | 0.95 |" in lines
+    assert report_markdown._fronts(["fluid_shake"], {"fluid_shake": [_group("gns", [[1e-3]])]}) == []

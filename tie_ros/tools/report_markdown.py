@@ -10,8 +10,8 @@ import numpy as np
 
 from tie_ros.tools.report_checkpoints import DOMAINS, FAMILIES, TITLES, Entry
 from tie_ros.tools.report_text import (Group, Summary, budget_change_sentences, budget_sentences, by_budget, case_legend,
-                                       group_summaries, loss_sentences, mean, overlap, pct, rank, sci, seed_range,
-                                       seeds_overlap, shown, table, trained_text)
+                                       group_summaries, leak_text, loss_sentences, mean, overlap, pct, rank, sci,
+                                       seed_range, seeds_overlap, shown, table, trained_text)
 
 TABLE1_FAMILIES = ("tie_plus", "tie", "transformer", "gns")
 ABLATION = {"A": ("transformer", "no", "no", "no"), "B": ("implicit", "yes", "no", "no"),
@@ -100,20 +100,26 @@ SEED_NOTE = ("With several seeds of one configuration (run folders ..._seed<N>),
              "last.pt; for a snapshot, the step and time its checkpoint was saved at.")
 
 
+def _row_budget(e: Entry) -> str:
+    """The overview's budget of a row: a time budget splits rows (the comparison's 10 and
+    30 minutes); step counts do not (each domain's shipped run has its own)."""
+    return e.budget_label if e.budget_facts.get("budget_minutes") else ""
+
+
 def _pivot(ctx: dict, groups: dict) -> list[list]:
     """Table 1's overview: one row per model, size and budget, one cell per domain."""
     entries: list[Entry] = ctx["entries"]
     doms = ctx["domains"]
-    budgets = list(dict.fromkeys(e.budget_label for e in entries))
+    budgets = list(dict.fromkeys(map(_row_budget, entries)))
     fams = [f for f in FAMILIES if f in TABLE1_FAMILIES or any(e.family == f for e in entries)]
     pivot = []
     for f in fams:
         for size in sorted({e.size for e in entries if e.family == f} or {""}):
-            for budget in [b for b in budgets if any(e.family == f and e.size == size and e.budget_label == b
+            for budget in [b for b in budgets if any(e.family == f and e.size == size and _row_budget(e) == b
                                                      for e in entries)] or [""]:
                 cells = []
                 for d in doms:
-                    g = next((g for g in groups[d] if (g.entry.family, g.entry.size, g.entry.budget_label)
+                    g = next((g for g in groups[d] if (g.entry.family, g.entry.size, _row_budget(g.entry))
                               == (f, size, budget)), None)
                     cells.append("not trained" if g is None else f"{sci(g.one_step)} / {sci(g.rollout)}"
                                  + (f" ({g.seeds} seeds)" if g.seeds > 1 else ""))
@@ -123,13 +129,39 @@ def _pivot(ctx: dict, groups: dict) -> list[list]:
     return pivot
 
 
+LEAK_NOTE = ("Failed: the rollout went non-finite, left the truth's bounding box by 2 spacings, packed or spread "
+             "its particles out of [0.25, 4] x the truth's nearest-neighbour distance, or a frame's M3SE exceeded "
+             "(10 spacings)²; strict failed: a frame's M3SE exceeded (5 spacings)², which a rollout kept inside its "
+             "box by the constraints still reaches when it is wrong. Outside / in gripper: the most particles outside "
+             "the container, and inside a gripper, at any frame of any of the rollouts (the scene's own boxes, no "
+             "margin).")
+
+
+def _fronts(doms: list[str], groups: dict) -> list[str]:
+    """BoxBath's dam break: the predicted water front (largest x of the water) as a
+    fraction of the truth's at frames 25, 50 and 150, mean over episodes (and seeds)."""
+    keys = [f"fluid_front_ratio_f{f}" for f in (25, 50, 150)]
+    rows = [[TITLES[d], g.entry.label, g.entry.budget_label] + [fmt_ratio(g.mean(k)) for k in keys]
+            for d in doms for g in groups[d] if g.mean(keys[0]) is not None]
+    if not rows:
+        return []
+    return (["The water front (largest x of the water) as a fraction of the truth's, mean over the test episodes "
+             "(1 = the truth's pace):", ""]
+            + table(["domain", "model", "budget", "frame 25", "frame 50", "frame 150"], rows) + [""])
+
+
+def fmt_ratio(x) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
 def _detail_row(d: str, g: Group) -> list:
     episodes = sorted({len(s.rows) for s in g.members})
     ms = lambda v: f"{v:.1f}"  # noqa: E731
     return [TITLES[d], g.entry.label, g.entry.budget_label, trained_text(g), f"{g.entry.parameters:,}", g.seeds,
             ", ".join(map(str, episodes)), g.cell("one_step_m3se"), sci(g.mean("position_h10")),
             g.cell("position_m3se"), sci(g.mean("velocity_m3se")), sci(g.mean("chamfer_last")),
-            sci(g.mean("emd_last")), g.failed(), g.cell("ms_per_step_median", ms), sci(g.mean("particle_steps_per_s"))]
+            sci(g.mean("emd_last")), g.failed(), g.strict_failed(), g.leaks(), g.cell("ms_per_step_median", ms),
+            sci(g.mean("particle_steps_per_s"))]
 
 
 def _table1(ctx: dict, groups: dict) -> list[str]:
@@ -143,8 +175,10 @@ def _table1(ctx: dict, groups: dict) -> list[str]:
         L += [SEED_NOTE, ""]
     L += table(["domain", "model", "budget", "trained (over seeds)", "params", "seeds", "episodes per seed",
                 "one-step M3SE", "M3SE @10",
-                "rollout M3SE", "velocity M3SE", "Chamfer (m, last)", "EMD (m, last)", "failed", "ms/step",
-                "particle-steps/s"], [_detail_row(d, g) for d in doms for g in groups[d]]) + [""]
+                "rollout M3SE", "velocity M3SE", "Chamfer (m, last)", "EMD (m, last)", "failed", "strict failed",
+                "outside / in gripper (max)", "ms/step", "particle-steps/s"],
+                [_detail_row(d, g) for d in doms for g in groups[d]]) + [""]
+    L += [LEAK_NOTE, ""] + _fronts(doms, groups)
     sentences = []
     for d in doms:
         at_budget = by_budget(groups[d])
@@ -275,7 +309,7 @@ def _stability_rows(entries: list[Entry], stab: dict) -> tuple[list[list], dict]
             fail = "none" if r["failure_step"] is None else f"{r['failure_step']} ({r['failure_reason']})"
             rows4.append(((DOMAINS.index(e.domain), CASE_ORDER.get(r["case"], 9), r["label"], entries.index(e)),
                           [TITLES[e.domain], r["label"], e.run_label, r["frames"] - 1, err, fail,
-                           "yes" if r["finite"] else "**no**"]))
+                           "yes" if r["finite"] else "**no**", leak_text([r])]))
             stab_groups.setdefault((e.domain, r["label"]), []).append((e, r))
     return [r for _, r in sorted(rows4, key=lambda kv: kv[0])], stab_groups
 
@@ -297,7 +331,8 @@ def _table4(ctx: dict) -> list[str]:
                 legend[r["label"]] = case_legend(r)
     L += [f"- {k}: {v}" for k, v in legend.items()] + [""]
     rows4, stab_groups = _stability_rows(entries, stab)
-    L += (table(["domain", "case", "model", "steps", "M3SE", "failure step (reason)", "finite"], rows4)
+    L += (table(["domain", "case", "model", "steps", "M3SE", "failure step (reason)", "finite",
+                 "outside / in gripper (max)"], rows4)
           if rows4 else ["No stability results."])
     L += [""]
     s4 = _tie_plus_stability(stab_groups) + _input_sensitivity(entries, ctx["test"], stab)

@@ -131,6 +131,16 @@ class Group:
         """Failed rollouts over seeds x episodes: '1 of 4'."""
         return f"{self.failures} of {len(self.rows)}"
 
+    def strict_failed(self) -> str:
+        """Rollouts whose frame error ever exceeded (5 spacings)^2 (evaluate's strict
+        failure: it fires inside the box too), over seeds x episodes."""
+        return f"{sum(r.get('strict_failure_step') is not None for r in self.rows)} of {len(self.rows)}"
+
+    def leaks(self) -> str:
+        """'outside / in gripper': the most particles outside the container, and inside a
+        gripper, at any frame of any rollout."""
+        return leak_text(self.rows)
+
     def cell(self, key, fmt=sci) -> str:
         """The seed mean, with '(min–max)' over seeds when there are several."""
         m = self.mean(key)
@@ -138,6 +148,12 @@ class Group:
             return "n/a"
         lo, hi = self.spread(key)
         return fmt(m) if self.seeds < 2 else f"{fmt(m)} ({fmt(lo)}–{fmt(hi)})"
+
+
+def leak_text(rows: list) -> str:
+    """'outside / in gripper' maxima over rows (evaluate.leaks' per-rollout maxima)."""
+    most = [max((r.get(k) or 0 for r in rows), default=0) for k in ("outside_container_max", "inside_gripper_max")]
+    return f"{most[0]} / {most[1]}"
 
 
 def group_key(e: Entry) -> tuple:
