@@ -103,10 +103,13 @@ def test_the_newest_file_that_scored_it_wins_and_other_runs_do_not_count(repo):
         {"domain": "fluid_shake", "name": "fluid_shake_tie_plus (shipped)",
          "budget_facts": {"step": 300, "valid_rollout_m3se": 0.005}}], "rows": [
         {"kind": "test", "checkpoint": "fluid_shake_tie_plus (shipped)", "position_m3se": m, "failure_step": f,
-         "ms_per_step_median": 8.0, "outside_container_max": 0, "inside_gripper_max": 0}
-        for m, f in ((0.004, None), (0.008, 61))]}, age=5)
+         "strict_failure_step": f, "ms_per_step_median": 8.0, "outside_container_max": 0, "inside_gripper_max": 0,
+         "source": source}
+        for m, f, source in ((0.004, None, "data/fluid_shake/a"), (0.008, 61, "data/fluid_shake/b"),
+                             (0.5, 3, "bags/fluid_shake"))]}, age=5)   # the bundled bag: not a test episode
     c = cells(repo)
-    assert (c["full-length test M3SE, m²: mean (min-max)"], c["failed (strict)"], c["ms/step"]) == ("0.006", "1/2", "8.0")
+    assert (c["full-length test M3SE, m²: mean (min-max)"], c["failed (strict)"], c["ms/step"]) == (
+        "0.006 (0.004-0.008)", "1/2 (strict 1/2)", "8.0")
     assert c["test scores from"].startswith("`docs/results.json`")
 
 

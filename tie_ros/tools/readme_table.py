@@ -112,20 +112,26 @@ def physics_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint, own: s
 
 
 def report_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint) -> list[Score]:
+    """The report's test-split rollouts of this checkpoint (the bundled bag, a row of its
+    own there, is the last column's), in the other sources' form."""
     data = json.loads(path.read_text())
     out = []
     for entry in data.get("checkpoints", []):
         facts = entry.get("budget_facts") or {}
         if entry.get("domain") != domain or not same_run(facts.get("step"), facts.get("valid_rollout_m3se"), ckpt):
             continue
-        rows = [r for r in data.get("rows", []) if r.get("kind") == "test" and r.get("checkpoint") == entry["name"]]
-        if rows:   # as report_markdown's table 1 prints them
+        rows = [r for r in data.get("rows", []) if r.get("kind") == "test" and r.get("checkpoint") == entry["name"]
+                and not str(r.get("source", "")).startswith("bags/")]
+        if rows:
+            m3se = [r["position_m3se"] for r in rows]
             ms = mean([r.get("ms_per_step_median") for r in rows])
             leaks = [max((r.get(k) for r in rows if r.get(k) is not None), default="n/a")
                      for k in ("outside_container_max", "inside_gripper_max")]
+            failed = sum(r["failure_step"] is not None for r in rows)
+            strict = sum(r.get("strict_failure_step") is not None for r in rows)
             out.append(Score(os.path.relpath(path, repo), written_at(path, repo), entry["name"], len(rows),
-                             sci(mean([r.get("position_m3se") for r in rows])),
-                             f"{sum(r['failure_step'] is not None for r in rows)}/{len(rows)}",
+                             f"{mean(m3se):.4g} ({min(m3se):.3g}-{max(m3se):.3g})",
+                             f"{failed}/{len(rows)} (strict {strict}/{len(rows)})",
                              f"{leaks[0]} / {leaks[1]}", "n/a" if ms is None else f"{ms:.1f}", {}))
     return out
 
