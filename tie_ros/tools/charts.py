@@ -190,15 +190,25 @@ def error_vs_step(path: Path, title: str, series: list[dict], long_title: str | 
     return path
 
 
-BUDGET_MARKERS = ("s", "o", "^", "D", "v", "P")   # smallest budget first
+SIZE_MARKERS = {"tiny": "v", "small": "o", "default": "s", "": "s", "shipped": "*"}
+OTHER_MARKERS = ("D", "^", "P", "X", "h")   # sizes not named above, in order of appearance
 
 
-def _model_colours(plt, n: int) -> list:
-    """n colours, no two alike: tab10, tab20, or evenly spaced along turbo beyond 20."""
-    if n <= 20:
-        palette = plt.get_cmap("tab10" if n <= 10 else "tab20")
-        return [palette(k) for k in range(n)]
-    return [plt.get_cmap("turbo")(k / (n - 1)) for k in range(n)]
+FAMILY_ORDER = ("TIE+", "TIE", "Implicit edges", "Transformer", "GNS")   # colours C0.. in every chart
+
+
+def chart_styles(rows: list[dict]) -> dict:
+    """(family, size, params) -> (colour index, marker): one colour per model family, the
+    same in every chart (FAMILY_ORDER, then others in order of appearance), one marker
+    per size. Budgets are told by fill (styled in speed_vs_accuracy)."""
+    families = list(FAMILY_ORDER) + [f for f in dict.fromkeys(r["family"] for r in rows) if f not in FAMILY_ORDER]
+    others = [z for z in dict.fromkeys(r.get("size", "default") for r in rows) if z not in SIZE_MARKERS]
+    styles = {}
+    for r in rows:
+        size = r.get("size", "default")
+        marker = SIZE_MARKERS.get(size) or OTHER_MARKERS[others.index(size) % len(OTHER_MARKERS)]
+        styles[(r["family"], size, r["params"])] = (families.index(r["family"]), marker)
+    return styles
 
 
 def _error_bars(ax, r: dict, colour) -> None:
@@ -214,37 +224,41 @@ def _error_bars(ax, r: dict, colour) -> None:
 def speed_vs_accuracy(path: Path, rows: list[dict], title: str) -> Path:
     """rows: {family, params, ms_per_step, m3se} and, where known, size, seeds, budget (its
     label), budget_minutes, ms_range and m3se_range ((min, max) over seeds). Log-log; one
-    colour per model (family, size, parameters; no two models share one), one marker per
-    budget, a line joining a model's budgets, error bars for the min-max over seeds; each
-    model labelled once with its family, size and parameter count."""
+    colour per model family, one marker per size (chart_styles), the largest budget filled
+    and smaller ones hollow, a line joining a model's budgets, error bars for the min-max
+    over seeds; each model labelled once with its family, size and parameter count."""
     plt = _plt()
     # matplotlib only when drawing (see _plt)
     from matplotlib.lines import Line2D
     from matplotlib.ticker import NullFormatter
     fig, ax = plt.subplots(figsize=(7.5, 5.2))
     key = lambda r: (r["family"], r.get("size", "default"), r["params"])  # noqa: E731
-    models = list(dict.fromkeys(key(r) for r in rows))
-    colours = _model_colours(plt, len(models))
+    styles = chart_styles(rows)
+    palette = plt.get_cmap("tab10")
     order = lambda r: r.get("budget_minutes") or 0  # noqa: E731
     budgets = list(dict.fromkeys(r.get("budget", "") for r in sorted(rows, key=order)))
-    markers = {b: BUDGET_MARKERS[i % len(BUDGET_MARKERS)] for i, b in enumerate(budgets)}
-    handles = []
-    for model, colour in zip(models, colours):
+    for model, (colour_index, marker) in styles.items():
+        colour = palette(colour_index % 10)
         mine = sorted((r for r in rows if key(r) == model), key=order)
         if len(mine) > 1:
             ax.plot([r["ms_per_step"] for r in mine], [r["m3se"] for r in mine], "-", color=colour, lw=1, alpha=0.7)
-        for r in mine:
+        for r in mine:   # the largest budget filled, smaller ones (the 10-minute point) hollow
             _error_bars(ax, r, colour)
-            ax.scatter(r["ms_per_step"], r["m3se"], color=colour, s=55, marker=markers[r.get("budget", "")],
-                       edgecolor="k", linewidth=0.4, zorder=3)
+            full = r.get("budget", "") == budgets[-1]
+            ax.scatter(r["ms_per_step"], r["m3se"], s=70 if marker == "*" else 55, marker=marker, zorder=3,
+                       facecolor=colour if full else "white", edgecolor=colour if not full else "k", linewidth=1.2)
         family, size, params = model
-        name = family if size == "default" else f"{family} {size}"
+        name = family if size in ("default", "") else f"{family} {size}"
         size_text = f"{params / 1e6:.2f}M" if params >= 1e5 else f"{params / 1e3:.1f}k"
         ax.annotate(f"{name} ({size_text})", (mine[-1]["ms_per_step"], mine[-1]["m3se"]), fontsize=7,
                     color=colour, textcoords="offset points", xytext=(5, 3))
-        handles.append(Line2D([], [], color=colour, marker="o", ls="-", label=name))
-    if len(budgets) > 1 or budgets[0]:
-        handles += [Line2D([], [], color="0.4", marker=m, ls="", label=b or "no budget") for b, m in markers.items()]
+    handles = [Line2D([], [], color=palette(i % 10), marker="o", ls="", label=f)
+               for f, i in dict.fromkeys((k[0], v[0]) for k, v in styles.items())]
+    handles += [Line2D([], [], color="0.3", marker=m, ls="", label=z or "default")
+                for z, m in dict.fromkeys((k[1], v[1]) for k, v in styles.items())]
+    if len(budgets) > 1:
+        handles += [Line2D([], [], color="0.3", marker="o", ls="", markerfacecolor="white" if b != budgets[-1] else "0.3",
+                           label=b or "no budget") for b in budgets]
     ax.legend(handles=handles, fontsize=7, loc="best")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -252,8 +266,10 @@ def speed_vs_accuracy(path: Path, rows: list[dict], title: str) -> Path:
     ax.set_xlabel("inference ms/step (this CPU)")
     ax.set_ylabel("rollout position M3SE (m²)")
     seeds = max((r.get("seeds", 1) for r in rows), default=1)
-    ax.set_title(title + "\ncolour: model; marker: training budget" + (
-        f"; bars: min–max over seeds (up to {seeds}), points: seed means" if seeds > 1 else ""), fontsize=9)
+    legend = "colour: model family; marker: size" + ("; hollow: smaller budget" if len(budgets) > 1 else "")
+    if seeds > 1:
+        legend += f"\nbars: min–max over seeds (up to {seeds}), points: seed means"
+    ax.set_title(f"{title}\n{legend}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
