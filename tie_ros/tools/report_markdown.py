@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from tie_ros.tools.physics_report import table as physics_table
 from tie_ros.tools.report_checkpoints import DOMAINS, FAMILIES, TITLES, Entry
 from tie_ros.tools.report_text import (Group, Summary, budget_change_sentences, budget_sentences, by_budget, case_legend,
                                        group_summaries, leak_text, loss_sentences, mean, overlap, pct, rank, sci,
@@ -38,7 +39,7 @@ def build_markdown(ctx: dict) -> str:
     groups = {d: group_summaries(summaries[d], ctx["notes"]) for d in ctx["domains"]}   # notes before _checkpoints
     L = _intro(ctx) + _checkpoints(ctx) + _episodes(ctx)
     L += _table1(ctx, groups) + _table2(ctx) + _table3(groups) + _table4(ctx)
-    L += _scaling(ctx) + _figures(ctx) + DEFINITIONS
+    L += _physics(ctx) + _scaling(ctx) + _figures(ctx) + DEFINITIONS
     return "\n".join(L) + "\n"
 
 
@@ -387,6 +388,24 @@ def _input_sensitivity(entries: list[Entry], test: dict, stab: dict) -> list[str
                     math.isfinite(r["position_m3se"]) else f"{r['label']}: non-finite")
     return [f"Input sensitivity, {who} (error relative to the clean shipped bag): " + "; ".join(items) + "."
             for who, items in clean.items()]
+
+
+def _physics(ctx: dict) -> list[str]:
+    """The constraints / boundary-features ablations of separate `physics_report` runs
+    (20 test episodes per domain: none, projection, features, both, and the checkpoints
+    shipped before), read from the physics_ablation*.json they left."""
+    if not ctx.get("physics"):
+        return []
+    L = ["## Physical twin: constraints and boundary features", "",
+         "From separate `physics_report` runs; their numbers are read from the files named. Outside / in gripper: "
+         "the most particles outside the container / inside a gripper at any frame of any episode; failed and "
+         "strict failed as in Table 1; front: BoxBath's water front over the truth's.", ""]
+    for run in ctx["physics"]:
+        L += [f"### `docs/{run['name']}`", ""] + ([run["made"], ""] if run["made"] else [])
+        for domain, rows in run["domains"].items():
+            episodes = max((r.get("episodes", 0) for r in rows), default=0)
+            L += [f"{TITLES.get(domain, domain)} ({episodes} test episodes):", ""] + physics_table(rows) + [""]
+    return L
 
 
 def _scaling(ctx: dict) -> list[str]:
