@@ -213,10 +213,10 @@ def _table2(ctx: dict) -> list[str]:
                           sci(b), ("n/a" if rank(b) == math.inf or rank(r["position_m3se"]) == math.inf or b == 0
                                else f"{r['position_m3se'] / b:.3g}x"),
                           r["failure_step"] if r["failure_step"] is not None else "none",
-                          "yes" if r["finite"] else "**no**"])
+                          "yes" if r["finite"] else "**no**", leak_text([r])])
             var_summaries.setdefault(r["label"], []).append(Summary(e, [r]))
     L += (table(["variant", "base domain", "model", "particles", "steps", "M3SE", "base M3SE @same steps",
-                 "ratio", "failure step", "finite"], rows2) if rows2 else ["No variant results (no checkpoints or bags)."])
+                 "ratio", "failure step", "finite", "outside / in gripper (max)"], rows2) if rows2 else ["No variant results (no checkpoints or bags)."])
     L += [""]
     s2 = []
     for variant, summaries in var_summaries.items():
