@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every long job of the training-at-scale work, in two lanes of one core each, in order;
 # the same command resumes both lanes where they stopped (each job resumes or is skipped
-# when done). Start it at the beginning of a session, under nice, and develop beside it:
+# when done). Start it at the beginning of a session (the jobs run under nice) and
+# develop beside it:
 #
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
 #
@@ -15,6 +16,21 @@
 # converted with bag2data --split-by-folder while the recording of the others went on).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The jobs run from a snapshot of HEAD (.cache/long_jobs_tree, a git worktree whose data,
+# runs and caches are this checkout's), so that editing the code here never reaches a
+# running job; one queue at a time (the lock is held until both lanes end).
+if [ -z "${LONG_JOBS_TREE:-}" ]; then
+  mkdir -p .cache
+  exec 9> .cache/long_jobs.lock
+  flock -n 9 || { echo "long_jobs: already running (.cache/long_jobs.lock is held)" >&2; exit 1; }
+  tree=.cache/long_jobs_tree
+  git worktree remove --force "$tree" 2> /dev/null || rm -rf "$tree"
+  git worktree prune
+  git worktree add -q --detach "$tree" HEAD
+  for link in .venv data data_now .cache runs_scale runs_compare; do ln -sfn "$PWD/$link" "$tree/$link"; done
+  echo "long_jobs: running from $tree at $(git rev-parse --short HEAD)"
+  LONG_JOBS_TREE=1 exec "$tree/scripts/long_jobs.sh"
+fi
 root=${DATA_ROOT:-data_now}
 
 long_run() {  # domain data: one long run, skipped once it has reached its 50,000 steps
