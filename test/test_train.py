@@ -164,6 +164,15 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
     seen = [[k for step in r["samples"] for k in step] for r in ranks]
     assert [len(r["samples"]) for r in ranks] == [3, 3] and [len(s) for s in seen] == [6, 6], seen
     assert len(set(seen[0])) == 6 and not set(seen[0]) & set(seen[1]), seen
+    # a CPU budget and a snapshot on each rank's own clock: the ranks stop together (else DDP hangs)
+    result = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc-per-node", "2", "-m", "tie_ros.tools.train", "--data", str(dataset),
+         f"out={tmp_path / 'ddp_budget'}", *TINY, "epochs=1000", "max_minutes=0.02", "budget_clock=cpu",
+         "snapshot_minutes=0.01"], capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    budget = Checkpoint.load(tmp_path / "ddp_budget" / "last.pt").training
+    assert budget["train_cpu_seconds"] - budget["validation_cpu_seconds"] >= 1.2
+    assert (tmp_path / "ddp_budget" / "best_rollout_0.01min.pt").is_file()
 
 
 def test_targets_are_normalised_to_unit_scale(dataset):

@@ -267,7 +267,7 @@ class Trainer:
         self.started = time.perf_counter() - self.progress.seconds_before
         self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
         self.validation_cpu = self.progress.validation_cpu_before
-        self.snapshot_kept = self.snapshot_path().is_file()
+        self.snapshot_kept, self.snapshot_now = self.snapshot_path().is_file(), False
 
     def seconds(self) -> float:
         return time.perf_counter() - self.started
@@ -287,11 +287,12 @@ class Trainer:
                     and self.budget_seconds() >= 60 * self.cfg.snapshot_minutes)
 
     def keep_snapshot(self) -> None:
-        if not self.snapshot_due():
+        """After the validation of an epoch that the snapshot ended (on every rank alike)."""
+        if not self.snapshot_now:
             return
         if self.dist.main:
             shutil.copyfile(self.out / "best_rollout.pt", self.snapshot_path())
-        self.snapshot_kept = True
+        self.snapshot_kept, self.snapshot_now = True, False
 
     def out_of_budget(self) -> bool:
         cfg = self.cfg
@@ -331,10 +332,8 @@ class Trainer:
             losses.append(self.train_step(order[(i * cfg.batch_size) % len(order):][:cfg.batch_size], rng))
             if i % cfg.log_every == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
-            if self.out_of_budget():
-                budget_hit = True
-                break
-            if self.snapshot_due():   # validated and kept as the smaller budget's selection (train())
+            budget_hit, self.snapshot_now = self.dist.any(self.out_of_budget()), self.dist.any(self.snapshot_due())
+            if budget_hit or self.snapshot_now:   # a snapshot: validated, then kept by keep_snapshot
                 break
         bar.close()
         return losses, budget_hit

@@ -47,6 +47,15 @@ class Distributed:
         torch.distributed.all_reduce(tensor)
         return float(tensor.item()) / self.world
 
+    def any(self, flag: bool) -> bool:
+        """True on every rank when it is on one: a decision to stop an epoch early (a
+        budget on each rank's own clock) must be the same on all, or DDP waits forever."""
+        if self.world == 1:
+            return flag
+        tensor = torch.tensor([float(flag)])
+        torch.distributed.all_reduce(tensor, op=torch.distributed.ReduceOp.MAX)
+        return bool(tensor.item())
+
     def record(self, indices) -> None:
         if self.check_dir:
             self.samples.append([int(k) for k in indices])
