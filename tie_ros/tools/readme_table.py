@@ -31,9 +31,8 @@ from pathlib import Path
 import yaml
 
 from tie_ros.sim.checkpoint import Checkpoint
-from tie_ros.tools.physics_report import table
+from tie_ros.tools.physics_report import summarise, table
 from tie_ros.tools.report_checkpoints import FAMILIES, describe_arch
-from tie_ros.tools.report_text import mean, sci
 
 REPO = Path(__file__).resolve().parents[2]
 DOMAINS = ("fluid_fall", "fluid_shake", "rice_grip", "box_bath")
@@ -99,21 +98,23 @@ def cells_of(lines: list[str]) -> dict:
     return dict(zip(*split))
 
 
+def _score(path: Path, repo: Path, summary: dict, row: dict) -> Score:
+    """A Score from a physics_report summary (its table's cells, as that file prints them)."""
+    cells = cells_of(table([summary]))
+    return Score(os.path.relpath(path, repo), written_at(path, repo), summary["model"], summary["episodes"],
+                 cells["M3SE mean (min-max)"], f"{cells['failed']} (strict {cells['strict failed']})",
+                 f"{cells['outside max']} / {cells['in gripper max']}", cells["ms/step"], row)
+
+
 def physics_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint, own: str) -> list[Score]:
     rows = json.loads(path.read_text()).get(domain, [])
-    out = []
-    for row in rows:
-        if same_run(row.get("steps"), row.get("valid_rollout_m3se"), ckpt) and row_constraints(row, own) == own:
-            cells = cells_of(table([row]))
-            out.append(Score(os.path.relpath(path, repo), written_at(path, repo), row["model"], row["episodes"],
-                             cells["M3SE mean (min-max)"], f"{cells['failed']} (strict {cells['strict failed']})",
-                             f"{cells['outside max']} / {cells['in gripper max']}", cells["ms/step"], row))
-    return out
+    return [_score(path, repo, row, row) for row in rows
+            if same_run(row.get("steps"), row.get("valid_rollout_m3se"), ckpt) and row_constraints(row, own) == own]
 
 
 def report_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint) -> list[Score]:
     """The report's test-split rollouts of this checkpoint (the bundled bag, a row of its
-    own there, is the last column's), in the other sources' form."""
+    own there, is the last column's), summarised as physics_report summarises its own."""
     data = json.loads(path.read_text())
     out = []
     for entry in data.get("checkpoints", []):
@@ -123,16 +124,7 @@ def report_scores(path: Path, repo: Path, domain: str, ckpt: Checkpoint) -> list
         rows = [r for r in data.get("rows", []) if r.get("kind") == "test" and r.get("checkpoint") == entry["name"]
                 and not str(r.get("source", "")).startswith("bags/")]
         if rows:
-            m3se = [r["position_m3se"] for r in rows]
-            ms = mean([r.get("ms_per_step_median") for r in rows])
-            leaks = [max((r.get(k) for r in rows if r.get(k) is not None), default="n/a")
-                     for k in ("outside_container_max", "inside_gripper_max")]
-            failed = sum(r["failure_step"] is not None for r in rows)
-            strict = sum(r.get("strict_failure_step") is not None for r in rows)
-            out.append(Score(os.path.relpath(path, repo), written_at(path, repo), entry["name"], len(rows),
-                             f"{mean(m3se):.4g} ({min(m3se):.3g}-{max(m3se):.3g})",
-                             f"{failed}/{len(rows)} (strict {strict}/{len(rows)})",
-                             f"{leaks[0]} / {leaks[1]}", "n/a" if ms is None else f"{ms:.1f}", {}))
+            out.append(_score(path, repo, summarise(entry["name"], rows), {}))
     return out
 
 
