@@ -332,7 +332,7 @@ class Trainer:
             losses.append(self.train_step(order[(i * cfg.batch_size) % len(order):][:cfg.batch_size], rng))
             if i % cfg.log_every == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-cfg.log_every:]):.4f}")
-            budget_hit, self.snapshot_now = self.dist.any(self.out_of_budget()), self.dist.any(self.snapshot_due())
+            budget_hit, self.snapshot_now = self.dist.any(self.out_of_budget(), self.snapshot_due())
             if budget_hit or self.snapshot_now:   # a snapshot: validated, then kept by keep_snapshot
                 break
         bar.close()

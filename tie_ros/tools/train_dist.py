@@ -47,14 +47,15 @@ class Distributed:
         torch.distributed.all_reduce(tensor)
         return float(tensor.item()) / self.world
 
-    def any(self, flag: bool) -> bool:
-        """True on every rank when it is on one: a decision to stop an epoch early (a
-        budget on each rank's own clock) must be the same on all, or DDP waits forever."""
+    def any(self, *flags: bool) -> tuple[bool, ...]:
+        """Each flag True on every rank when it is on one (one all-reduce for all): a decision
+        to stop an epoch early (a budget on each rank's own clock) must be the same on all
+        ranks, or DDP waits forever."""
         if self.world == 1:
-            return flag
-        tensor = torch.tensor([float(flag)])
+            return tuple(flags)
+        tensor = torch.tensor([float(f) for f in flags])
         torch.distributed.all_reduce(tensor, op=torch.distributed.ReduceOp.MAX)
-        return bool(tensor.item())
+        return tuple(bool(v) for v in tensor.tolist())
 
     def record(self, indices) -> None:
         if self.check_dir:
