@@ -12,13 +12,11 @@ from conftest import make_episode
 from ros_helpers import save_test_checkpoint
 from tie_ros.sim.checkpoint import Checkpoint
 from tie_ros.core.episode import Material
-from tie_ros.core.metrics import m3se
-from tie_ros.sim.rollout import rollout
 from tie_ros.tools import accuracy
-from tie_ros.tools.evaluate import leaks, main as evaluate_main
+from tie_ros.tools.evaluate import EpisodeSource, evaluate_offline, main as evaluate_main
 from tie_ros.data.scenes.common import box_walls
-from tie_ros.sim.tracking import (ObserveOptions, Observation, SyntheticCamera, TrackedSteps, Tracker, TrackingConfig,
-                                  discrepancy, synthetic_observation, voxel_resample)
+from tie_ros.sim.tracking import (ObserveOptions, Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
+                                  synthetic_observation, voxel_resample)
 from tie_ros.runtime.twin import InputRejected
 from tie_ros.runtime.twin_build import twin_from_episode
 
@@ -264,16 +262,9 @@ def test_tracking_lowers_each_shipped_models_error_with_the_far_half_hidden(doma
     M3SE at least halves (measured 3.8-6.6x) and no particle leaks. A registration that
     moves a right prediction (the first one did: 9 mm RMS) makes this fail."""
     ckpt, episode = accuracy.shipped(domain)
-    errors = []
-    for tracked in (False, True):
-        sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes)
-        hook = None
-        if tracked:
-            camera = SyntheticCamera(episode.positions.astype(np.float64), sim.material_index(episode),
-                                     ObserveOptions().every(episode.dt), seed=0)
-            hook = TrackedSteps(sim, Tracker(TrackingConfig(), ckpt.spacing), camera)
-        positions, _ = rollout(sim, episode, correct=hook)
-        errors.append(m3se(positions[1:], episode.positions[1:len(positions)], episode.particle_material))
-    assert errors[1] < 0.5 * errors[0], (domain, errors)
-    counts = leaks(positions, episode)
-    assert counts["outside_container_max"] == counts["inside_gripper_max"] == 0, domain
+    source = EpisodeSource(domain, episode)
+    plain, _, _ = evaluate_offline(ckpt, source, None)
+    tracked, _, _ = evaluate_offline(ckpt, source, None, observe=ObserveOptions())
+    assert tracked["position_m3se"] < 0.5 * plain["position_m3se"], (domain, plain["position_m3se"],
+                                                                     tracked["position_m3se"])
+    assert tracked["outside_container_max"] == tracked["inside_gripper_max"] == 0, domain
