@@ -6,11 +6,12 @@
 #
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
 #
-# Lane 1: the comparison queue (scripts/train_comparison.sh: 2 seeds of TIE+, TIE, A, B,
-#         GNS on FluidShake and BoxBath), then its sweep (SET=sweep).
-# Lane 2: the rest of the RiceGrip and FluidFall recordings (scripts/record_datasets.sh,
-#         one recorder) and their long runs (scripts/train_at_scale.sh: they have none
-#         yet), then the long runs of FluidShake and BoxBath continue.
+# Both lanes work through one queue, each run locked while it trains so that the other
+# lane takes the next one: the comparison (scripts/train_comparison.sh: 2 seeds of TIE+,
+# TIE, A, B, GNS on FluidShake and BoxBath), then its sweep (SET=sweep), then the long
+# runs (scripts/train_at_scale.sh: RiceGrip and FluidFall start, FluidShake and BoxBath
+# continue). Lane 2 first records the rest of RiceGrip and FluidFall
+# (scripts/record_datasets.sh, one recorder).
 # LANES (default "1 2") runs only the lanes named.
 # FluidShake and BoxBath train on DATA_ROOT (default data_now: their complete datasets,
 # converted with bag2data --split-by-folder while the recording of the others went on).
@@ -34,24 +35,32 @@ fi
 root=${DATA_ROOT:-data_now}
 
 long_run() {  # domain data: one long run, skipped once it has reached its 50,000 steps
-  local out=runs_scale/${1}_seed0
+  local out=runs_scale/${1}_seed0 rc=0
   [ -f "$out/done" ] && return 0
-  DATA=$2 scripts/train_at_scale.sh "$1"
-  .venv/bin/python -c "import sys; from tie_ros.sim.checkpoint import Checkpoint; \
-sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)" && touch "$out/done"
+  mkdir -p runs_scale
+  (  # locked while it trains, as a comparison run: the other lane goes on to the next
+    flock -n 8 || exit 75
+    DATA=$2 scripts/train_at_scale.sh "$1"
+    if .venv/bin/python -c "import sys; from tie_ros.sim.checkpoint import Checkpoint; \
+sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)"; then touch "$out/done"; fi
+  ) 8> "runs_scale/.${1}_seed0.lock" || rc=$?
+  [ "$rc" = 0 ] || [ "$rc" = 75 ] || return "$rc"
 }
 
-lane_1() {
+training() {  # what both lanes work through, each taking the next run the other does not hold
   DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
   SET=sweep DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
-}
-
-lane_2() {
-  JOBS=1 scripts/record_datasets.sh rice_grip fluid_fall
   long_run rice_grip data/rice_grip
   long_run fluid_fall data/fluid_fall
   long_run fluid_shake "$root/fluid_shake"
   long_run box_bath "$root/box_bath"
+}
+
+lane_1() { training; }
+
+lane_2() {
+  JOBS=1 scripts/record_datasets.sh rice_grip fluid_fall
+  training
 }
 
 echo "long_jobs: $(date -Is) start (lanes ${LANES:-1 2})"

@@ -3,8 +3,10 @@
 # with the same budget: MINUTES (default 30) of each run's own CPU time (budget_clock=cpu,
 # so other work on the machine does not shorten a run), one torch thread. One run at a
 # time; the same command resumes the queue where it stopped (a run with a `done` file is
-# skipped, an interrupted one resumes from last.pt). Each run also keeps what a 10-minute
-# run would have selected (best_rollout_10min.pt: the small-budget point, snapshot_minutes=10).
+# skipped, an interrupted one resumes from last.pt), and two of them can share the queue
+# (a run is locked while it trains; the other takes the next). Each run also keeps what
+# a 10-minute run would have selected (best_rollout_10min.pt: the small-budget point,
+# snapshot_minutes=10).
 #
 #   DATA_ROOT=data_now scripts/train_comparison.sh fluid_shake box_bath            (SET=compare)
 #   SET=sweep DATA_ROOT=data_now scripts/train_comparison.sh fluid_shake box_bath
@@ -61,14 +63,26 @@ queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort
 while read -r domain name model seed overrides; do
   out=$runs/$name
   [ -f "$out/done" ] && continue
-  resume=()
-  [ -f "$out/last.pt" ] && resume=(resume="$out/last.pt")
-  echo "train_comparison: $(date -Is) ${resume[*]:-start} $out" | tee -a "$logs/$name.log"
-  # shellcheck disable=SC2086  # the overrides are separate key=value words
-  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config "config/models/$model.yaml" \
-    --data "${DATA_ROOT:-data}/$domain" seed="$seed" max_minutes="$minutes" budget_clock=cpu snapshot_minutes=10 \
-    ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
-    log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
-    >> "$logs/$name.log" 2>&1 < /dev/null
-  touch "$out/done"
+  # Each run is locked while it trains, so two lanes can walk the same queue: a run that
+  # another lane holds is skipped, and the next one is taken.
+  rc=0
+  (
+    flock -n 8 || exit 75
+    [ -f "$out/done" ] && exit 0
+    resume=()
+    [ -f "$out/last.pt" ] && resume=(resume="$out/last.pt")
+    echo "train_comparison: $(date -Is) ${resume[*]:-start} $out" | tee -a "$logs/$name.log"
+    # shellcheck disable=SC2086  # the overrides are separate key=value words
+    nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.train --config "config/models/$model.yaml" \
+      --data "${DATA_ROOT:-data}/$domain" seed="$seed" max_minutes="$minutes" budget_clock=cpu snapshot_minutes=10 \
+      ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
+      log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
+      >> "$logs/$name.log" 2>&1 < /dev/null
+    touch "$out/done"
+  ) 8> "$runs/.$name.lock" || rc=$?
+  case $rc in
+    0) ;;
+    75) echo "train_comparison: $(date -Is) $out is running in another lane, next" ;;
+    *) exit "$rc" ;;
+  esac
 done <<< "$queue"
