@@ -13,7 +13,8 @@
 #
 # SET=compare: TIE+, TIE, the Transformer (A), implicit edges (B, FluidShake: the A-D
 #   ablation) and GNS at the small size, seeds SEEDS (default "0 1").
-# SET=sweep: TIE+ around the regime below, seed 0: width (tiny), pushforward off on
+# SET=sweep: TIE+ around the regime below, seed 0: the unrolled loss through 3 model
+#   steps (unroll_steps=3, backpropagation through time), width (tiny), pushforward off on
 #   FluidShake / on (3 steps) elsewhere, input noise x0.5 and x2 (model.input_noise),
 #   mirror augmentation (augment=mirror: x -> -x, y -> -y at random).
 # Every model gets the same inputs and physics: boundary features on (as TIE+ small has
@@ -40,6 +41,7 @@ jobs() {  # domain
       done ;;
     sweep)
       noise=$(.venv/bin/python -c "import yaml; print(yaml.safe_load(open('config/models/tie_plus_small.yaml'))['model']['input_noise'])")
+      echo "${d}_tie_plus_small_unroll3_seed0 tie_plus_small 0 $push unroll_steps=3"
       echo "${d}_tie_plus_tiny_seed0 tie_plus_tiny 0 $push"
       if [ "$d" = fluid_shake ]; then echo "${d}_tie_plus_small_nopush_seed0 tie_plus_small 0 pushforward_steps=0"
       else echo "${d}_tie_plus_small_push_seed0 tie_plus_small 0 pushforward_steps=3"; fi

@@ -173,6 +173,18 @@ def test_ddp_two_gloo_processes(dataset, tmp_path):
     budget = Checkpoint.load(tmp_path / "ddp_budget" / "last.pt").training
     assert budget["train_cpu_seconds"] - budget["validation_cpu_seconds"] >= 1.2
     assert (tmp_path / "ddp_budget" / "best_rollout_0.01min.pt").is_file()
+    # the unrolled loss runs the model itself on each rank and averages the gradients by hand
+    result = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc-per-node", "2", "-m", "tie_ros.tools.train", "--data", str(dataset),
+         f"out={tmp_path / 'ddp_unroll'}", "epochs=1", "unroll_steps=2", *TINY],
+        capture_output=True, text=True, cwd=REPO, env={**env, train_dist.CHECK_ENV: str(tmp_path / "check_u")},
+        timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    ranks = [torch.load(tmp_path / "check_u" / f"rank{k}.pt", weights_only=True) for k in (0, 1)]
+    ckpt = Checkpoint.load(tmp_path / "ddp_unroll" / "last.pt")
+    assert ckpt.metrics["step"] == 3
+    for key, value in ckpt.state_dict.items():
+        assert torch.equal(ranks[0]["state_dict"][key], value) and torch.equal(ranks[1]["state_dict"][key], value), key
 
 
 def test_targets_are_normalised_to_unit_scale(dataset):
@@ -208,7 +220,8 @@ def test_pushforward_trains_from_the_models_own_state(dataset, tmp_path):
     with torch.no_grad():   # off the zero init, so the model's steps differ from the truth
         for prm in model.parameters():
             prm.add_(torch.randn_like(prm) * 0.3)
-    push = train.Pusher(model, sampler, stats, model_config, data.materials, train.PhysicsConfig(), "cpu")
+    push = train.Pusher(train_samples.episode_simulators(model, sampler, stats, model_config, data.materials,
+                                                        train.PhysicsConfig(), "cpu"), sampler)
     k = next(k for k, (i, t) in enumerate(sampler.index) if t >= 2)
     i, t = sampler.index[k]
     episode = sampler.episodes[i]
@@ -329,3 +342,78 @@ def test_an_augmented_sample_is_the_mapped_scene(dataset):
     assert result["steps"] == 3
     with pytest.raises(ConfigError, match="augment must be one of"):
         run_train(dataset, dataset.parent / "bad_augment", "augment=rotate")
+
+
+def unroll_setup(dataset, physics):
+    """A tiny model off its zero init, the training sampler without noise and its simulators."""
+    from tie_ros.models import build_model
+    data = load_dataset(dataset)
+    cfg = train.load_config(None, str(dataset), TINY)
+    stats = train.model_stats(data.stats, data.info["dt"])
+    model_config = cfg.model.__class__(**{**cfg.model.to_dict(), "radius": 0.05})
+    sampler = train.FrameSampler(data, data.split("train"), model_config, 0.05, 0.0)
+    torch.manual_seed(0)
+    model = build_model(model_config, [m.name for m in data.materials])
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.3)
+    sims = train_samples.episode_simulators(model, sampler, stats, model_config, data.materials, physics, "cpu")
+    return data, stats, model_config, sampler, model, sims
+
+
+def test_unrolled_loss_is_the_rollouts_error_and_its_gradient(dataset):
+    """Step 1 of the unrolled loss is the one-step loss; step k is the error of the k-th
+    step of the simulator's own rollout; and its gradient (through the earlier steps'
+    predictions) is the derivative of that error (central differences)."""
+    data, stats, cfg, sampler, model, sims = unroll_setup(dataset, train.PhysicsConfig())
+    chunk = [k for k, (i, t) in enumerate(sampler.index) if t == 2][:2]
+    n_mat = len(data.materials)
+    one = train_samples.batch_loss(model, sampler, chunk, stats, cfg, n_mat, "cpu", None)
+    losses = train_samples.unrolled_loss(model, sampler, chunk, stats, cfg, n_mat, "cpu", None, sims, 3)
+    losses = losses.detach()
+    assert losses.shape == (3,) and float(losses[0]) == pytest.approx(float(one.detach()), rel=1e-5)
+    # step k: the simulator's rollout (the inference path, constraints on) after k - 1 steps
+    scale = np.asarray(stats["acceleration_std"])
+    for step in (2, 3):
+        errors = []
+        for k in chunk:
+            i, t = sampler.index[k]
+            episode, sim = sampler.episodes[i], sims[i]
+            state = train_samples.state_from_episode(episode, t, len(sampler.start(k, None)[3].velocity_history))
+            sim.set_rest_shapes(state)
+            for s in range(1, step):
+                state = sim.step(state, episode.container_poses[t + s], episode.gripper_poses[t + s])
+            v = sim.predict_velocities(state, episode.container_poses[t + step], episode.gripper_poses[t + step])
+            errors.append(((state.positions + v * sim.dt - episode.positions[t + step]) / (sim.dt * scale)) ** 2)
+        assert float(losses[step - 1]) == pytest.approx(np.concatenate(errors).mean(), rel=1e-4)
+    # the gradient reaches the earlier steps: with the constraints off the loss is smooth,
+    # and a directional derivative matches its central difference
+    data, stats, cfg, sampler, model, sims = unroll_setup(dataset, train.PhysicsConfig(constraints="none"))
+    direction = [torch.randn_like(p) for p in model.parameters()]
+    loss = train_samples.unrolled_loss(model, sampler, chunk, stats, cfg, n_mat, "cpu", None, sims, 3)[2]
+    model.zero_grad()
+    loss.backward()
+    analytic = sum(float((p.grad * d).sum()) for p, d in zip(model.parameters(), direction))
+    eps = 1e-3
+
+    def shifted(sign):
+        with torch.no_grad():
+            for p, d in zip(model.parameters(), direction):
+                p.add_(sign * eps * d)
+            value = float(train_samples.unrolled_loss(model, sampler, chunk, stats, cfg, n_mat, "cpu", None,
+                                                      sims, 3)[2])
+            for p, d in zip(model.parameters(), direction):
+                p.sub_(sign * eps * d)
+        return value
+    numeric = (shifted(1) - shifted(-1)) / (2 * eps)
+    assert analytic == pytest.approx(numeric, rel=2e-2), (analytic, numeric)
+
+
+def test_unroll_steps_trains_and_is_checked(dataset, tmp_path):
+    cfg, result = run_train(dataset, tmp_path / "u", "epochs=1", "unroll_steps=3", "pushforward_steps=1")
+    assert Checkpoint.load(tmp_path / "u" / "last.pt").train_config["unroll_steps"] == 3
+    for bad, message in (("unroll_steps=0", "unroll_steps must be in"),
+                         ("augment=mirror", "set augment=none")):
+        with pytest.raises(ConfigError, match=message):
+            train.train(train.load_config(None, str(dataset), [f"out={tmp_path / 'x'}", *TINY, "unroll_steps=2",
+                                                               bad]))

@@ -192,7 +192,15 @@ class Simulator:
                            batch.current_velocity).cpu().numpy().astype(np.float64)
 
     def step(self, state: TwinState, container_next: np.ndarray, grippers_next: np.ndarray) -> TwinState:
-        velocity = self.predict_velocities(state, container_next, grippers_next)
+        return self.advance(state, self.predict_velocities(state, container_next, grippers_next),
+                            container_next, grippers_next)
+
+    def advance(self, state: TwinState, velocity: np.ndarray, container_next: np.ndarray,
+                grippers_next: np.ndarray) -> TwinState:
+        """The state after one step with the model's next velocities (N, 3): integrated,
+        rigid bodies kept rigid and the scene's constraints applied (what `step` does
+        after the model; training's unrolled loss steps through it too)."""
+        velocity = np.array(velocity, dtype=np.float64)
         positions = state.positions + velocity * self.dt
         for k, rest in self.rigid_rest.items():
             members = state.material == k

@@ -37,7 +37,8 @@ from tie_ros.models import ModelConfig, build_model
 from tie_ros.sim import checkpoint
 from tie_ros.sim.rollout import PhysicsConfig
 from tie_ros.tools.train_dist import Distributed, epoch_generators
-from tie_ros.tools.train_samples import FrameSampler, Pusher, batch_loss, model_stats, rollout_error
+from tie_ros.tools.train_samples import (FrameSampler, Pusher, batch_loss, episode_simulators, model_stats,
+                                        rollout_error, unrolled_loss)
 
 
 @dataclass
@@ -79,6 +80,11 @@ class TrainConfig:
     # to steer back to the true frame t+1. 0: off (input noise only).
     pushforward_steps: int = 0        # up to this many model steps before a sample (0: off)
     pushforward_share: float = 0.5    # share of the samples that are pushed forward
+    # unrolled loss (backpropagation through time): each sample is stepped this many times
+    # by the model, the state advanced as in a rollout (constraints, rigid bodies), and the
+    # position error of every step counts, its gradient reaching the earlier steps. 1: the
+    # one-step loss. Combines with pushforward (the unroll starts from the pushed state).
+    unroll_steps: int = 1             # model steps per sample in the loss (1: one-step loss; else unrolled)
     augment: str = "none"             # symmetry of each training sample about gravity (core.symmetry): "none",
                                       # "mirror" (x -> -x, y -> -y at random) or "dihedral" (also x <-> y)
 
@@ -195,6 +201,10 @@ def load_training_data(cfg: TrainConfig) -> TrainingData:
         raise ConfigError("pushforward_steps must be >= 0 and pushforward_share in [0, 1]")
     if cfg.augment not in AUGMENTS:
         raise ConfigError(f"augment must be one of {', '.join(AUGMENTS)}, got {cfg.augment!r}")
+    if not 1 <= cfg.unroll_steps <= 20:
+        raise ConfigError(f"unroll_steps must be in [1, 20] (1: the one-step loss), got {cfg.unroll_steps}")
+    if cfg.unroll_steps > 1 and cfg.augment != "none":
+        raise ConfigError("unroll_steps > 1 steps the episode's own scene: set augment=none")
     train_set = FrameSampler(dataset, dataset.split("train"), model_config, radius, model_config.input_noise,
                              cfg.pushforward_steps, cfg.pushforward_share, cfg.augment)
     valid_names = dataset.split("valid") or dataset.split("train")[:1]
@@ -225,9 +235,10 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, data: TrainingData, dist: Distributed, device: str):
         self.cfg, self.data, self.dist, self.device = cfg, data, dist, device
         self.model = build_model(data.model_config, [m.name for m in data.materials]).to(device)
-        self.ddp_model = dist.wrap(self.model)
-        self.push = Pusher(self.model, data.train_set, data.stats, data.model_config, data.materials, cfg.physics,
-                           device) if cfg.pushforward_steps else None
+        self.ddp_model = dist.wrap(self.model, ddp=cfg.unroll_steps == 1)
+        self.sims = episode_simulators(self.model, data.train_set, data.stats, data.model_config, data.materials,
+                                       cfg.physics, device) if cfg.pushforward_steps or cfg.unroll_steps > 1 else []
+        self.push = Pusher(self.sims, data.train_set) if cfg.pushforward_steps else None
         if not 0.0 <= cfg.ema_decay < 1.0:
             raise ConfigError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
         self.average = WeightAverage(self.model, cfg.ema_decay) if cfg.ema_decay else None
@@ -303,10 +314,18 @@ class Trainer:
         """One optimiser step on the samples `chunk` -> its loss."""
         cfg, data = self.cfg, self.data
         self.dist.record(chunk)
-        loss = batch_loss(self.ddp_model, data.train_set, chunk, data.stats, data.model_config, len(data.materials),
-                          self.device, rng, self.push)
         self.optimiser.zero_grad(set_to_none=True)
-        loss.backward()
+        if cfg.unroll_steps > 1:
+            # several forwards before one backward: the gradients are averaged over the
+            # ranks by hand (DDP's hooks expect one forward per backward)
+            loss = unrolled_loss(self.model, data.train_set, chunk, data.stats, data.model_config,
+                                 len(data.materials), self.device, rng, self.sims, cfg.unroll_steps, self.push).mean()
+            loss.backward()
+            self.dist.average_gradients(self.model)
+        else:
+            loss = batch_loss(self.ddp_model, data.train_set, chunk, data.stats, data.model_config,
+                              len(data.materials), self.device, rng, self.push)
+            loss.backward()
         if cfg.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         self.optimiser.step()

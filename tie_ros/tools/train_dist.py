@@ -35,10 +35,27 @@ class Distributed:
     def main(self) -> bool:
         return self.rank == 0
 
-    def wrap(self, model):
+    def wrap(self, model, ddp: bool = True):
+        """The model DDP wraps; with ddp=False the model itself, rank 0's weights copied to
+        every rank (as DDP does), its gradients then averaged by average_gradients."""
         if self.world == 1:
             return model
+        if not ddp:
+            for tensor in list(model.parameters()) + list(model.buffers()):
+                torch.distributed.broadcast(tensor.data, 0)
+            return model
         return DistributedDataParallel(model, find_unused_parameters=True)
+
+    def average_gradients(self, model) -> None:
+        """Each parameter's gradient averaged over the ranks (a model DDP does not wrap's
+        steps); nothing in one process."""
+        if self.world == 1:
+            return
+        for param in model.parameters():
+            if param.grad is None:
+                param.grad = torch.zeros_like(param)
+            torch.distributed.all_reduce(param.grad)
+            param.grad /= self.world
 
     def mean(self, value: float) -> float:
         if self.world == 1:

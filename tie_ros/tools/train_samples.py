@@ -11,7 +11,7 @@ import torch
 
 from tie_ros.core import symmetry
 from tie_ros.core.metrics import m3se
-from tie_ros.models import SceneInput, make_batch, normalise_target
+from tie_ros.models import SceneInput, denormalise, make_batch, normalise_target
 from tie_ros.sim.rollout import (KinematicGeometry, Simulator, history_length, rollout, scene_input,
                                  state_from_episode)
 
@@ -41,6 +41,13 @@ class FrameSampler:
     def sample(self, k: int, rng: np.random.Generator | None, push=None) -> tuple[SceneInput, np.ndarray]:
         """Input scene and true next velocities for sample k; with rng, input noise and
         (given push(i, state, frame, steps) -> state) pushforward."""
+        _, _, geometry, state, poses, next_velocity = self.start(k, rng, push)
+        episode = self.episodes[self.index[k][0]]
+        return scene_input(geometry, state, *poses, episode.dt, self.radius, self.boundary), next_velocity
+
+    def start(self, k: int, rng: np.random.Generator | None, push=None):
+        """Sample k before the model: (episode index, frame, kinematic geometry, input state,
+        next poses, true next velocities), with sample()'s noise, pushforward and symmetry."""
         i, t = self.index[k]
         episode = self.episodes[i]
         state = state_from_episode(episode, t, self.history)
@@ -65,8 +72,7 @@ class FrameSampler:
             k = int(rng.integers(len(self.maps)))
             if k:
                 geometry, state, poses, next_velocity = self._mapped(i, k, state, poses, next_velocity)
-        scene = scene_input(geometry, state, *poses, episode.dt, self.radius, self.boundary)
-        return scene, next_velocity
+        return i, t, geometry, state, poses, next_velocity
 
     def _mapped(self, i: int, k: int, state, poses, next_velocity):
         """The sample under symmetry map k (core.symmetry): the same physics, another scene."""
@@ -97,10 +103,8 @@ class Pusher:
     """push(i, state, frame, steps): the model steps episode i's state from `frame` on,
     without gradient (the fast inference path), with the episode's true poses."""
 
-    def __init__(self, model, sampler: FrameSampler, stats, model_config, materials, physics, device):
-        self.sims = [episode_simulator(model, model_config, stats, materials, e, physics, device)
-                     for e in sampler.episodes]
-        self.sampler = sampler
+    def __init__(self, sims: list[Simulator], sampler: FrameSampler):
+        self.sims, self.sampler = sims, sampler
 
     def __call__(self, i: int, state, frame: int, steps: int):
         sim, episode = self.sims[i], self.sampler.episodes[i]
@@ -110,6 +114,11 @@ class Pusher:
             for state in sim.unroll(state, episode.container_poses[span], episode.gripper_poses[span]):
                 pass
         return state
+
+
+def episode_simulators(model, sampler: FrameSampler, stats, model_config, materials, physics, device):
+    """One Simulator per training episode (pushforward and the unrolled loss step with them)."""
+    return [episode_simulator(model, model_config, stats, materials, e, physics, device) for e in sampler.episodes]
 
 
 def episode_simulator(model, model_config, stats, materials, episode, physics, device) -> Simulator:
@@ -125,6 +134,70 @@ def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_m
     target = normalise_target(next_velocity, batch.current_velocity, stats, model_config)
     prediction = model(batch)
     return torch.mean((prediction - target) ** 2)
+
+
+def unrolled_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng,
+                  sims: list[Simulator], steps: int, push=None):
+    """batch_loss through `steps` model steps from each sample (backpropagation through
+    time): after a step the model's velocities advance the state as a rollout does
+    (Simulator.advance: rigid bodies, constraints), and the next step's input is that
+    state, its positions and velocities still functions of the earlier predictions. Each
+    step's loss is its position error against the true frame in units of the one-step
+    target (dt times the acceleration std), so step 1 is batch_loss's loss; -> the
+    losses of the steps (steps,), the trainer takes their mean. A sample stops early at the episode's end or when its
+    state is not finite (an untrained model can blow up)."""
+    cfg = model_config
+    scale = torch.as_tensor(np.asarray(stats["acceleration_std"], np.float32).reshape(3), device=device)
+    v_std = torch.as_tensor(np.asarray(stats["velocity_std"], np.float32).reshape(3), device=device)
+    p_std = torch.as_tensor(np.asarray(stats["position_std"], np.float32).reshape(3), device=device)
+    live = []
+    for k in indices:
+        i, t, _, state, _, _ = sampler.start(int(k), rng, push)
+        sims[i].set_rest_shapes(state)
+        n = len(state.positions)
+        # numerically zero, they carry the gradient of the state to the earlier steps
+        live.append(dict(i=i, t=t, state=state, dp=torch.zeros(n, 3, device=device),
+                         dvh=torch.zeros(len(state.velocity_history), n, 3, device=device)))
+    losses = []
+    for step in range(1, steps + 1):
+        live = [x for x in live if x["t"] + step < sampler.episodes[x["i"]].num_frames]
+        if not live:
+            break
+        scenes = []
+        for x in live:
+            sim, episode = sims[x["i"]], sampler.episodes[x["i"]]
+            poses = episode.container_poses[x["t"] + step], episode.gripper_poses[x["t"] + step]
+            scenes.append(scene_input(sim.geometry, x["state"], *poses, sim.dt, sim.radius, sampler.boundary))
+        batch = make_batch(scenes, cfg, stats, num_materials=num_materials).to(device)
+        dynamic = torch.nonzero(batch.dynamic).flatten()
+        dp = torch.cat([x["dp"] for x in live])
+        dvh = torch.cat([x["dvh"][-cfg.history:] for x in live], 1)
+        batch.rel_positions = batch.rel_positions.index_add(0, dynamic, dp / float(cfg.radius))
+        batch.positions_z = batch.positions_z.index_add(0, dynamic, dp / p_std)
+        batch.velocity_history = batch.velocity_history.index_add(1, dynamic, dvh / v_std)
+        velocity = denormalise(model(batch), stats, cfg, batch.current_velocity + dvh[-1])
+        # the state's offset from the true next frame, in float64 before the cast (a few mm
+        # between positions of tenths of a metre)
+        gap = np.concatenate([x["state"].positions - sampler.episodes[x["i"]].positions[x["t"] + step] for x in live])
+        gap = torch.as_tensor(gap, dtype=torch.float32, device=device) + dp
+        dt = float(sims[live[0]["i"]].dt)
+        losses.append(torch.mean(((gap + velocity * dt) / (dt * scale)) ** 2))
+        if step == steps:
+            break
+        numeric = velocity.detach().cpu().numpy().astype(np.float64)
+        change = velocity - velocity.detach()
+        offset = 0
+        for x in live:
+            n = len(x["state"].positions)
+            sim, episode = sims[x["i"]], sampler.episodes[x["i"]]
+            poses = episode.container_poses[x["t"] + step], episode.gripper_poses[x["t"] + step]
+            x["state"] = sim.advance(x["state"], numeric[offset:offset + n], *poses)
+            mine = change[offset:offset + n]
+            x["dp"] = x["dp"] + mine * dt
+            x["dvh"] = torch.cat([x["dvh"][1:], mine[None]], 0)
+            offset += n
+        live = [x for x in live if x["state"].is_finite()]
+    return torch.stack(losses)
 
 
 def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, physics, steps, count) -> float:
