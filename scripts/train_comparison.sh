@@ -10,6 +10,7 @@
 #
 #   DATA_ROOT=data_now scripts/train_comparison.sh fluid_shake box_bath            (SET=compare)
 #   SET=sweep DATA_ROOT=data_now scripts/train_comparison.sh fluid_shake box_bath
+#   ONLY=fluid_shake_tie_plus_small_unroll3_seed0 SET=sweep ... (that one run of the queue)
 #
 # SET=compare: TIE+, TIE, the Transformer (A), implicit edges (B, FluidShake: the A-D
 #   ablation) and GNS at the small size, seeds SEEDS (default "0 1").
@@ -65,6 +66,7 @@ queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort
 while read -r domain name model seed overrides; do
   out=$runs/$name
   [ -f "$out/done" ] && continue
+  [ -z "${ONLY:-}" ] || [ "$name" = "$ONLY" ] || continue
   # Each run is locked while it trains, so two lanes can walk the same queue: a run that
   # another lane holds is skipped, and the next one is taken.
   rc=0
