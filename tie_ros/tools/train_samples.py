@@ -136,68 +136,91 @@ def batch_loss(model, sampler: FrameSampler, indices, stats, model_config, num_m
     return torch.mean((prediction - target) ** 2)
 
 
+@dataclasses.dataclass
+class Unrolled:
+    """One sample of the unrolled loss: its episode, start frame and current state, with
+    the state's dependence on the earlier predictions (dp, dvh: numerically zero, they
+    carry the gradient of the positions and velocity history)."""
+
+    i: int
+    t: int
+    state: object
+    dp: torch.Tensor
+    dvh: torch.Tensor
+
+    def poses(self, episode, step: int):
+        return episode.container_poses[self.t + step], episode.gripper_poses[self.t + step]
+
+
 def unrolled_loss(model, sampler: FrameSampler, indices, stats, model_config, num_materials, device, rng,
-                  sims: list[Simulator], steps: int, push=None):
+                  sims: list[Simulator], steps: int, push=None) -> torch.Tensor:
     """batch_loss through `steps` model steps from each sample (backpropagation through
-    time): after a step the model's velocities advance the state as a rollout does
-    (Simulator.advance: rigid bodies, constraints), and the next step's input is that
-    state, its positions and velocities still functions of the earlier predictions. Each
-    step's loss is its position error against the true frame in units of the one-step
-    target (dt times the acceleration std), so step 1 is batch_loss's loss; -> the
-    losses of the steps (steps,), the trainer takes their mean. A sample stops early at the episode's end or when its
+    time) -> the loss of each step (steps,); the trainer takes their mean.
+
+    After a step the model's velocities advance the state as a rollout does
+    (Simulator.advance: rigid bodies, constraints, whose moves pass the gradient
+    unchanged), and the next step's input is that state, its positions and velocities
+    still functions of the earlier predictions. A step's loss is its position error
+    against the true frame in units of the one-step target (dt times the acceleration
+    std), so step 1 is batch_loss's loss. A sample stops at its episode's end or when its
     state is not finite (an untrained model can blow up)."""
-    cfg = model_config
-    scale = torch.as_tensor(np.asarray(stats["acceleration_std"], np.float32).reshape(3), device=device)
-    v_std = torch.as_tensor(np.asarray(stats["velocity_std"], np.float32).reshape(3), device=device)
-    p_std = torch.as_tensor(np.asarray(stats["position_std"], np.float32).reshape(3), device=device)
     live = []
     for k in indices:
         i, t, _, state, _, _ = sampler.start(int(k), rng, push)
         sims[i].set_rest_shapes(state)
         n = len(state.positions)
-        # numerically zero, they carry the gradient of the state to the earlier steps
-        live.append(dict(i=i, t=t, state=state, dp=torch.zeros(n, 3, device=device),
-                         dvh=torch.zeros(len(state.velocity_history), n, 3, device=device)))
+        live.append(Unrolled(i, t, state, torch.zeros(n, 3, device=device),
+                             torch.zeros(len(state.velocity_history), n, 3, device=device)))
+    scale = torch.as_tensor(np.asarray(stats["acceleration_std"], np.float32).reshape(3), device=device)
     losses = []
     for step in range(1, steps + 1):
-        live = [x for x in live if x["t"] + step < sampler.episodes[x["i"]].num_frames]
+        live = [x for x in live if x.t + step < sampler.episodes[x.i].num_frames and x.state.is_finite()]
         if not live:
             break
-        scenes = []
-        for x in live:
-            sim, episode = sims[x["i"]], sampler.episodes[x["i"]]
-            poses = episode.container_poses[x["t"] + step], episode.gripper_poses[x["t"] + step]
-            scenes.append(scene_input(sim.geometry, x["state"], *poses, sim.dt, sim.radius, sampler.boundary))
-        batch = make_batch(scenes, cfg, stats, num_materials=num_materials).to(device)
-        dynamic = torch.nonzero(batch.dynamic).flatten()
-        dp = torch.cat([x["dp"] for x in live])
-        dvh = torch.cat([x["dvh"][-cfg.history:] for x in live], 1)
-        batch.rel_positions = batch.rel_positions.index_add(0, dynamic, dp / float(cfg.radius))
-        batch.positions_z = batch.positions_z.index_add(0, dynamic, dp / p_std)
-        batch.velocity_history = batch.velocity_history.index_add(1, dynamic, dvh / v_std)
-        velocity = denormalise(model(batch), stats, cfg, batch.current_velocity + dvh[-1])
-        # the state's offset from the true next frame, in float64 before the cast (a few mm
+        velocity = _unrolled_step(model, sampler, live, step, stats, model_config, num_materials, device, sims)
+        # the state's offset from the true frame, in float64 before the cast (a few mm
         # between positions of tenths of a metre)
-        gap = np.concatenate([x["state"].positions - sampler.episodes[x["i"]].positions[x["t"] + step] for x in live])
-        gap = torch.as_tensor(gap, dtype=torch.float32, device=device) + dp
-        dt = float(sims[live[0]["i"]].dt)
+        gap = np.concatenate([x.state.positions - sampler.episodes[x.i].positions[x.t + step] for x in live])
+        gap = torch.as_tensor(gap, dtype=torch.float32, device=device) + torch.cat([x.dp for x in live])
+        dt = float(sims[live[0].i].dt)
         losses.append(torch.mean(((gap + velocity * dt) / (dt * scale)) ** 2))
-        if step == steps:
-            break
-        numeric = velocity.detach().cpu().numpy().astype(np.float64)
-        change = velocity - velocity.detach()
-        offset = 0
-        for x in live:
-            n = len(x["state"].positions)
-            sim, episode = sims[x["i"]], sampler.episodes[x["i"]]
-            poses = episode.container_poses[x["t"] + step], episode.gripper_poses[x["t"] + step]
-            x["state"] = sim.advance(x["state"], numeric[offset:offset + n], *poses)
-            mine = change[offset:offset + n]
-            x["dp"] = x["dp"] + mine * dt
-            x["dvh"] = torch.cat([x["dvh"][1:], mine[None]], 0)
-            offset += n
-        live = [x for x in live if x["state"].is_finite()]
+        if step < steps:
+            _advance(sampler, live, step, velocity, sims)
     return torch.stack(losses)
+
+
+def _unrolled_step(model, sampler, live, step, stats, cfg, num_materials, device, sims) -> torch.Tensor:
+    """The model's next velocities (m/s) for the live samples' states, a function of the
+    earlier steps' predictions through the positions and velocity history it reads."""
+    scenes = []
+    for x in live:
+        sim = sims[x.i]
+        poses = x.poses(sampler.episodes[x.i], step)
+        scenes.append(scene_input(sim.geometry, x.state, *poses, sim.dt, sim.radius, sampler.boundary))
+    batch = make_batch(scenes, cfg, stats, num_materials=num_materials).to(device)
+    dynamic = torch.nonzero(batch.dynamic).flatten()   # each scene's particles, scene after scene
+    dp = torch.cat([x.dp for x in live])
+    dvh = torch.cat([x.dvh[-cfg.history:] for x in live], 1)
+    std = {key: torch.as_tensor(np.asarray(stats[key], np.float32).reshape(3), device=device)
+           for key in ("position_std", "velocity_std")}
+    batch.rel_positions = batch.rel_positions.index_add(0, dynamic, dp / float(cfg.radius))
+    batch.positions_z = batch.positions_z.index_add(0, dynamic, dp / std["position_std"])
+    batch.velocity_history = batch.velocity_history.index_add(1, dynamic, dvh / std["velocity_std"])
+    return denormalise(model(batch), stats, cfg, batch.current_velocity + dvh[-1])
+
+
+def _advance(sampler, live, step, velocity, sims) -> None:
+    """Each live sample's state one step on, by its simulator, with the model's velocities."""
+    numeric = velocity.detach().cpu().numpy().astype(np.float64)
+    change = velocity - velocity.detach()
+    offset = 0
+    for x in live:
+        n = len(x.state.positions)
+        sim = sims[x.i]
+        x.state = sim.advance(x.state, numeric[offset:offset + n], *x.poses(sampler.episodes[x.i], step))
+        x.dp = x.dp + change[offset:offset + n] * sim.dt
+        x.dvh = torch.cat([x.dvh[1:], change[offset:offset + n][None]], 0)
+        offset += n
 
 
 def rollout_error(model, sampler: FrameSampler, stats, model_config, materials, physics, steps, count) -> float:
