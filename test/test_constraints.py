@@ -202,7 +202,9 @@ def callers(ckpt, episode, tmp_path):
     report_jobs.one_step_m3se(sim, episode, episode.num_frames - 1, frames=5)
     out["report one-step"] = [s.positions for s in stepped]
     model, cfg = ckpt.build_model(), ckpt.model_config
-    sampler_sims = train.Pusher(model, _Sampler(episode), ckpt.stats, cfg, episode.materials, ckpt.physics, "cpu")
+    sampler = _Sampler(episode)
+    sampler_sims = train.Pusher(train.episode_simulators(model, sampler, ckpt.stats, cfg, episode.materials,
+                                                         ckpt.physics, "cpu"), sampler)
     from tie_ros.sim.rollout import state_from_episode
     out["train pushforward"] = [sampler_sims(0, state_from_episode(episode, 0, cfg.history), 0, 8).positions]
     twin = twin_from_episode(ckpt, episode, scene_name="leaky", model_name="leaky")
@@ -219,7 +221,7 @@ def callers(ckpt, episode, tmp_path):
     return out
 
 
-class _Sampler:   # what train.Pusher reads of a FrameSampler
+class _Sampler:   # what train.Pusher and episode_simulators read of a FrameSampler
     def __init__(self, episode):
         self.episodes = [episode]
 
