@@ -98,6 +98,9 @@ def test_seeded_runs_end_to_end(compare, tmp_path):
     reported = _report(compare, tmp_path)
     _check_groups(reported)
     _check_run_without_seed(reported)
+    # these runs validated on 1 episode of 3 steps: the shipping rule names them left out
+    ship = reported[1].split("## What to ship")[1].split("\n## ")[0]
+    assert "No checkpoint was selected on enough" in ship and "1 validation episode(s) of 3 steps" in ship
 
 
 def _check_discovery(compare):

@@ -117,7 +117,7 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
              "train_seconds": ckpt.training.get("train_seconds") or met.get("train_seconds"),
              "train_cpu_seconds": _training_cpu(ckpt),
              "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
-             "valid_rollout_steps": met.get("valid_rollout_steps"),
+             "valid_rollout_steps": met.get("valid_rollout_steps"), "valid_rollouts": tc.get("valid_rollouts"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
              "threads": tc.get("threads"), "device": tc.get("device")}
     if last is not None:

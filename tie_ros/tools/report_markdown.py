@@ -1,7 +1,7 @@
 """RESULTS.md from one report run, section by section: how it was made, the checkpoints,
-the test episodes, Table 1 (accuracy and speed per domain), Table 2 (generalisation),
-Table 3 (the A-D ablation), Table 4 (stability), the cost-vs-interactions table, the
-figures and the definitions. Every number and sentence comes from the run's rows."""
+the test episodes, Table 1 (accuracy and speed per domain), what to ship, Table 2
+(generalisation), Table 3 (the A-D ablation), Table 4 (stability), the
+cost-vs-interactions table, the figures and the definitions. Every number and sentence comes from the run's rows."""
 from __future__ import annotations
 
 import math
@@ -10,6 +10,7 @@ import numpy as np
 
 from tie_ros.tools.physics_report import table as physics_table
 from tie_ros.tools.report_checkpoints import DOMAINS, FAMILIES, TITLES, Entry
+from tie_ros.tools.report_ship import ship_section
 from tie_ros.tools.report_text import (Group, Summary, budget_change_sentences, budget_sentences, by_budget, case_legend,
                                        group_summaries, leak_text, loss_sentences, mean, overlap, pct, rank, sci,
                                        seed_range, seeds_overlap, shown, table, trained_text)
@@ -38,7 +39,8 @@ def build_markdown(ctx: dict) -> str:
                  for d in ctx["domains"]}
     groups = {d: group_summaries(summaries[d], ctx["notes"]) for d in ctx["domains"]}   # notes before _checkpoints
     L = _intro(ctx) + _checkpoints(ctx) + _episodes(ctx)
-    L += _table1(ctx, groups) + _table2(ctx) + _table3(groups) + _table4(ctx)
+    L += _table1(ctx, groups) + ship_section(entries, test, ctx["domains"], lambda p: shown(p, ctx["root"]))
+    L += _table2(ctx) + _table3(groups) + _table4(ctx)
     L += _physics(ctx) + _scaling(ctx) + _figures(ctx) + DEFINITIONS
     return "\n".join(L) + "\n"
 
