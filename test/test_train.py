@@ -51,8 +51,11 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     assert any("abstract" in k for k in ckpt.state_dict)
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("epoch,") and len(log) == 3
-    assert log[0].endswith("valid_rollout_m3se")
-    rollout_errors = [float(row.split(",")[-1]) for row in log[1:]]
+    assert log[0] == ",".join(train.LOG_COLUMNS)
+    rows = [dict(zip(train.LOG_COLUMNS, row.split(","))) for row in log[1:]]
+    rollout_errors = [float(row["valid_rollout_m3se"]) for row in rows]
+    cpu = [float(row["train_cpu_seconds"]) for row in rows]
+    assert 0 < cpu[0] < cpu[1] <= float(rows[1]["seconds"]) * 2.5   # training steps only, one thread or a few
     assert all(0 < e < math.inf for e in rollout_errors), rollout_errors   # a random model drifts: never 0
     ranked = Checkpoint.load(tmp_path / "run" / "best_rollout.pt")  # checkpoints ranked by validation rollouts too
     assert ranked.metrics["valid_rollout_m3se"] == pytest.approx(min(rollout_errors), rel=1e-5)
@@ -110,6 +113,14 @@ def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
             assert_same_tensors(whole.training[key], split.training[key], f"{name}:{key}")
     log = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
     assert [row.split(",")[1] for row in log[1:]] == ["3", "6"]   # one log, both epochs
+    assert all(len(row.split(",")) == len(train.LOG_COLUMNS) for row in log)
+    # a log begun without the CPU column (before it existed) keeps its columns on a resume
+    old = tmp_path / "old_log"
+    old.mkdir()
+    (old / "last.pt").write_bytes((tmp_path / "split" / "last.pt").read_bytes())
+    (old / "train_log.csv").write_text(",".join(train.LOG_COLUMNS[:-1]) + "\n")
+    run_train(dataset, old, "epochs=3", *extra, f"resume={old / 'last.pt'}")
+    assert [len(r.split(",")) for r in (old / "train_log.csv").read_text().splitlines()] == [7, 7]
     # the bests carry over: with stored bests no loss can beat, a resumed epoch leaves
     # best.pt and best_rollout.pt as they were
     last = Checkpoint.load(tmp_path / "split" / "last.pt")
@@ -417,3 +428,15 @@ def test_unroll_steps_trains_and_is_checked(dataset, tmp_path):
         with pytest.raises(ConfigError, match=message):
             train.train(train.load_config(None, str(dataset), [f"out={tmp_path / 'x'}", *TINY, "unroll_steps=2",
                                                                bad]))
+
+
+def test_learning_curves_of_runs_with_and_without_the_cpu_column(dataset, tmp_path):
+    from conftest import assert_picture
+    from tie_ros.tools import curves
+    run_train(dataset, tmp_path / "new", "epochs=2")
+    old = tmp_path / "old"
+    old.mkdir()
+    lines = (tmp_path / "new" / "train_log.csv").read_text().splitlines()
+    (old / "train_log.csv").write_text("\n".join(",".join(line.split(",")[:-1]) for line in lines) + "\n")
+    assert curves.main([str(tmp_path / "new"), str(old), "--out", str(tmp_path / "curves.png")]) == 0
+    assert_picture(tmp_path / "curves.png")

@@ -4,7 +4,10 @@
 
 One figure, three panels against training samples seen (optimiser steps x batch size):
 the full-length (or valid_rollout_steps) validation rollout M3SE, the validation and
-training one-step losses, and the learning rate; one colour per run, the epoch that
+training one-step losses, and the learning rate; and a fourth with the validation rollout
+M3SE against the CPU time of the training steps (train_log.csv's train_cpu_seconds: the
+budget of the comparison, fair between models whose steps cost differently; runs logged
+before that column are left out of it). One colour per run, the epoch that
 best_rollout.pt keeps marked. Whether a run had flattened when it stopped shows here.
 """
 from __future__ import annotations
@@ -39,23 +42,34 @@ def plot(runs: list[Path], out: Path, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
     for k, run in enumerate(runs):
         log, colour = read_log(run), f"C{k % 10}"
         samples = np.asarray(log["step"]) * batch_size(run)
         rollout = np.asarray(log["valid_rollout_m3se"])
+        minutes = np.asarray(log["train_cpu_seconds"]) / 60 if "train_cpu_seconds" in log else None
         axes[0].plot(samples, rollout, "o-", ms=3, color=colour, label=run.name)
+        if minutes is not None:
+            axes[3].plot(minutes, rollout, "o-", ms=3, color=colour)
         if np.isfinite(rollout).any():
             best = int(np.nanargmin(rollout))
             axes[0].plot(samples[best], rollout[best], "*", ms=14, color=colour)
+            if minutes is not None:
+                axes[3].plot(minutes[best], rollout[best], "*", ms=14, color=colour)
         axes[1].plot(samples, log["valid_loss"], "-", color=colour, label=f"{run.name} valid")
         axes[1].plot(samples, log["train_loss"], ":", color=colour)
         axes[2].plot(samples, log["lr"], "-", color=colour)
     axes[0].set(yscale="log", ylabel="validation rollout M3SE (m²)", title="rollouts (★ kept as best_rollout.pt)")
     axes[1].set(yscale="log", ylabel="one-step loss (normalised)", title="one-step: valid (solid), train (dotted)")
     axes[2].set(yscale="log", ylabel="learning rate", title="schedule")
+    axes[3].set(yscale="log", ylabel="validation rollout M3SE (m²)", xlabel="CPU minutes in training steps",
+                title="rollouts against the training budget")
+    if not axes[3].lines:
+        axes[3].text(0.5, 0.5, "no run logged train_cpu_seconds\n(logs begun before that column)",
+                     ha="center", va="center", transform=axes[3].transAxes)
     for ax in axes:
-        ax.set_xlabel("training samples seen")
+        if ax is not axes[3]:
+            ax.set_xlabel("training samples seen")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(title)

@@ -41,6 +41,12 @@ from tie_ros.tools.train_samples import (FrameSampler, Pusher, batch_loss, episo
                                         rollout_error, unrolled_loss)
 
 
+# train_log.csv, a row per epoch: seconds is wall time, train_cpu_seconds this process's CPU
+# time in training steps (validation not counted: what budget_clock=cpu counts)
+LOG_COLUMNS = ("epoch", "step", "seconds", "train_loss", "valid_loss", "lr", "valid_rollout_m3se",
+               "train_cpu_seconds")
+
+
 @dataclass
 class TrainConfig:
     data: str = ""                    # dataset folder written by bag2data
@@ -274,7 +280,9 @@ class Trainer:
         """The run folder and its log (kept and appended to by a resumed run); the clock."""
         self.out.mkdir(parents=True, exist_ok=True)
         if self.dist.main and not self.log_path.exists():
-            self.log_path.write_text("epoch,step,seconds,train_loss,valid_loss,lr,valid_rollout_m3se\n")
+            self.log_path.write_text(",".join(LOG_COLUMNS) + "\n")
+        # a log begun before train_cpu_seconds was a column keeps its columns
+        self.log_cpu = not self.log_path.exists() or "train_cpu_seconds" in self.log_path.open().readline()
         self.started = time.perf_counter() - self.progress.seconds_before
         self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
         self.validation_cpu = self.progress.validation_cpu_before
@@ -396,9 +404,10 @@ class Trainer:
     def log(self, train_loss: float, valid_loss: float, valid_rollout: float) -> None:
         seconds, step = self.seconds(), self.progress.step
         lr = self.optimiser.param_groups[0]["lr"]
+        cpu = f",{self.cpu_seconds() - self.validation_cpu:.1f}" if self.log_cpu else ""
         with self.log_path.open("a") as log:
             log.write(f"{self.progress.epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
-                      f"{valid_rollout:.6g}\n")
+                      f"{valid_rollout:.6g}{cpu}\n")
         print(f"epoch {self.progress.epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  "
               f"valid rollout M3SE {valid_rollout:.3g}  lr {lr:.2e}  {step} steps  {seconds / 60:.1f} min",
               file=sys.stderr)
