@@ -57,10 +57,22 @@ record_one() {  # domain split first_seed count
 export -f record_one
 
 echo "record_datasets: $(date -Is) start (${domains[*]}; jobs ${JOBS:-2})" | tee -a "$log"
-jobs_list | grep -v ' 0$' | xargs -P "${JOBS:-2}" -L 1 bash -c 'record_one "$@"' _ >> "$log" 2>&1
+missing() {  # domain split first_seed count -> the job line, unless all its bags exist
+  local seed
+  for ((seed = $3; seed < $3 + $4; seed++)); do
+    [ -d "data/bags/$1/$2/$(printf '%s_%05d' "$1" "$seed")" ] || { echo "$@"; return; }
+  done
+}
+jobs_list | grep -v ' 0$' | while read -r job; do missing $job; done \
+  | xargs -r -P "${JOBS:-2}" -L 1 bash -c 'record_one "$@"' _ >> "$log" 2>&1
 for d in "${domains[@]}"; do
-  nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.data.bag2data "data/bags/$d" -o "data/$d" --force --split-by-folder \
-    2>&1 | tee -a "$log" | tail -n 3
+  # converted again only when a bag is newer than the dataset (or there is none)
+  if [ ! -f "data/$d/dataset.json" ] || [ -n "$(find "data/bags/$d" -mindepth 2 -maxdepth 2 -newer "data/$d/dataset.json" | head -n 1)" ]; then
+    nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.data.bag2data "data/bags/$d" -o "data/$d" --force --split-by-folder \
+      2>&1 | tee -a "$log" | tail -n 3
+  else
+    echo "record_datasets: data/$d is newer than every bag of data/bags/$d: not converted again" | tee -a "$log"
+  fi
   for s in train valid test; do echo "$d $s: $(ls "data/bags/$d/$s" 2>/dev/null | wc -l) episodes"; done | tee -a "$log"
 done
 .venv/bin/python - "${domains[@]}" <<'PY'   # docs/datasets.md: what is on disk now
