@@ -65,8 +65,9 @@ mkdir -p "$logs" "$runs"
 queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort -s -k4,4n)   # seed 0 of all first
 while read -r domain name model seed overrides; do
   out=$runs/$name
-  [ -f "$out/done" ] && continue
   [ -z "${ONLY:-}" ] || [ "$name" = "$ONLY" ] || continue
+  matched=1
+  [ -f "$out/done" ] && continue
   # Each run is locked while it trains, so two lanes can walk the same queue: a run that
   # another lane holds is skipped, and the next one is taken.
   rc=0
@@ -90,3 +91,6 @@ while read -r domain name model seed overrides; do
     *) exit "$rc" ;;
   esac
 done <<< "$queue"
+if [ -n "${ONLY:-}" ] && [ -z "${matched:-}" ]; then
+  echo "train_comparison: ONLY=$ONLY is not a run of this queue (SET=${SET:-compare}, domains $*)" >&2; exit 2
+fi
