@@ -43,7 +43,8 @@ class Entry:
     @property
     def label(self) -> str:
         base = FAMILIES.get(self.family, (self.family, None))[0]
-        return base if self.size in ("", "default") else f"{base} ({self.size})"
+        # a sweep's variant follows the size: small_unroll3 -> "TIE+ (small, unroll3)"
+        return base if self.size in ("", "default") else f"{base} ({self.size.replace('_', ', ')})"
 
     @property
     def run(self) -> str:
