@@ -6,8 +6,9 @@ One figure, three panels against training samples seen (optimiser steps x batch 
 the full-length (or valid_rollout_steps) validation rollout M3SE, the validation and
 training one-step losses, and the learning rate; and a fourth with the validation rollout
 M3SE against the CPU time of the training steps (train_log.csv's train_cpu_seconds: the
-budget of the comparison, fair between models whose steps cost differently; runs logged
-before that column are left out of it). One colour per run, the epoch that
+budget of the comparison, fair between models whose steps cost differently; for a run
+logged before that column, dashed: its steps spread evenly over the training CPU time that
+its last.pt stores). One colour per run, the epoch that
 best_rollout.pt keeps marked. Whether a run had flattened when it stopped shows here.
 """
 from __future__ import annotations
@@ -37,6 +38,20 @@ def batch_size(run: Path) -> int:
     return 4
 
 
+def cpu_minutes(run: Path, log: dict) -> tuple[np.ndarray | None, bool]:
+    """(training CPU minutes at each logged epoch, measured?): the log's column, else each
+    step at the run's mean CPU per step (last.pt's training CPU less its validation's)."""
+    if "train_cpu_seconds" in log:
+        return np.asarray(log["train_cpu_seconds"]) / 60, True
+    if not (run / "last.pt").is_file():
+        return None, False
+    t = Checkpoint.load(run / "last.pt").training
+    if not t.get("train_cpu_seconds") or not t.get("step"):
+        return None, False
+    per_step = (t["train_cpu_seconds"] - t.get("validation_cpu_seconds", 0.0)) / t["step"]
+    return np.asarray(log["step"]) * per_step / 60, False
+
+
 def plot(runs: list[Path], out: Path, title: str) -> None:
     # matplotlib only when drawing, Agg chosen before pyplot loads (as charts._plt)
     import matplotlib
@@ -47,10 +62,10 @@ def plot(runs: list[Path], out: Path, title: str) -> None:
         log, colour = read_log(run), f"C{k % 10}"
         samples = np.asarray(log["step"]) * batch_size(run)
         rollout = np.asarray(log["valid_rollout_m3se"])
-        minutes = np.asarray(log["train_cpu_seconds"]) / 60 if "train_cpu_seconds" in log else None
+        minutes, measured = cpu_minutes(run, log)
         axes[0].plot(samples, rollout, "o-", ms=3, color=colour, label=run.name)
         if minutes is not None:
-            axes[3].plot(minutes, rollout, "o-", ms=3, color=colour)
+            axes[3].plot(minutes, rollout, "o-" if measured else "o--", ms=3, color=colour)
         if np.isfinite(rollout).any():
             best = int(np.nanargmin(rollout))
             axes[0].plot(samples[best], rollout[best], "*", ms=14, color=colour)
@@ -63,10 +78,7 @@ def plot(runs: list[Path], out: Path, title: str) -> None:
     axes[1].set(yscale="log", ylabel="one-step loss (normalised)", title="one-step: valid (solid), train (dotted)")
     axes[2].set(yscale="log", ylabel="learning rate", title="schedule")
     axes[3].set(yscale="log", ylabel="validation rollout M3SE (m²)", xlabel="CPU minutes in training steps",
-                title="rollouts against the training budget")
-    if not axes[3].lines:
-        axes[3].text(0.5, 0.5, "no run logged train_cpu_seconds\n(logs begun before that column)",
-                     ha="center", va="center", transform=axes[3].transAxes)
+                title="against the budget (dashed: estimated from last.pt)")
     for ax in axes:
         if ax is not axes[3]:
             ax.set_xlabel("training samples seen")
