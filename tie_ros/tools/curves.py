@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tie_ros.sim.checkpoint import Checkpoint
+from tie_ros.tools.report_checkpoints import training_cpu
 
 
 def read_log(run: Path) -> dict:
@@ -45,11 +46,11 @@ def cpu_minutes(run: Path, log: dict) -> tuple[np.ndarray | None, bool]:
         return np.asarray(log["train_cpu_seconds"]) / 60, True
     if not (run / "last.pt").is_file():
         return None, False
-    t = Checkpoint.load(run / "last.pt").training
-    if not t.get("train_cpu_seconds") or not t.get("step"):
+    last = Checkpoint.load(run / "last.pt")
+    cpu, steps = training_cpu(last), last.training.get("step")
+    if not cpu or not steps:
         return None, False
-    per_step = (t["train_cpu_seconds"] - t.get("validation_cpu_seconds", 0.0)) / t["step"]
-    return np.asarray(log["step"]) * per_step / 60, False
+    return np.asarray(log["step"]) * (cpu / steps) / 60, False
 
 
 def plot(runs: list[Path], out: Path, title: str) -> None:

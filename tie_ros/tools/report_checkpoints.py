@@ -116,7 +116,7 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
              "budget_minutes": snapshot_minutes or tc.get("max_minutes") or None,
              "snapshot_of": tc.get("max_minutes") if snapshot_minutes else None,
              "train_seconds": ckpt.training.get("train_seconds") or met.get("train_seconds"),
-             "train_cpu_seconds": _training_cpu(ckpt),
+             "train_cpu_seconds": training_cpu(ckpt),
              "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
              "valid_rollout_steps": met.get("valid_rollout_steps"), "valid_rollouts": tc.get("valid_rollouts"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
@@ -125,11 +125,11 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
         lm = last.metrics
         facts["trained_steps"] = lm.get("step", last.training.get("step"))
         facts["trained_seconds"] = last.training.get("train_seconds") or lm.get("train_seconds") or 0.0
-        facts["trained_cpu_seconds"] = _training_cpu(last)
+        facts["trained_cpu_seconds"] = training_cpu(last)
     return facts
 
 
-def _training_cpu(ckpt: checkpoint.Checkpoint) -> float | None:
+def training_cpu(ckpt: checkpoint.Checkpoint) -> float | None:
     """CPU seconds in training steps, what budget_clock=cpu counts: the run's CPU time
     less its validation's."""
     def stored(key):

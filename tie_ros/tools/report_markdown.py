@@ -1,7 +1,8 @@
 """RESULTS.md from one report run, section by section: how it was made, the checkpoints,
 the test episodes, Table 1 (accuracy and speed per domain), what to ship, Table 2
 (generalisation), Table 3 (the A-D ablation), Table 4 (stability), the
-cost-vs-interactions table, the figures and the definitions. Every number and sentence comes from the run's rows."""
+cost-vs-interactions table, the figures and the definitions. Every number and sentence
+comes from the run's rows."""
 from __future__ import annotations
 
 import math

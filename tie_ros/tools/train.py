@@ -282,7 +282,10 @@ class Trainer:
         if self.dist.main and not self.log_path.exists():
             self.log_path.write_text(",".join(LOG_COLUMNS) + "\n")
         # a log begun before train_cpu_seconds was a column keeps its columns
-        self.log_cpu = not self.log_path.exists() or "train_cpu_seconds" in self.log_path.open().readline()
+        self.log_cpu = True
+        if self.log_path.exists():
+            with self.log_path.open() as log:
+                self.log_cpu = "train_cpu_seconds" in log.readline()
         self.started = time.perf_counter() - self.progress.seconds_before
         self.cpu_started = time.process_time() - self.progress.cpu_seconds_before
         self.validation_cpu = self.progress.validation_cpu_before
@@ -294,8 +297,12 @@ class Trainer:
     def cpu_seconds(self) -> float:
         return time.process_time() - self.cpu_started
 
+    def train_cpu_seconds(self) -> float:
+        """CPU time in training steps: this process's, less its validation's."""
+        return self.cpu_seconds() - self.validation_cpu
+
     def budget_seconds(self) -> float:
-        return self.cpu_seconds() - self.validation_cpu if self.cfg.budget_clock == "cpu" else self.seconds()
+        return self.train_cpu_seconds() if self.cfg.budget_clock == "cpu" else self.seconds()
 
     def snapshot_path(self) -> Path:
         return self.out / f"best_rollout_{self.cfg.snapshot_minutes:g}min.pt"
@@ -404,7 +411,7 @@ class Trainer:
     def log(self, train_loss: float, valid_loss: float, valid_rollout: float) -> None:
         seconds, step = self.seconds(), self.progress.step
         lr = self.optimiser.param_groups[0]["lr"]
-        cpu = f",{self.cpu_seconds() - self.validation_cpu:.1f}" if self.log_cpu else ""
+        cpu = f",{self.train_cpu_seconds():.1f}" if self.log_cpu else ""
         with self.log_path.open("a") as log:
             log.write(f"{self.progress.epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
                       f"{valid_rollout:.6g}{cpu}\n")
