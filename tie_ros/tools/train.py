@@ -411,9 +411,9 @@ class Trainer:
     def log(self, train_loss: float, valid_loss: float, valid_rollout: float) -> None:
         seconds, step = self.seconds(), self.progress.step
         lr = self.optimiser.param_groups[0]["lr"]
-        cpu = f",{self.train_cpu_seconds():.1f}" if self.log_cpu else ""
+        cpu = f",{self.train_cpu_seconds():.3f}"  # ms: a tiny run's epoch is tens of ms if self.log_cpu else ""
         with self.log_path.open("a") as log:
-            log.write(f"{self.progress.epoch},{step},{seconds:.1f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
+            log.write(f"{self.progress.epoch},{step},{seconds:.3f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
                       f"{valid_rollout:.6g}{cpu}\n")
         print(f"epoch {self.progress.epoch}: train {train_loss:.5f}  valid {valid_loss:.5f}  "
               f"valid rollout M3SE {valid_rollout:.3g}  lr {lr:.2e}  {step} steps  {seconds / 60:.1f} min",
