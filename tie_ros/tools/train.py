@@ -411,7 +411,8 @@ class Trainer:
     def log(self, train_loss: float, valid_loss: float, valid_rollout: float) -> None:
         seconds, step = self.seconds(), self.progress.step
         lr = self.optimiser.param_groups[0]["lr"]
-        cpu = f",{self.train_cpu_seconds():.3f}"  # ms: a tiny run's epoch is tens of ms if self.log_cpu else ""
+        # to the ms: a tiny run's epoch takes tens of ms
+        cpu = f",{self.train_cpu_seconds():.3f}" if self.log_cpu else ""
         with self.log_path.open("a") as log:
             log.write(f"{self.progress.epoch},{step},{seconds:.3f},{train_loss:.6g},{valid_loss:.6g},{lr:.3g},"
                       f"{valid_rollout:.6g}{cpu}\n")
