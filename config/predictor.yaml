@@ -43,6 +43,9 @@ predictor:
     observed_material: ""
     # fraction of the registered move applied per observation
     tracking_gain: 1.0   # range 1e-06..1.0
+    # global fits per observation before the local ones: each body's vertical move, linear in height
+    #   (a lift and a stretch), moves its occluded particles too (0: off)
+    tracking_height_passes: 3   # range 0..10
     # registration iterations per observation (coarse to fine)
     tracking_iterations: 6   # range 1..20
     # length scale of the first iteration, in particle spacings

@@ -15,6 +15,7 @@ from tie_ros.core.episode import Material
 from tie_ros.tools import accuracy
 from tie_ros.tools.evaluate import EpisodeSource, evaluate_offline, main as evaluate_main
 from tie_ros.data.scenes.common import box_walls
+from tie_ros.sim import tracking
 from tie_ros.sim.tracking import (ObserveOptions, Observation, SyntheticCamera, Tracker, TrackingConfig, discrepancy,
                                   synthetic_observation, voxel_resample)
 from tie_ros.runtime.twin import InputRejected
@@ -71,7 +72,8 @@ def water(state):
 
 def test_config_rejects_bad_values_naming_the_key():
     for bad in [dict(gain=0.0), dict(gain=1.5), dict(iterations=0), dict(velocity_gain=-1),
-                dict(support_spacings="far"), dict(reinit_after=True), dict(iterations=2.5)]:
+                dict(support_spacings="far"), dict(reinit_after=True), dict(iterations=2.5),
+                dict(height_passes=-1), dict(height_passes=1.5)]:
         with pytest.raises(ValueError, match=f"tracking.{next(iter(bad))}|integers"):
             TrackingConfig(**bad)
 
@@ -106,12 +108,13 @@ def test_a_shifted_partial_noisy_observation_pulls_the_water_toward_it(sim, stat
 
 
 def test_an_occluded_part_follows_its_seen_neighbours_less_with_distance(sim, state):
-    """The hidden part moves with the smooth correction of the seen one, less the farther
-    it is; beyond support_spacings of every observed point it keeps its prediction."""
+    """Without the global height fits, the hidden part moves with the smooth correction of
+    the seen one, less the farther it is; beyond support_spacings of every observed point
+    it keeps its prediction."""
     truth = state.positions + [0.008, 0.0, 0.0]
     seen = state.positions[:, 0] < -0.02          # only the left part is observed
     obs = observed(truth[seen], state.material[seen])
-    new, _ = Tracker(TrackingConfig(), S).correct(sim, state, obs)
+    new, _ = Tracker(TrackingConfig(height_passes=0), S).correct(sim, state, obs)
     shift = new.positions[:, 0] - state.positions[:, 0]
     w = water(state)
     inner = w & (state.positions[:, 0] < -0.02 - 2 * S)      # observed, away from the occluder's edge
@@ -119,11 +122,47 @@ def test_an_occluded_part_follows_its_seen_neighbours_less_with_distance(sim, st
     far = w & (state.positions[:, 0] > -0.02 + 5 * S)
     assert shift[inner].mean() > 0.6 * 0.008
     assert shift[inner].mean() > shift[near].mean() > shift[far].mean() > 0
-    narrow = TrackingConfig(support_spacings=2.0)
+    narrow = TrackingConfig(support_spacings=2.0, height_passes=0)
     new, _ = Tracker(narrow, S).correct(sim, state, obs)
     beyond = state.positions[:, 0] > -0.02 + narrow.support_spacings * S + S   # out of support of every point
     assert beyond.sum() > 50
     np.testing.assert_array_equal(new.positions[beyond], state.positions[beyond])
+
+
+def test_a_hidden_part_shares_the_seen_parts_lift_and_stretch_in_height(sim, state):
+    """A prediction that sits low and packs denser (the truth 4 mm higher and 15 % taller)
+    seen on the left only: the height fits lift the water beyond every observed point's
+    support too, each particle by its height; without them that part keeps its error."""
+    w = water(state)
+    truth = state.positions.copy()
+    truth[w, 2] = 0.024 + 1.15 * (state.positions[w, 2] - 0.02)
+    seen = w & (state.positions[:, 0] < -0.02)
+    obs = observed(truth[seen], state.material[seen])
+    narrow = dict(support_spacings=2.0, reinit_after=0)
+    beyond = w & (state.positions[:, 0] > -0.02 + 3 * S)
+    error = lambda positions: np.linalg.norm(positions[beyond] - truth[beyond], axis=1).mean()  # noqa: E731
+    lifted, _ = Tracker(TrackingConfig(**narrow), S).correct(sim, state, obs)
+    kept, _ = Tracker(TrackingConfig(height_passes=0, **narrow), S).correct(sim, state, obs)
+    assert error(kept.positions) == pytest.approx(error(state.positions))
+    assert error(lifted.positions) < 0.3 * error(state.positions), (error(lifted.positions), error(state.positions))
+    top = beyond & (state.positions[:, 2] > 0.09)
+    bottom = beyond & (state.positions[:, 2] < 0.03)
+    rise = lifted.positions[:, 2] - state.positions[:, 2]
+    assert rise[top].mean() > rise[bottom].mean() + 0.005   # a stretch, not only a lift
+    np.testing.assert_array_equal(lifted.positions[~w], state.positions[~w])   # the cube is not observed
+
+
+def test_height_fits_fit_each_body_to_its_own_points():
+    """Two drops apart (more than BODY_LINK_SPACINGS): the one seen 5 mm higher lifts, the
+    one seen where it is stays; the fits move nothing sideways."""
+    left, right = lattice(4, 4, 4), lattice(4, 4, 4, origin=(0.1, -0.05, 0.02))
+    p = np.r_[left, right]
+    body = tracking.bodies(p, S)
+    assert body[0] == 2 and len(set(body[1][:64])) == 1 and body[1][0] != body[1][-1]
+    move = tracking._height_fits(p, np.r_[left + [0.0, 0.0, 0.005], right], body, S, TrackingConfig())
+    np.testing.assert_allclose(move[:64, 2], 0.005 * 64 / 65, rtol=1e-6)   # a prior of one point
+    np.testing.assert_array_equal(move[64:], 0.0)
+    np.testing.assert_array_equal(move[:, :2], 0.0)
 
 
 def test_a_rigid_body_moves_as_a_whole(sim, state):

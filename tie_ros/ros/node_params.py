@@ -108,6 +108,8 @@ class Param:
 
 TRACKING_HELP = {
     "gain": "fraction of the registered move applied per observation",
+    "height_passes": "global fits per observation before the local ones: each body's vertical move, linear in "
+                     "height (a lift and a stretch), moves its occluded particles too (0: off)",
     "iterations": "registration iterations per observation (coarse to fine)",
     "coarse_spacings": "length scale of the first iteration, in particle spacings",
     "support_spacings": "only particles this near an observed point move (spacings), less the farther they are; "

@@ -4,15 +4,22 @@ An observation is what a perception pipeline gives: a partial, noisy cloud with 
 number of points and no correspondence to the particles, optionally labelled by
 material. `Tracker.correct` turns it into a correction of one TwinState:
 
-1. Registration, per material, a few iterations on a working copy of the positions (a
-   non-rigid ICP): every observed point's residual is its offset from its nearest
-   particle, and each particle moves by the Gaussian-weighted mean of the residuals
-   anchored around it, shrunk toward no move by a prior. Sensor noise averages out,
-   a right prediction stays where it is, and a wrong one follows the smooth field of
-   its observed neighbourhood; a point with no particle within `reach` is an outlier.
-   The length scale goes from `coarse_spacings` to one spacing over the iterations
-   (coarse first: the errors of a good model are smooth, and an occluded region next
-   to an observed one shares them). Only particles within `support` of an observed
+1. Registration, per material, on a working copy of the positions. First
+   `height_passes` global fits per body: the vertical residuals of the observed points
+   (each point's offset from its nearest particle) fitted by one vertical move linear in
+   height (a lift and a stretch), applied to every particle of the body, seen or not. A
+   model's water that sits low or packs denser is such a move, and the occluded part
+   shares it. Horizontal moves are left to the local passes: with a side hidden, the
+   seen points pull a body toward their side, and a global fit would carry that pull
+   into the hidden part (it did on FluidFall's drops).
+   Then a few iterations of a non-rigid ICP: every observed point's residual is its
+   offset from its nearest particle, and each particle moves by the Gaussian-weighted
+   mean of the residuals anchored around it, shrunk toward no move by a prior. Sensor
+   noise averages out, a right prediction stays where it is, and a wrong one follows
+   the smooth field of its observed neighbourhood; a point with no particle within
+   `reach` is an outlier. The length scale goes from `coarse_spacings` to one spacing
+   over the iterations (coarse first: the errors of a good model are smooth, and an
+   occluded region next to an observed one shares them). Only particles within `support` of an observed
    point move, weighted down with their distance from it by the prior; farther ones
    keep the prediction.
 2. The prediction is blended toward the registered positions with `gain`, each
@@ -35,6 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from tie_ros.core.neighbours import grid_neighbours
@@ -42,6 +51,8 @@ from tie_ros.core.rigid import project_rigid
 
 PRIOR_MASS = 1.0     # zero-move prior in the smoothing, in units of one observed point's weight
 MIN_RIGID_POINTS = 3  # a rigid body needs this many observed particles for a rigid fit
+MIN_HEIGHT_FIT_POINTS = 10  # a body's global height fit needs this many observed points
+BODY_LINK_SPACINGS = 2.0    # particles this near each other belong to one body in the height fits
 KERNEL_REACH = 2.0    # Gaussian weights are cut off at this many sigmas (exp(-2) = 0.14 there)
 
 
@@ -50,6 +61,7 @@ class TrackingConfig:
     """How observations correct the twin (lengths in model particle spacings)."""
 
     gain: float = 1.0                    # fraction of the registered move applied, (0, 1]
+    height_passes: int = 3               # global vertical fits (linear in height) before the local ones
     iterations: int = 6                  # registration iterations per observation, coarse to fine
     coarse_spacings: float = 5.0         # length scale of the first iteration (the last one's is 1)
     support_spacings: float = 10.0       # only particles this near an observed point move
@@ -59,7 +71,7 @@ class TrackingConfig:
     reinit_spacings: float = 4.0         # discrepancy that counts toward a re-initialisation
     reinit_after: int = 3                # that many observations in a row -> re-initialise (0: never)
 
-    RANGES = {"gain": (1e-6, 1.0), "iterations": (1, 20), "coarse_spacings": (1.0, 10.0),
+    RANGES = {"gain": (1e-6, 1.0), "height_passes": (0, 10), "iterations": (1, 20), "coarse_spacings": (1.0, 10.0),
               "support_spacings": (0.5, 100.0),
               "reach_spacings": (0.0, 100.0), "max_correction_spacings": (0.0, 100.0),
               "velocity_gain": (0.0, 1.0), "reinit_spacings": (0.1, 1000.0), "reinit_after": (0, 1000)}
@@ -69,8 +81,8 @@ class TrackingConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
                 raise ValueError(f"tracking.{name} = {value!r}: must be a number in [{lo}, {hi}]")
-        if not float(self.iterations).is_integer() or not float(self.reinit_after).is_integer():
-            raise ValueError("tracking.iterations and tracking.reinit_after must be integers")
+        if not all(float(getattr(self, name)).is_integer() for name in ("height_passes", "iterations", "reinit_after")):
+            raise ValueError("tracking.height_passes, tracking.iterations and tracking.reinit_after must be integers")
 
 
 @dataclass
@@ -173,6 +185,48 @@ def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float,
     return move
 
 
+def _height_fit(p: np.ndarray, q: np.ndarray, spacing: float, config: TrackingConfig) -> np.ndarray:
+    """One global pass: the vertical residuals of observed points q (m, 3) to their nearest
+    particles p (n, 3), least-squares fitted by dz(z) = t + g (z - z0) (z is up, as gravity
+    in every scene) -> that move (n, 3) of every particle, zero in x and y. Ridge terms
+    shrink t and g toward no move when few points are seen."""
+    distance, nearest = cKDTree(p).query(q, k=1, distance_upper_bound=config.reach_spacings * spacing)
+    hit = np.isfinite(distance)
+    if np.count_nonzero(hit) < MIN_HEIGHT_FIT_POINTS:
+        return np.zeros_like(p)
+    anchors = p[nearest[hit]]
+    z0 = anchors[:, 2].mean()
+    design = np.stack([anchors[:, 2] - z0, np.ones(len(anchors))], axis=1)
+    # the gradient's ridge weighs as much as all anchors one spacing from z0 would
+    ridge = np.diag([PRIOR_MASS * len(anchors) * spacing ** 2, PRIOR_MASS])
+    coef = np.linalg.solve(design.T @ design + ridge, design.T @ (q[hit, 2] - anchors[:, 2]))
+    move = np.zeros_like(p)
+    move[:, 2] = np.stack([p[:, 2] - z0, np.ones(len(p))], axis=1) @ coef
+    return move
+
+
+def bodies(p: np.ndarray, spacing: float) -> tuple[int, np.ndarray]:
+    """(count, body index (n,)) of the connected parts of p: particles within
+    BODY_LINK_SPACINGS of each other are one body (two drops before they merge are two)."""
+    pairs = cKDTree(p).query_pairs(BODY_LINK_SPACINGS * spacing, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
+    return connected_components(graph, directed=False)
+
+
+def _height_fits(p: np.ndarray, q: np.ndarray, body: tuple[int, np.ndarray], spacing: float,
+                 config: TrackingConfig) -> np.ndarray:
+    """_height_fit per body (bodies(p)), each to the observed points nearest to it."""
+    count, index = body
+    if count == 1:
+        return _height_fit(p, q, spacing, config)
+    _, nearest = cKDTree(p).query(q, k=1)
+    move = np.zeros_like(p)
+    for b in range(count):
+        members = index == b
+        move[members] = _height_fit(p[members], q[index[nearest] == b], spacing, config)
+    return move
+
+
 def voxel_resample(points: np.ndarray, spacing: float, count: int | None = None, seed: int = 0) -> np.ndarray:
     """Points voxelised at `spacing` (one centroid per occupied voxel); with `count`,
     resampled to exactly that many (a random subset, or the voxels plus jittered copies)."""
@@ -228,6 +282,9 @@ class Tracker:
             q = obs.positions[points]
             if len(q) == 0:
                 continue
+            body = bodies(work[particles], self.spacing) if cfg.height_passes else None
+            for _ in range(cfg.height_passes):
+                work[particles] += _height_fits(work[particles], q, body, self.spacing, cfg)
             near, _ = cKDTree(q).query(work[particles], k=1)
             movable = near <= cfg.support_spacings * self.spacing
             for sigma in np.geomspace(cfg.coarse_spacings, 1.0, cfg.iterations) * self.spacing:
