@@ -19,9 +19,9 @@ material. `Tracker.correct` turns it into a correction of one TwinState:
    the smooth field of its observed neighbourhood; a point with no particle within
    `reach` is an outlier. The length scale goes from `coarse_spacings` to one spacing
    over the iterations (coarse first: the errors of a good model are smooth, and an
-   occluded region next to an observed one shares them). Only particles within `support` of an observed
-   point move, weighted down with their distance from it by the prior; farther ones
-   keep the prediction.
+   occluded region next to an observed one shares them). Only particles within
+   `support` of an observed point move, weighted down with their distance from it by
+   the prior; farther ones keep the prediction.
 2. The prediction is blended toward the registered positions with `gain`, each
    particle's move clipped to `max_correction`; a rigid body moves as a whole (the
    best rigid fit of its particles' moves).
@@ -185,24 +185,19 @@ def _register(p: np.ndarray, q: np.ndarray, movable: np.ndarray, spacing: float,
     return move
 
 
-def _height_fit(p: np.ndarray, q: np.ndarray, spacing: float, config: TrackingConfig) -> np.ndarray:
-    """One global pass: the vertical residuals of observed points q (m, 3) to their nearest
-    particles p (n, 3), least-squares fitted by dz(z) = t + g (z - z0) (z is up, as gravity
-    in every scene) -> that move (n, 3) of every particle, zero in x and y. Ridge terms
-    shrink t and g toward no move when few points are seen."""
-    distance, nearest = cKDTree(p).query(q, k=1, distance_upper_bound=config.reach_spacings * spacing)
-    hit = np.isfinite(distance)
-    if np.count_nonzero(hit) < MIN_HEIGHT_FIT_POINTS:
-        return np.zeros_like(p)
-    anchors = p[nearest[hit]]
-    z0 = anchors[:, 2].mean()
-    design = np.stack([anchors[:, 2] - z0, np.ones(len(anchors))], axis=1)
+def _height_fit(anchor_z: np.ndarray, residual_z: np.ndarray, z: np.ndarray, spacing: float) -> np.ndarray:
+    """One body's global pass: the vertical residuals (m,) of observed points at their
+    nearest particles' heights anchor_z (m,), least-squares fitted by dz(z) = t + g (z - z0)
+    (z is up, as gravity in every scene) -> that dz at every particle height z (n,). Ridge
+    terms shrink t and g toward no move when few points are seen."""
+    if len(anchor_z) < MIN_HEIGHT_FIT_POINTS:
+        return np.zeros_like(z)
+    z0 = anchor_z.mean()
+    design = np.stack([anchor_z - z0, np.ones(len(anchor_z))], axis=1)
     # the gradient's ridge weighs as much as all anchors one spacing from z0 would
-    ridge = np.diag([PRIOR_MASS * len(anchors) * spacing ** 2, PRIOR_MASS])
-    coef = np.linalg.solve(design.T @ design + ridge, design.T @ (q[hit, 2] - anchors[:, 2]))
-    move = np.zeros_like(p)
-    move[:, 2] = np.stack([p[:, 2] - z0, np.ones(len(p))], axis=1) @ coef
-    return move
+    ridge = np.diag([PRIOR_MASS * len(anchor_z) * spacing ** 2, PRIOR_MASS])
+    coef = np.linalg.solve(design.T @ design + ridge, design.T @ residual_z)
+    return np.stack([z - z0, np.ones(len(z))], axis=1) @ coef
 
 
 def bodies(p: np.ndarray, spacing: float) -> tuple[int, np.ndarray]:
@@ -215,15 +210,18 @@ def bodies(p: np.ndarray, spacing: float) -> tuple[int, np.ndarray]:
 
 def _height_fits(p: np.ndarray, q: np.ndarray, body: tuple[int, np.ndarray], spacing: float,
                  config: TrackingConfig) -> np.ndarray:
-    """_height_fit per body (bodies(p)), each to the observed points nearest to it."""
+    """One global pass over particles p (n, 3) -> their move (n, 3), zero in x and y: per
+    body (bodies(p)), _height_fit of the observed points q (m, 3) whose nearest particle
+    (within `reach`) is in it."""
+    distance, nearest = cKDTree(p).query(q, k=1, distance_upper_bound=config.reach_spacings * spacing)
+    hit = np.isfinite(distance)
+    anchors = nearest[hit]
+    residual_z = q[hit, 2] - p[anchors, 2]
     count, index = body
-    if count == 1:
-        return _height_fit(p, q, spacing, config)
-    _, nearest = cKDTree(p).query(q, k=1)
     move = np.zeros_like(p)
     for b in range(count):
-        members = index == b
-        move[members] = _height_fit(p[members], q[index[nearest] == b], spacing, config)
+        members, points = index == b, index[anchors] == b
+        move[members, 2] = _height_fit(p[anchors[points], 2], residual_z[points], p[members, 2], spacing)
     return move
 
 
