@@ -158,7 +158,9 @@ def test_the_occluded_half_keeps_the_prediction(setup):
 def test_a_replaced_scene_reinitialises_from_the_observation(setup):
     _files, proc, probe, observed = setup
     pos, _vel, mat = unpack_cloud(fresh_start(probe))
-    elsewhere = pos + [0.0, 0.0, 0.3]                 # the scene was replaced: 30 cm higher
+    # the scene was replaced 60 cm higher: beyond the tracker's reach (10 spacings, 40 cm
+    # here), so no correction can follow it (a lift within reach the height fits follow)
+    elsewhere = pos + [0.0, 0.0, 0.6]
     before = int(probe.latest_diagnostics().get("tracking_reinits", 0))
     for _ in range(6):                               # reinit_after = 2 far observations in a row
         deliver(probe, observed, observation(elsewhere, mat))

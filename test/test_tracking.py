@@ -188,6 +188,21 @@ def test_corrections_respect_the_container(sim, state):
     assert (new.positions != state.positions).any()
 
 
+def test_a_lift_within_reach_is_followed_not_reinitialised(sim, state):
+    """The water observed 7 spacings higher (farther than reinit_spacings, within reach):
+    each observation moves it up to max_correction_spacings, so the discrepancy falls
+    under the threshold before reinit_after far ones in a row (the node's test lifts its
+    scene beyond reach to see a re-initialisation)."""
+    truth = state.positions[water(state)] + [0.0, 0.0, 7 * S]
+    tracker = Tracker(TrackingConfig(reinit_after=2), S)
+    s, errors = state, []
+    for _ in range(4):
+        s, report = tracker.correct(sim, s, Observation(truth, np.zeros(len(truth), np.int64)))
+        errors.append(report.discrepancy_before)
+    assert tracker.reinits == 0 and errors[0] > 4 * S
+    assert errors[-1] < 0.5 * errors[0] and errors == sorted(errors, reverse=True)
+
+
 def test_far_observations_reinitialise_with_each_materials_count(sim, state):
     cloud = lattice(20, 10, 8, origin=(-0.15, -0.1, 0.03))[::2]      # another scene, denser than spacing/1
     labels = np.zeros(len(cloud), np.int64)
