@@ -25,6 +25,9 @@
 # rollouts of 8 validation episodes every 500 steps; FluidShake adds pushforward (3 steps).
 # Runs: $RUNS (default runs_compare)/<domain>_<model>[_<variant>]_seed<N>/; logs: $LOGS
 # (default .cache/compare)/<same>.log.
+# A finished run of SET=compare also goes to $KEEP (default results/compare)/<same>/:
+# best_rollout.pt and train_log.csv, committed, so that the comparison outlives the
+# machine (runs_compare/ is not committed; a run kept there is not trained again).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 1 ] || { echo "usage: [SET=compare|sweep] scripts/train_comparison.sh DOMAIN [DOMAIN ...]" >&2; exit 2; }
@@ -60,7 +63,7 @@ for domain in "$@"; do
     echo "train_comparison: no dataset in ${DATA_ROOT:-data}/$domain (scripts/record_datasets.sh $domain)" >&2; exit 2; }
 done
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1 TQDM_MININTERVAL=60
-runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare}
+runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare} keep=${KEEP:-results/compare}
 mkdir -p "$logs" "$runs"
 queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort -s -k4,4n)   # seed 0 of all first
 while read -r domain name model seed overrides; do
@@ -68,6 +71,7 @@ while read -r domain name model seed overrides; do
   [ -z "${ONLY:-}" ] || [ "$name" = "$ONLY" ] || continue
   matched=1
   [ -f "$out/done" ] && continue
+  [ "${SET:-compare}" = compare ] && [ -f "$keep/$name/best_rollout.pt" ] && continue
   # Each run is locked while it trains, so two lanes can walk the same queue: a run that
   # another lane holds is skipped, and the next one is taken.
   rc=0
@@ -83,6 +87,9 @@ while read -r domain name model seed overrides; do
       ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
       log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
       >> "$logs/$name.log" 2>&1 < /dev/null
+    if [ "${SET:-compare}" = compare ]; then
+      mkdir -p "$keep/$name" && cp "$out/best_rollout.pt" "$out/train_log.csv" "$keep/$name/"
+    fi
     touch "$out/done"
   ) 8> "$runs/.$name.lock" || rc=$?
   case $rc in

@@ -258,3 +258,23 @@ def test_the_water_front_table_is_the_seed_mean_of_each_frames_ratio():
     lines = report_markdown._fronts(["fluid_shake"], {"fluid_shake": [group]})
     assert "| FluidShake | TIE+ (small) | 30 CPU-min, 1 thread | 0.80 | 0.90 | 0.95 |" in lines
     assert report_markdown._fronts(["fluid_shake"], {"fluid_shake": [_group("gns", [[1e-3]])]}) == []
+
+
+def test_a_kept_run_reads_its_whole_record_from_the_log(compare, tmp_path):
+    """A run as scripts/train_comparison.sh keeps it (best_rollout.pt and train_log.csv, no
+    last.pt): the whole run's steps come from the log's last row."""
+    import shutil
+    source = compare / "runs_compare" / "rice_grip_tie_plus_tiny_seed0"
+    kept = tmp_path / "kept" / source.name
+    kept.mkdir(parents=True)
+    for name in ("best_rollout.pt", "train_log.csv"):
+        shutil.copy(source / name, kept / name)
+    (original,) = [e for e in report_checkpoints.discover([compare / "runs_compare"], ("rice_grip",), shipped=False,
+                                                          budgets=())[0] if e.name == source.name]
+    (entry,), notes = report_checkpoints.discover([tmp_path / "kept"], ("rice_grip",), shipped=False, budgets=())
+    last_row = (kept / "train_log.csv").read_text().strip().splitlines()[-1].split(",")
+    assert entry.budget_facts["trained_steps"] == original.budget_facts["trained_steps"] == int(last_row[1])
+    assert entry.budget_facts["trained_cpu_seconds"] == float(last_row[-1])
+    assert f"trained {last_row[1]} steps" in entry.budget
+    # the budget check sees the log's CPU time too (this tiny run trained well under 30 min)
+    assert notes == [report_checkpoints.short_of_budget(entry)] and notes[0].startswith(f"{source.name}: trained 0.0")

@@ -103,7 +103,7 @@ def parse_run_name(name: str):
     return None
 
 
-def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | None,
+def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | dict | None,
                   snapshot_minutes: float | None) -> dict:
     """What the checkpoint stores about its training (see describe_budget)."""
     tc = ckpt.train_config or {}
@@ -121,12 +121,27 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | Non
              "valid_rollout_steps": met.get("valid_rollout_steps"), "valid_rollouts": tc.get("valid_rollouts"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
              "threads": tc.get("threads"), "device": tc.get("device")}
-    if last is not None:
+    if isinstance(last, dict):     # the run's train_log.csv (a kept run without last.pt)
+        facts.update(last)
+    elif last is not None:
         lm = last.metrics
         facts["trained_steps"] = lm.get("step", last.training.get("step"))
         facts["trained_seconds"] = last.training.get("train_seconds") or lm.get("train_seconds") or 0.0
         facts["trained_cpu_seconds"] = training_cpu(last)
     return facts
+
+
+def logged_run(folder: Path) -> dict | None:
+    """The whole run's steps and seconds from the last row of its train_log.csv (a run
+    kept without last.pt, as scripts/train_comparison.sh keeps them), or None."""
+    import csv
+    try:
+        rows = list(csv.DictReader((Path(folder) / "train_log.csv").open()))
+        row = rows[-1]
+        return {"trained_steps": int(row["step"]), "trained_seconds": float(row["seconds"]),
+                "trained_cpu_seconds": float(row["train_cpu_seconds"])}
+    except (OSError, IndexError, KeyError, ValueError):
+        return None
 
 
 def training_cpu(ckpt: checkpoint.Checkpoint) -> float | None:
@@ -203,11 +218,11 @@ def describe_arch(mc: dict) -> str:
 def _entry(domain, family, size, name, path: Path, ckpt: checkpoint.Checkpoint, seed: int | None = None,
            snapshot_minutes: float | None = None) -> Entry:
     last = None
-    if snapshot_minutes is None and Path(path).name != "last.pt" and (Path(path).parent / "last.pt").is_file():
+    if snapshot_minutes is None and Path(path).name != "last.pt":
         try:
             last = checkpoint.Checkpoint.load(Path(path).parent / "last.pt")
-        except checkpoint.CheckpointError:
-            last = None
+        except checkpoint.CheckpointError:   # none (a kept run) or unreadable: the log's record
+            last = logged_run(Path(path).parent)
     budget, facts = describe_budget(ckpt, last, snapshot_minutes)
     return Entry(domain, family, size, name, str(path), ckpt.parameters, budget, facts,
                  describe_arch(dataclasses.asdict(ckpt.model_config)), seed, snapshot_minutes)
