@@ -4,6 +4,7 @@ each with its size, seed, network and training budget as stored in the checkpoin
 run's best_rollout_<N>min.pt (what an N-minute run of it selected) is an entry of its own."""
 from __future__ import annotations
 
+import csv
 import dataclasses
 import re
 from dataclasses import dataclass, field
@@ -134,7 +135,6 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | dic
 def logged_run(folder: Path) -> dict | None:
     """The whole run's steps and seconds from the last row of its train_log.csv (a run
     kept without last.pt, as scripts/train_comparison.sh keeps them), or None."""
-    import csv
     try:
         rows = list(csv.DictReader((Path(folder) / "train_log.csv").open()))
         row = rows[-1]
