@@ -1,20 +1,19 @@
 #!/usr/bin/env bash
 # Every long job of the training-at-scale work, in two lanes of one core each, in order;
 # the same command resumes both lanes where they stopped (each job resumes or is skipped
-# when done). Start it at the beginning of a session (the jobs run under nice) and
-# develop beside it:
+# when done), on this machine or on a fresh one. Start it at the beginning of a session
+# (the jobs run under nice) and develop beside it:
 #
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
 #
-# Both lanes work through one queue, each run locked while it trains so that the other
-# lane takes the next one: the comparison (scripts/train_comparison.sh: 2 seeds of TIE+,
-# TIE, A, B, GNS on FluidShake and BoxBath), then its sweep (SET=sweep), then the long
-# runs (scripts/train_at_scale.sh: RiceGrip and FluidFall start, FluidShake and BoxBath
-# continue). Lane 2 first records the rest of RiceGrip and FluidFall
-# (scripts/record_datasets.sh, one recorder).
+# Lane 1 first records FluidShake's datasets, lane 2 BoxBath's (scripts/record_datasets.sh:
+# deterministic, skipped where the bags exist; a fresh machine has none). Then both lanes
+# work through one queue, each run locked while it trains so that the other lane takes the
+# next one: the comparison on BoxBath and FluidShake (scripts/train_comparison.sh: 2 seeds
+# of TIE+, TIE, A, B, GNS; a finished run is kept in results/compare/, committed, and not
+# trained again), then its sweep (SET=sweep), then the long runs (scripts/train_at_scale.sh;
+# RiceGrip and FluidFall are recorded first, by the lane that gets there).
 # LANES (default "1 2") runs only the lanes named.
-# FluidShake and BoxBath train on DATA_ROOT (default data_now: their complete datasets,
-# converted with bag2data --split-by-folder while the recording of the others went on).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The jobs run from a snapshot of HEAD (.cache/long_jobs_tree, a git worktree whose data,
@@ -28,11 +27,12 @@ if [ -z "${LONG_JOBS_TREE:-}" ]; then
   git worktree remove --force "$tree" 2> /dev/null || rm -rf "$tree"
   git worktree prune
   git worktree add -q --detach "$tree" HEAD
-  for link in .venv data data_now .cache runs_scale runs_compare; do ln -sfn "$PWD/$link" "$tree/$link"; done
+  mkdir -p data runs_scale runs_compare results
+  rm -rf "$tree/results"   # the kept runs go to this checkout's results/, to be committed here
+  for link in .venv data .cache runs_scale runs_compare results; do ln -sfn "$PWD/$link" "$tree/$link"; done
   echo "long_jobs: running from $tree at $(git rev-parse --short HEAD)"
   LONG_JOBS_TREE=1 exec "$tree/scripts/long_jobs.sh"
 fi
-root=${DATA_ROOT:-data_now}
 
 long_run() {  # domain data: one long run, skipped once it has reached its 50,000 steps
   local out=runs_scale/${1}_seed0 rc=0
@@ -47,21 +47,35 @@ sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)"; then touch 
   [ "$rc" = 0 ] || [ "$rc" = 75 ] || return "$rc"
 }
 
+record() {  # domain ...: record their datasets, holding each domain's lock meanwhile
+  local locks=() d
+  for d in "$@"; do exec {fd}> ".cache/record_$d.lock"; flock "$fd"; locks+=("$fd"); done
+  JOBS=1 scripts/record_datasets.sh "$@"
+  for fd in "${locks[@]}"; do exec {fd}>&-; done
+}
+
+dataset() {  # domain: wait until no lane records it; then it must exist
+  flock ".cache/record_$1.lock" true
+  [ -f "data/$1/dataset.json" ] || record "$1"
+}
+
 training() {  # what both lanes work through, each taking the next run the other does not hold
-  DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
-  SET=sweep DATA_ROOT=$root scripts/train_comparison.sh fluid_shake box_bath
+  for set in compare sweep; do
+    for domain in box_bath fluid_shake; do
+      dataset "$domain"
+      SET=$set DATA_ROOT=data scripts/train_comparison.sh "$domain"
+    done
+  done
+  dataset rice_grip && dataset fluid_fall
   long_run rice_grip data/rice_grip
   long_run fluid_fall data/fluid_fall
-  long_run fluid_shake "$root/fluid_shake"
-  long_run box_bath "$root/box_bath"
+  long_run fluid_shake data/fluid_shake
+  long_run box_bath data/box_bath
 }
 
-lane_1() { training; }
+lane_1() { record fluid_shake; training; }
 
-lane_2() {
-  JOBS=1 scripts/record_datasets.sh rice_grip fluid_fall
-  training
-}
+lane_2() { sleep 5; record box_bath; training; }   # lane 1 takes its lock first
 
 echo "long_jobs: $(date -Is) start (lanes ${LANES:-1 2})"
 for lane in ${LANES:-1 2}; do
