@@ -87,8 +87,10 @@ while read -r domain name model seed overrides; do
       ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
       log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
       >> "$logs/$name.log" 2>&1 < /dev/null
-    if [ "${SET:-compare}" = compare ]; then
+    if [ "${SET:-compare}" = compare ] && [ -f "$out/best_rollout.pt" ]; then
       mkdir -p "$keep/$name" && cp "$out/best_rollout.pt" "$out/train_log.csv" "$keep/$name/"
+    elif [ "${SET:-compare}" = compare ]; then
+      echo "train_comparison: $out has no best_rollout.pt (no validation rollout finished): not kept" | tee -a "$logs/$name.log"
     fi
     touch "$out/done"
   ) 8> "$runs/.$name.lock" || rc=$?
