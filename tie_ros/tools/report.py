@@ -14,8 +14,8 @@ the min-max range, and the sentences call two models indistinguishable where tho
 Test episodes per domain: the shipped bag bags/<domain> (held-out seed 9000) and the first
 --test-episodes of the test split of data/<domain>.
 
-    python -m tie_ros.tools.report --runs runs_compare --out docs --test-episodes 20 --jobs 2
-        # the 2-seed, 10/30-min comparison (scripts/train_comparison.sh) beside the shipped checkpoints
+    python -m tie_ros.tools.report --runs results/compare --out docs --test-episodes 20 --jobs 2
+        # the 2-seed comparison (scripts/train_comparison.sh keeps its runs there) beside the shipped ones
 
 Every checkpoint is rolled out (tie_ros.tools.stability.safe_rollout: rollout.Simulator.step,
 the node's stepping code) on its domain's test episodes, on the generalisation
