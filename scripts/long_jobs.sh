@@ -6,13 +6,15 @@
 #
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
 #
-# Lane 1 first records FluidShake's datasets, lane 2 BoxBath's (scripts/record_datasets.sh:
-# deterministic, skipped where the bags exist; a fresh machine has none). Then both lanes
-# work through one queue, each run locked while it trains so that the other lane takes the
+# Lane 1 first records BoxBath's datasets on both cores while lane 2 waits for them
+# (scripts/record_datasets.sh: deterministic, skipped where the bags exist; a fresh machine
+# has none), so that training starts within half an hour. Then both lanes work through one
+# queue, each run locked while it trains so that the other lane takes the
 # next one: the comparison on BoxBath and FluidShake (scripts/train_comparison.sh: 2 seeds
 # of TIE+, TIE, A, B, GNS; a finished run is kept in results/compare/, committed, and not
-# trained again), then its sweep (SET=sweep), then the long runs (scripts/train_at_scale.sh;
-# RiceGrip and FluidFall are recorded first, by the lane that gets there).
+# trained again), then its sweep (SET=sweep), then the long runs (scripts/train_at_scale.sh).
+# A domain's datasets are recorded, on both cores, by the first lane that needs them; the
+# other lane waits for them when it gets there.
 # LANES (default "1 2") runs only the lanes named.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -47,16 +49,11 @@ sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)"; then touch 
   [ "$rc" = 0 ] || [ "$rc" = 75 ] || return "$rc"
 }
 
-record() {  # domain ...: record their datasets, holding each domain's lock meanwhile
-  local locks=() d
-  for d in "$@"; do exec {fd}> ".cache/record_$d.lock"; flock "$fd"; locks+=("$fd"); done
-  JOBS=1 scripts/record_datasets.sh "$@"
-  for fd in "${locks[@]}"; do exec {fd}>&-; done
-}
-
-dataset() {  # domain: wait until no lane records it; then it must exist
-  flock ".cache/record_$1.lock" true
-  [ -f "data/$1/dataset.json" ] || record "$1"
+dataset() {  # domain: record its datasets on both cores unless they exist; a lane that
+  (           # gets here while the other records them waits for it
+    flock 7
+    [ -f "data/$1/dataset.json" ] || JOBS=2 scripts/record_datasets.sh "$1"
+  ) 7> ".cache/record_$1.lock"
 }
 
 training() {  # what both lanes work through, each taking the next run the other does not hold
@@ -73,9 +70,9 @@ training() {  # what both lanes work through, each taking the next run the other
   long_run box_bath data/box_bath
 }
 
-lane_1() { record fluid_shake; training; }
+lane_1() { dataset box_bath; training; }
 
-lane_2() { sleep 5; record box_bath; training; }   # lane 1 takes its lock first
+lane_2() { sleep 5; training; }   # lane 1 takes BoxBath's lock first
 
 echo "long_jobs: $(date -Is) start (lanes ${LANES:-1 2})"
 for lane in ${LANES:-1 2}; do

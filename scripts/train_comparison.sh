@@ -65,7 +65,9 @@ done
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1 TQDM_MININTERVAL=60
 runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare} keep=${KEEP:-results/compare}
 mkdir -p "$logs" "$runs"
-queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done | sort -s -k4,4n)   # seed 0 of all first
+# seed 0 of all first, GNS last of all: its validation rollouts make a run take hours
+queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done \
+  | awk '{ print ($3 == "gns_small"), $0 }' | sort -s -k1,1n -k5,5n | cut -d' ' -f2-)
 while read -r domain name model seed overrides; do
   out=$runs/$name
   [ -z "${ONLY:-}" ] || [ "$name" = "$ONLY" ] || continue
