@@ -26,8 +26,9 @@
 # Runs: $RUNS (default runs_compare)/<domain>_<model>[_<variant>]_seed<N>/; logs: $LOGS
 # (default .cache/compare)/<same>.log.
 # A finished run of SET=compare also goes to $KEEP (default results/compare)/<same>/:
-# best_rollout.pt and train_log.csv, committed, so that the comparison outlives the
-# machine (runs_compare/ is not committed; a run kept there is not trained again).
+# best_rollout.pt (exported: without the optimiser state) and train_log.csv, committed, so
+# that the comparison outlives the machine (runs_compare/ is not committed; a run kept
+# there is not trained again).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 1 ] || { echo "usage: [SET=compare|sweep] scripts/train_comparison.sh DOMAIN [DOMAIN ...]" >&2; exit 2; }
@@ -90,7 +91,10 @@ while read -r domain name model seed overrides; do
       log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
       >> "$logs/$name.log" 2>&1 < /dev/null
     if [ "${SET:-compare}" = compare ] && [ -f "$out/best_rollout.pt" ]; then
-      mkdir -p "$keep/$name" && cp "$out/best_rollout.pt" "$out/train_log.csv" "$keep/$name/"
+      # exported (no optimiser state: a third of the size), as a shipped checkpoint is
+      mkdir -p "$keep/$name" && cp "$out/train_log.csv" "$keep/$name/"
+      .venv/bin/python -c "import sys; from tie_ros.sim import checkpoint; checkpoint.export(*sys.argv[1:])" \
+        "$out/best_rollout.pt" "$keep/$name/best_rollout.pt"
     elif [ "${SET:-compare}" = compare ]; then
       echo "train_comparison: $out has no best_rollout.pt (no validation rollout finished): not kept" | tee -a "$logs/$name.log"
     fi

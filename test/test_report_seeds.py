@@ -261,14 +261,15 @@ def test_the_water_front_table_is_the_seed_mean_of_each_frames_ratio():
 
 
 def test_a_kept_run_reads_its_whole_record_from_the_log(compare, tmp_path):
-    """A run as scripts/train_comparison.sh keeps it (best_rollout.pt and train_log.csv, no
-    last.pt): the whole run's steps come from the log's last row."""
+    """A run as scripts/train_comparison.sh keeps it (best_rollout.pt exported and
+    train_log.csv, no last.pt): the whole run's steps come from the log's last row."""
     import shutil
     source = compare / "runs_compare" / "rice_grip_tie_plus_tiny_seed0"
     kept = tmp_path / "kept" / source.name
     kept.mkdir(parents=True)
-    for name in ("best_rollout.pt", "train_log.csv"):
-        shutil.copy(source / name, kept / name)
+    shutil.copy(source / "train_log.csv", kept / "train_log.csv")
+    checkpoint.export(source / "best_rollout.pt", kept / "best_rollout.pt")
+    assert (kept / "best_rollout.pt").stat().st_size < 0.6 * (source / "best_rollout.pt").stat().st_size
     (original,) = [e for e in report_checkpoints.discover([compare / "runs_compare"], ("rice_grip",), shipped=False,
                                                           budgets=())[0] if e.name == source.name]
     (entry,), notes = report_checkpoints.discover([tmp_path / "kept"], ("rice_grip",), shipped=False, budgets=())
@@ -276,5 +277,8 @@ def test_a_kept_run_reads_its_whole_record_from_the_log(compare, tmp_path):
     assert entry.budget_facts["trained_steps"] == original.budget_facts["trained_steps"] == int(last_row[1])
     assert entry.budget_facts["trained_cpu_seconds"] == float(last_row[-1])
     assert f"trained {last_row[1]} steps" in entry.budget
+    assert f"1 thread(s) of {checkpoint.cpu_model()}" in entry.budget   # the CPU that the budget bought steps on
     # the budget check sees the log's CPU time too (this tiny run trained well under 30 min)
-    assert notes == [report_checkpoints.short_of_budget(entry)] and notes[0].startswith(f"{source.name}: trained 0.0")
+    trained = float(last_row[-1]) / 60      # seconds; a first run's JIT compiles may make it more than 0.0 min
+    assert notes == [report_checkpoints.short_of_budget(entry)]
+    assert notes[0].startswith(f"{source.name}: trained {trained:.1f} of its 30 CPU-min") and trained < 1

@@ -11,7 +11,7 @@ import torch
 
 from conftest import make_dataset
 from tie_ros.sim import checkpoint
-from tie_ros.sim.checkpoint import Checkpoint
+from tie_ros.sim.checkpoint import Checkpoint, cpu_model
 from tie_ros.core import symmetry
 from tie_ros.data.dataset import load_dataset
 from tie_ros.tools import train, train_dist, train_samples
@@ -45,8 +45,9 @@ def test_train_writes_self_contained_checkpoints(dataset, tmp_path):
     ckpt = Checkpoint.load(tmp_path / "run" / "best.pt")
     assert ckpt.material_names == ["dough", "water"]   # the dataset's order
     assert ckpt.model_config.hidden == 16 and ckpt.train_config["batch_size"] == 2
-    assert sorted(ckpt.training) == ["best_rollout", "best_valid", "epoch", "optimizer", "scheduler", "step",
+    assert sorted(ckpt.training) == ["best_rollout", "best_valid", "cpu", "epoch", "optimizer", "scheduler", "step",
                                      "train_cpu_seconds", "train_seconds", "validation_cpu_seconds"]
+    assert ckpt.training["cpu"] == cpu_model() and cpu_model()   # a CPU-time budget depends on the CPU
     ckpt.build_model()  # rebuilt from the file alone
     assert any("abstract" in k for k in ckpt.state_dict)
     log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()

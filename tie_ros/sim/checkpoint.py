@@ -17,6 +17,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import platform
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,6 +91,18 @@ def native_bf16(device: str = "cpu") -> bool:
     cpu = torch.cpu
     return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()
                 or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+def cpu_model() -> str:
+    """This machine's CPU as /proc/cpuinfo names it: a run's CPU-time budget buys another
+    number of steps on another CPU, so every training record says which one it had."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def device_problem(device: str) -> str | None:

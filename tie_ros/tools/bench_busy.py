@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -34,7 +33,7 @@ from tie_ros.core.configs import ConfigError, from_dict, read_mapping
 from tie_ros.data.bags import BagError, read_episode
 from tie_ros.data.dataset import EpisodeStats
 from tie_ros.models import ModelConfig, build_model
-from tie_ros.sim.checkpoint import Checkpoint, CheckpointError
+from tie_ros.sim.checkpoint import Checkpoint, CheckpointError, cpu_model
 from tie_ros.sim.rollout import rollout
 from tie_ros.tools.train_samples import FrameSampler, batch_loss, model_stats
 
@@ -193,16 +192,6 @@ def table(rows: list[dict]) -> list[str]:
         lines.append(f"{r['case']:<34} {label:>12} {r['idle_ms']:9.1f} {r['busy_ms']:9.1f} "
                      f"{r['busy_ms'] / r['idle_ms']:9.2f}x")
     return lines
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main(argv=None) -> int:

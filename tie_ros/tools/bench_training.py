@@ -110,7 +110,7 @@ CASES = [  # label, threads per process, processes, DDP, a row of v per kinemati
 
 def main(argv=None) -> int:
     # bench_busy loads torch: the parent process only starts the workers, so it waits until here
-    from tie_ros.tools.bench_busy import cpu_model
+    from tie_ros.sim.checkpoint import cpu_model
     ap = argparse.ArgumentParser(prog="benchmark training", description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=20, help="timed steps per process (default 20)")
     ap.add_argument("--batch", type=int, default=4, help="scenes per step and process (default 4, as train)")

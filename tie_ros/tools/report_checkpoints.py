@@ -121,7 +121,7 @@ def _budget_facts(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | dic
              "valid_loss": met.get("valid_loss"), "valid_rollout_m3se": met.get("valid_rollout_m3se"),
              "valid_rollout_steps": met.get("valid_rollout_steps"), "valid_rollouts": tc.get("valid_rollouts"),
              "train_episodes": data.get("train_episodes"), "train_frames": data.get("train_frames"),
-             "threads": tc.get("threads"), "device": tc.get("device")}
+             "threads": tc.get("threads"), "device": tc.get("device"), "cpu": ckpt.training.get("cpu")}
     if isinstance(last, dict):     # the run's train_log.csv (a kept run without last.pt)
         facts.update(last)
     elif last is not None:
@@ -186,7 +186,8 @@ def describe_budget(ckpt: checkpoint.Checkpoint, last: checkpoint.Checkpoint | N
     if facts["budget_minutes"]:
         parts.append(f"budget {facts['budget_minutes']:g} {'CPU-' if facts['budget_clock'] == 'cpu' else ''}min")
     if facts["device"]:
-        parts.append(f"{facts['device']}" + (f", {facts['threads']} thread(s)" if facts["threads"] else ""))
+        parts.append(f"{facts['device']}" + (f", {facts['threads']} thread(s)" if facts["threads"] else "")
+                     + (f" of {facts['cpu']}" if facts["cpu"] else ""))
     if facts["valid_rollout_m3se"] is not None:
         parts.append(f"validation rollout M3SE {facts['valid_rollout_m3se']:.3g} over {facts['valid_rollout_steps']} steps")
     if facts["train_episodes"] is not None:

@@ -426,7 +426,7 @@ class Trainer:
         training = {"optimizer": self.optimiser.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "epoch": p.epoch, "step": p.step, "best_valid": p.best_valid, "best_rollout": p.best_rollout,
                     "train_seconds": self.seconds(), "train_cpu_seconds": self.cpu_seconds(),
-                    "validation_cpu_seconds": self.validation_cpu,
+                    "validation_cpu_seconds": self.validation_cpu, "cpu": checkpoint.cpu_model(),
                     # with averaging, the trained weights themselves (to resume from)
                     **({"trained_state_dict": self.model.state_dict()} if self.average else {})}
         checkpoint.Checkpoint.of_model(
