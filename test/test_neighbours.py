@@ -122,3 +122,37 @@ def test_kinematic_near_edges_equal_the_bipartite_search():
     given = make_batch([dataclasses.replace(scene, kin_edges=edges)], cfg, stats, 1)
     searched = make_batch([scene], cfg, stats, 1)
     assert torch.equal(given.receivers, searched.receivers) and torch.equal(given.senders, searched.senders)
+
+
+def test_the_gns_configs_cap_a_cluster_and_leave_a_settled_scene_unchanged():
+    """GNS's cost goes with its edges: the configs keep 64 neighbours per particle, which a
+    clustered early rollout exceeds and a settled lattice (R = 1.8 spacings) does not."""
+    import yaml
+    from pathlib import Path
+    from tie_ros.core.configs import from_dict
+    from tie_ros.models import ModelConfig, SceneInput, make_batch
+    config_dir = Path(__file__).resolve().parents[1] / "config" / "models"
+    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
+    stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    s = 0.025
+    grid = np.stack(np.meshgrid(*[np.arange(10) * s] * 3, indexing="ij"), -1).reshape(-1, 3)
+    floor = np.stack(np.meshgrid(np.arange(-2, 12) * s, np.arange(-2, 12) * s, [-s]), -1).reshape(-1, 3)
+
+    def in_degrees(positions, cfg):
+        scene = SceneInput(positions, np.zeros((cfg.history, len(positions), 3)), np.zeros(len(positions), np.int64),
+                           floor, np.zeros_like(floor))
+        batch = make_batch([scene], cfg, stats, 1)
+        kinematic = batch.senders >= len(positions)
+        return [np.bincount(batch.receivers[k].numpy(), minlength=len(positions)) for k in (~kinematic, kinematic)]
+
+    for name in ("gns_tiny", "gns_small", "gns"):
+        model = yaml.safe_load((config_dir / f"{name}.yaml").read_text())["model"]
+        cfg = from_dict(ModelConfig, {**model, "radius": 1.8 * s})
+        assert cfg.max_neighbours == 64, name
+        uncapped = dataclasses.replace(cfg, max_neighbours=None)
+        for capped, full in zip(in_degrees(grid, cfg), in_degrees(grid, uncapped)):
+            assert np.array_equal(capped, full)       # settled: every neighbour kept
+        cluster = grid * 0.4                          # water packed 15x denser
+        particles, kinematic = in_degrees(cluster, cfg)
+        assert particles.max() == 64 and in_degrees(cluster, uncapped)[0].max() > 200
+        assert kinematic.max() <= 64
