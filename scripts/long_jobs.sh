@@ -5,6 +5,7 @@
 # (the jobs run under nice) and develop beside it:
 #
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
+#   scripts/long_jobs.sh stop       # stops every job of it (a run resumes from its last.pt)
 #
 # Lane 1 first records BoxBath's datasets on both cores while lane 2 waits for them
 # (scripts/record_datasets.sh: deterministic, skipped where the bags exist; a fresh machine
@@ -18,6 +19,13 @@
 # LANES (default "1 2") runs only the lanes named.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ "${1:-}" = stop ]; then   # the queue runs in its own process group, recorders and trainers too
+  pid=$(cat .cache/long_jobs.pid 2> /dev/null || true)
+  if [ -n "$pid" ] && kill -TERM -- "-$pid" 2> /dev/null; then echo "long_jobs: stopped (process group $pid)"
+  else echo "long_jobs: not running"; fi
+  exit 0
+fi
+[ $# = 0 ] || { echo "usage: scripts/long_jobs.sh [stop]" >&2; exit 2; }
 # The jobs run from a snapshot of HEAD (.cache/long_jobs_tree, a git worktree whose data,
 # runs and caches are this checkout's), so that editing the code here never reaches a
 # running job; one queue at a time (the lock is held until both lanes end).
@@ -33,8 +41,9 @@ if [ -z "${LONG_JOBS_TREE:-}" ]; then
   rm -rf "$tree/results"   # the kept runs go to this checkout's results/, to be committed here
   for link in .venv data .cache runs_scale runs_compare results; do ln -sfn "$PWD/$link" "$tree/$link"; done
   echo "long_jobs: running from $tree at $(git rev-parse --short HEAD)"
-  LONG_JOBS_TREE=1 exec "$tree/scripts/long_jobs.sh"
+  LONG_JOBS_TREE=1 exec setsid -w "$tree/scripts/long_jobs.sh"
 fi
+echo $$ > .cache/long_jobs.pid   # this process leads the group that `stop` ends
 
 long_run() {  # domain data: one long run, skipped once it has reached its 50,000 steps
   local out=runs_scale/${1}_seed0 rc=0
@@ -80,4 +89,5 @@ for lane in ${LANES:-1 2}; do
     *) echo "long_jobs: LANES names lanes 1 and 2, got '$lane'" >&2; exit 2 ;; esac
 done
 wait
+rm -f .cache/long_jobs.pid
 echo "long_jobs: $(date -Is) done (lanes ${LANES:-1 2})"
