@@ -25,10 +25,11 @@
 # rollouts of 8 validation episodes every 500 steps; FluidShake adds pushforward (3 steps).
 # Runs: $RUNS (default runs_compare)/<domain>_<model>[_<variant>]_seed<N>/; logs: $LOGS
 # (default .cache/compare)/<same>.log.
-# A finished run of SET=compare also goes to $KEEP (default results/compare)/<same>/:
-# best_rollout.pt (exported: without the optimiser state) and train_log.csv, committed, so
-# that the comparison outlives the machine (runs_compare/ is not committed; a run kept
-# there is not trained again).
+# A finished run also goes to $KEEP (default results/$SET)/<same>/, committed, so that it
+# outlives the machine (runs_compare/ is not committed; a kept run is not trained again):
+# train_log.csv, and for SET=compare best_rollout.pt (exported: without the optimiser
+# state), for SET=sweep the scores of best_rollout.pt on the test episodes (evaluate's
+# metrics.csv and summary.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 1 ] || { echo "usage: [SET=compare|sweep] scripts/train_comparison.sh DOMAIN [DOMAIN ...]" >&2; exit 2; }
@@ -64,8 +65,27 @@ for domain in "$@"; do
     echo "train_comparison: no dataset in ${DATA_ROOT:-data}/$domain (scripts/record_datasets.sh $domain)" >&2; exit 2; }
 done
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1 TQDM_MININTERVAL=60
-runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare} keep=${KEEP:-results/compare}
+runs=${RUNS:-runs_compare} logs=${LOGS:-.cache/compare} keep=${KEEP:-results/${SET:-compare}}
 mkdir -p "$logs" "$runs"
+
+kept() { [ -f "$keep/$1/best_rollout.pt" ] || [ -f "$keep/$1/metrics.csv" ]; }   # name
+
+keep() {  # name out domain: what of a finished run outlives the machine (committed)
+  if [ ! -f "$2/best_rollout.pt" ]; then
+    echo "train_comparison: $2 has no best_rollout.pt (no validation rollout finished): not kept" | tee -a "$logs/$1.log"
+    return 0
+  fi
+  mkdir -p "$keep/$1" && cp "$2/train_log.csv" "$keep/$1/"
+  if [ "${SET:-compare}" = compare ]; then   # exported (no optimiser state: a third of the size)
+    .venv/bin/python -c "import sys; from tie_ros.sim import checkpoint; checkpoint.export(*sys.argv[1:])" \
+      "$2/best_rollout.pt" "$keep/$1/best_rollout.pt"
+  else   # the sweep keeps its scores on the test episodes, not its checkpoints (the repository's size)
+    nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.evaluate -c "$2/best_rollout.pt" "${DATA_ROOT:-data}/$3" \
+      --split test -o "$2/test" --pictures 0 >> "$logs/$1.log" 2>&1 < /dev/null \
+      || { echo "train_comparison: evaluate failed on $2 (see $logs/$1.log): not kept" | tee -a "$logs/$1.log"; return 0; }
+    cp "$2/test/metrics.csv" "$2/test/summary.md" "$keep/$1/"
+  fi
+}
 # seed 0 of all first, GNS last of all: its validation rollouts make a run take hours
 queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done \
   | awk '{ print ($3 == "gns_small"), $0 }' | sort -s -k1,1n -k5,5n | cut -d' ' -f2-)
@@ -74,7 +94,7 @@ while read -r domain name model seed overrides; do
   [ -z "${ONLY:-}" ] || [ "$name" = "$ONLY" ] || continue
   matched=1
   [ -f "$out/done" ] && continue
-  [ "${SET:-compare}" = compare ] && [ -f "$keep/$name/best_rollout.pt" ] && continue
+  kept "$name" && continue
   # Each run is locked while it trains, so two lanes can walk the same queue: a run that
   # another lane holds is skipped, and the next one is taken.
   rc=0
@@ -90,14 +110,7 @@ while read -r domain name model seed overrides; do
       ema_decay=0.999 epochs=100000 steps_per_epoch=500 valid_rollouts=8 valid_rollout_steps=1000 threads=1 \
       log_every=100 model.boundary_features=true out="$out" $overrides "${resume[@]}" \
       >> "$logs/$name.log" 2>&1 < /dev/null
-    if [ "${SET:-compare}" = compare ] && [ -f "$out/best_rollout.pt" ]; then
-      # exported (no optimiser state: a third of the size), as a shipped checkpoint is
-      mkdir -p "$keep/$name" && cp "$out/train_log.csv" "$keep/$name/"
-      .venv/bin/python -c "import sys; from tie_ros.sim import checkpoint; checkpoint.export(*sys.argv[1:])" \
-        "$out/best_rollout.pt" "$keep/$name/best_rollout.pt"
-    elif [ "${SET:-compare}" = compare ]; then
-      echo "train_comparison: $out has no best_rollout.pt (no validation rollout finished): not kept" | tee -a "$logs/$name.log"
-    fi
+    keep "$name" "$out" "$domain"
     touch "$out/done"
   ) 8> "$runs/.$name.lock" || rc=$?
   case $rc in
