@@ -441,3 +441,7 @@ def test_learning_curves_of_runs_with_and_without_the_cpu_column(dataset, tmp_pa
     (old / "train_log.csv").write_text("\n".join(",".join(line.split(",")[:-1]) for line in lines) + "\n")
     assert curves.main([str(tmp_path / "new"), str(old), "--out", str(tmp_path / "curves.png")]) == 0
     assert_picture(tmp_path / "curves.png")
+    kept = tmp_path / "kept"          # as scripts/train_comparison.sh keeps a run: no last.pt or best.pt
+    kept.mkdir()
+    checkpoint.export(tmp_path / "new" / "best_rollout.pt", kept / "best_rollout.pt")
+    assert curves.batch_size(kept) == 2 == curves.batch_size(tmp_path / "new")   # samples = steps x this

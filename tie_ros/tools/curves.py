@@ -33,7 +33,7 @@ def read_log(run: Path) -> dict:
 
 
 def batch_size(run: Path) -> int:
-    for name in ("last.pt", "best.pt"):
+    for name in ("last.pt", "best.pt", "best_rollout.pt"):   # a kept run has only the last
         if (run / name).is_file():
             return int((Checkpoint.load(run / name).train_config or {}).get("batch_size") or 4)
     return 4
