@@ -7,16 +7,18 @@
 #   nohup scripts/long_jobs.sh > .cache/long_jobs.log 2>&1 &
 #   scripts/long_jobs.sh stop       # stops every job of it (a run resumes from its last.pt)
 #
-# Lane 1 first records BoxBath's datasets on both cores while lane 2 waits for them
-# (scripts/record_datasets.sh: deterministic, skipped where the bags exist; a fresh machine
-# has none), so that training starts within half an hour. Then both lanes work through one
-# queue, each run locked while it trains so that the other lane takes the
-# next one: the comparison on BoxBath and FluidShake (scripts/train_comparison.sh: 2 seeds
-# of TIE+, TIE, A, B, GNS; a finished run is kept in results/compare/, committed, and not
-# trained again), then its sweep (SET=sweep), then the long runs (scripts/train_at_scale.sh).
+# Lane 1 first records the first domain's datasets (BoxBath's unless DOMAINS says
+# otherwise) on both cores while lane 2 waits for them (scripts/record_datasets.sh:
+# deterministic, skipped where the bags exist; a fresh machine has none), so that training
+# starts within half an hour. Then both lanes work through one queue, each run locked while
+# it trains so that the other lane takes the next one: the comparison on BoxBath and
+# FluidShake (scripts/train_comparison.sh: 2 seeds of TIE+, TIE, A, B, GNS; a finished run
+# is kept in results/compare/, committed, and not trained again), then its sweep
+# (SET=sweep, kept in results/sweep/), then the long runs (scripts/train_at_scale.sh).
 # A domain's datasets are recorded, on both cores, by the first lane that needs them; the
 # other lane waits for them when it gets there.
-# LANES (default "1 2") runs only the lanes named.
+# LANES (default "1 2") runs only the lanes named; DOMAINS (default "box_bath fluid_shake")
+# orders the comparison's and the sweep's domains (the first is recorded first).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "${1:-}" = stop ]; then   # the queue runs in its own process group, recorders and trainers too
@@ -67,7 +69,7 @@ dataset() {  # domain: record its datasets on both cores unless they exist; a la
 
 training() {  # what both lanes work through, each taking the next run the other does not hold
   for set in compare sweep; do
-    for domain in box_bath fluid_shake; do
+    for domain in $domains; do
       dataset "$domain"
       SET=$set DATA_ROOT=data scripts/train_comparison.sh "$domain"
     done
@@ -79,9 +81,15 @@ training() {  # what both lanes work through, each taking the next run the other
   long_run box_bath data/box_bath
 }
 
-lane_1() { dataset box_bath; training; }
+lane_1() { dataset "${domains%% *}"; training; }
 
-lane_2() { sleep 5; training; }   # lane 1 takes BoxBath's lock first
+lane_2() { sleep 5; training; }   # lane 1 takes the first domain's lock first
+
+domains=${DOMAINS:-box_bath fluid_shake}
+for domain in $domains; do
+  case $domain in box_bath | fluid_shake) ;;
+    *) echo "long_jobs: DOMAINS names box_bath and fluid_shake, got '$domain'" >&2; exit 2 ;; esac
+done
 
 echo "long_jobs: $(date -Is) start (lanes ${LANES:-1 2})"
 for lane in ${LANES:-1 2}; do
