@@ -483,19 +483,18 @@ def test_signals_end_the_node_cleanly_with_a_subscriber_connected(scene_files, p
     folder, episode, ckpt, bag = scene_files
     # own node name and topic: the module's predictor may publish /particles beside it
     params = write_params(tmp_path / "p.yaml", "predictor_sig", base_params(ckpt, bag))
-    got = []
-    sub = probe.node.create_subscription(PointCloud2, "/sig_particles", got.append,
-                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    try:
-        for attempt in range(3):
-            proc = NodeProcess("predictor", tmp_path / f"run{attempt}", params_file=params,
-                               ros_args=["-r", "__node:=predictor_sig", "-r", "particles:=sig_particles"])
-            try:
-                seen = len(got)
-                assert probe.spin_until(lambda: len(got) > seen + 5, 30), proc.output()   # this process's clouds
-            finally:
-                rc = proc.stop(sig)
-            assert rc == 0, f"attempt {attempt}: exit code {rc}:\n{proc.output()}"
-            assert "Traceback" not in proc.output() and "RCLError" not in proc.output(), proc.output()
-    finally:
-        probe.node.destroy_subscription(sub)
+    for attempt in range(3):
+        # a subscription of its own per process: the last one's clouds still queued in an
+        # older reader would count as this one's, and the signal would come before its start
+        got = []
+        sub = probe.node.create_subscription(PointCloud2, "/sig_particles", got.append,
+                                             QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+        proc = NodeProcess("predictor", tmp_path / f"run{attempt}", params_file=params,
+                           ros_args=["-r", "__node:=predictor_sig", "-r", "particles:=sig_particles"])
+        try:
+            assert probe.spin_until(lambda: len(got) > 5, 30), proc.output()   # this process's clouds
+        finally:
+            rc = proc.stop(sig)
+            probe.node.destroy_subscription(sub)
+        assert rc == 0, f"attempt {attempt}: exit code {rc}:\n{proc.output()}"
+        assert "Traceback" not in proc.output() and "RCLError" not in proc.output(), proc.output()
