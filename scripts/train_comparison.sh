@@ -75,16 +75,17 @@ keep() {  # name out domain: what of a finished run outlives the machine (commit
     echo "train_comparison: $2 has no best_rollout.pt (no validation rollout finished): not kept" | tee -a "$logs/$1.log"
     return 0
   fi
-  mkdir -p "$keep/$1" && cp "$2/train_log.csv" "$keep/$1/"
   if [ "${SET:-compare}" = compare ]; then   # exported (no optimiser state: a third of the size)
+    mkdir -p "$keep/$1"
     .venv/bin/python -c "import sys; from tie_ros.sim import checkpoint; checkpoint.export(*sys.argv[1:])" \
       "$2/best_rollout.pt" "$keep/$1/best_rollout.pt"
   else   # the sweep keeps its scores on the test episodes, not its checkpoints (the repository's size)
     nice -n "${NICE:-10}" .venv/bin/python -m tie_ros.tools.evaluate -c "$2/best_rollout.pt" "${DATA_ROOT:-data}/$3" \
       --split test -o "$2/test" --pictures 0 >> "$logs/$1.log" 2>&1 < /dev/null \
       || { echo "train_comparison: evaluate failed on $2 (see $logs/$1.log): not kept" | tee -a "$logs/$1.log"; return 0; }
-    cp "$2/test/metrics.csv" "$2/test/summary.md" "$keep/$1/"
+    mkdir -p "$keep/$1" && cp "$2/test/metrics.csv" "$2/test/summary.md" "$keep/$1/"
   fi
+  cp "$2/train_log.csv" "$keep/$1/"
 }
 # seed 0 of all first, GNS last of all: its validation rollouts make a run take hours
 queue=$(for domain in "$@"; do jobs "$domain" | sed "s/^/$domain /"; done \

@@ -11,6 +11,12 @@ def _pts(n, seed=0, scale=1.0):
     return np.random.default_rng(seed).random((n, 3)) * scale
 
 
+def unit_stats() -> dict:
+    """make_batch's normalisation left as the identity."""
+    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
+    return {**stats, **{k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")}}
+
+
 def test_radius_graph_matches_brute_force_and_sorted():
     p = _pts(300)
     for self_loops in (True, False):
@@ -116,8 +122,7 @@ def test_kinematic_near_edges_equal_the_bipartite_search():
     near = (((now[:, None] - positions[None]) ** 2).sum(2) <= 0.04 ** 2).any(1)   # brute force
     assert np.array_equal(kin_pos, now[near]) and np.array_equal(kin_vel, (nxt[near] - now[near]) / 0.01)
     cfg = ModelConfig(radius=0.04, hidden=32, heads=4, ffn=32, history=2)
-    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
-    stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    stats = unit_stats()
     scene = SceneInput(positions, state.velocity_history, state.material, kin_pos, kin_vel)
     given = make_batch([dataclasses.replace(scene, kin_edges=edges)], cfg, stats, 1)
     searched = make_batch([scene], cfg, stats, 1)
@@ -132,8 +137,7 @@ def test_the_gns_configs_cap_a_cluster_and_leave_a_settled_scene_unchanged():
     from tie_ros.core.configs import from_dict
     from tie_ros.models import ModelConfig, SceneInput, make_batch
     config_dir = Path(__file__).resolve().parents[1] / "config" / "models"
-    stats = {k: [0.0] * 3 for k in ("velocity_mean", "acceleration_mean", "position_mean")}
-    stats.update({k: [1.0] * 3 for k in ("velocity_std", "acceleration_std", "position_std")})
+    stats = unit_stats()
     s = 0.025
     grid = np.stack(np.meshgrid(*[np.arange(10) * s] * 3, indexing="ij"), -1).reshape(-1, 3)
     floor = np.stack(np.meshgrid(np.arange(-2, 12) * s, np.arange(-2, 12) * s, [-s]), -1).reshape(-1, 3)

@@ -14,6 +14,7 @@ RuntimeOptions given at build time and never stored."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -93,6 +94,7 @@ def native_bf16(device: str = "cpu") -> bool:
                 or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
 
 
+@functools.cache   # read once: every checkpoint a run saves names it
 def cpu_model() -> str:
     """This machine's CPU as /proc/cpuinfo names it: a run's CPU-time budget buys another
     number of steps on another CPU, so every training record says which one it had."""

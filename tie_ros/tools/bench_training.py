@@ -109,7 +109,7 @@ CASES = [  # label, threads per process, processes, DDP, a row of v per kinemati
 
 
 def main(argv=None) -> int:
-    # bench_busy loads torch: the parent process only starts the workers, so it waits until here
+    # checkpoint loads torch: the parent process only starts the workers, so it waits until here
     from tie_ros.sim.checkpoint import cpu_model
     ap = argparse.ArgumentParser(prog="benchmark training", description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=20, help="timed steps per process (default 20)")
