@@ -309,16 +309,23 @@ def test_an_outlier_point_far_away_does_not_break_the_correction(sim, state):
     assert sim.violations(new)["outside_container"] == 0
 
 
+# the least gain in whole-rollout M3SE each shipped checkpoint's bundled bag must show, a
+# margin below the measured one: RiceGrip 3.8x, FluidShake 4.1x, FluidFall 4.8x, BoxBath
+# 1.6x (its checkpoint of 2026-12-22 leaves 0.00148 untracked on this bag, against
+# 0.0058 for the one before; tracked, both end near 0.0009)
+LEAST_TRACKING_GAIN = {"rice_grip": 2.0, "fluid_shake": 2.0, "fluid_fall": 2.0, "box_bath": 1.3}
+
+
 @pytest.mark.parametrize("domain", accuracy.DOMAINS)
 def test_tracking_lowers_each_shipped_models_error_with_the_far_half_hidden(domain):
     """The shipped checkpoint on its bundled bag, corrected by evaluate --observe's camera
     (10 Hz, 30 % of the particles, 2 mm noise, the far half never seen): the whole rollout's
-    M3SE at least halves (measured 3.8-6.6x) and no particle leaks. A registration that
-    moves a right prediction (the first one did: 9 mm RMS) makes this fail."""
+    M3SE falls by LEAST_TRACKING_GAIN and no particle leaks. A registration that moves a
+    right prediction (the first one did: 9 mm RMS) makes this fail."""
     ckpt, episode = accuracy.shipped(domain)
     source = EpisodeSource(domain, episode)
     plain, _, _ = evaluate_offline(ckpt, source, None)
     tracked, _, _ = evaluate_offline(ckpt, source, None, observe=ObserveOptions())
-    assert tracked["position_m3se"] < 0.5 * plain["position_m3se"], (domain, plain["position_m3se"],
-                                                                     tracked["position_m3se"])
+    assert tracked["position_m3se"] * LEAST_TRACKING_GAIN[domain] < plain["position_m3se"], \
+        (domain, plain["position_m3se"], tracked["position_m3se"])
     assert tracked["outside_container_max"] == tracked["inside_gripper_max"] == 0, domain
