@@ -16,6 +16,7 @@ import dataclasses
 
 import numpy as np
 
+from tie_ros.core import metrics
 from tie_ros.sim import checkpoint
 from tie_ros.sim.rollout import timed_rollout
 from tie_ros.sim.tracking import SyntheticCamera, TrackedSteps, Tracker, TrackingConfig
@@ -37,7 +38,8 @@ def parse_variant(spec: str) -> tuple[str, TrackingConfig | None]:
 
 
 def errors(ckpt, episode, config, whole: bool) -> tuple[float, float, float]:
-    """(all, hidden half, seen half) M3SE of one rollout."""
+    """(all, hidden half, seen half) M3SE (evaluate's: the mean over materials) of one
+    rollout; a half is the particles on that side of the frame-0 median of y at each frame."""
     sim = ckpt.simulator(episode.container_walls, episode.gripper_shapes, checkpoint.RuntimeOptions())
     hook = None
     if config is not None:
@@ -45,11 +47,13 @@ def errors(ckpt, episode, config, whole: bool) -> tuple[float, float, float]:
                                  occlude=not whole, seed=0)
         hook = TrackedSteps(sim, Tracker(config, ckpt.spacing), camera)
     positions, _, _ = timed_rollout(sim, episode, None, correct=hook)
-    predicted = np.asarray(positions)
-    truth = episode.positions[: len(predicted)]
-    squared = ((predicted - truth) ** 2).sum(-1)
-    hidden = truth[..., 1] > np.median(truth[0][:, 1])
-    return squared.mean(), squared[hidden].mean(), squared[~hidden].mean()
+    predicted = np.asarray(positions)[1:]   # as evaluate's score: frames after the first
+    truth = episode.positions[1: len(predicted) + 1]
+    squared = metrics.squared_error(predicted, truth)
+    material = np.broadcast_to(episode.particle_material, squared.shape)
+    hidden = truth[..., 1] > np.median(episode.positions[0][:, 1])   # in the camera's hidden half-space now
+    return tuple(float(np.mean([squared[part & (material == k)].mean() for k in np.unique(material[part])]))
+                 for part in (np.ones_like(hidden), hidden, ~hidden))
 
 
 def main() -> None:
