@@ -60,10 +60,10 @@ sys.exit(Checkpoint.load('$out/last.pt').training['step'] < 50000)"; then touch 
   [ "$rc" = 0 ] || [ "$rc" = 75 ] || return "$rc"
 }
 
-dataset() {  # domain: record its datasets on both cores unless they exist; a lane that
-  (           # gets here while the other records them waits for it
-    flock 7
-    [ -f "data/$1/dataset.json" ] || JOBS=2 scripts/record_datasets.sh "$1"
+dataset() {  # domain: record what its datasets lack on both cores (record_datasets.sh skips
+  (           # the bags that exist, and a complete dataset in seconds); a lane that gets
+    flock 7   # here while the other records them waits for it
+    JOBS=2 scripts/record_datasets.sh "$1"
   ) 7> ".cache/record_$1.lock"
 }
 
