@@ -1,5 +1,5 @@
 """Tracking variants side by side: full-length M3SE of tracked rollouts of a shipped
-checkpoint, split into the hidden and the seen half, for TrackingConfig overrides.
+checkpoint (or -c another), split into the hidden and the seen half, for TrackingConfig overrides.
 
     PYTHONPATH=. python scripts/tracking_variants.py box_bath --split valid -n 3 \\
         none default: wide:support_spacings=12,coarse_spacings=6,iterations=8
@@ -64,9 +64,10 @@ def main() -> None:
     parser.add_argument("-n", type=int, default=3, help="episodes (the split's first n)")
     parser.add_argument("--whole", action="store_true", help="observe the whole scene")
     parser.add_argument("--data", default="data_now")
+    parser.add_argument("-c", "--checkpoint", help="checkpoint name or .pt path (default: the shipped <domain>_tie_plus)")
     args = parser.parse_args()
     variants = [parse_variant(v) for v in args.variants]
-    ckpt = checkpoint.Checkpoint.load(checkpoint.resolve(f"{args.domain}_tie_plus"))
+    ckpt = checkpoint.Checkpoint.load(checkpoint.resolve(args.checkpoint or f"{args.domain}_tie_plus"))
     sources, _ = load_sources([f"{args.data}/{args.domain}"], args.split)
     table = {name: [errors(ckpt, s.episode, config, args.whole) for s in sources[: args.n]]
              for name, config in variants}
