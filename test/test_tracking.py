@@ -320,7 +320,8 @@ LEAST_TRACKING_GAIN = {"rice_grip": 2.0, "fluid_shake": 2.0, "fluid_fall": 2.0, 
 def test_tracking_lowers_each_shipped_models_error_with_the_far_half_hidden(domain):
     """The shipped checkpoint on its bundled bag, corrected by evaluate --observe's camera
     (10 Hz, 30 % of the particles, 2 mm noise, the far half never seen): the whole rollout's
-    M3SE falls by LEAST_TRACKING_GAIN and no particle leaks. A registration that moves a
+    M3SE falls by LEAST_TRACKING_GAIN, no particle leaks and the rollout does not fail
+    (evaluate's failure: out of bounds, density, error). A registration that moves a
     right prediction (the first one did: 9 mm RMS) makes this fail."""
     ckpt, episode = accuracy.shipped(domain)
     source = EpisodeSource(domain, episode)
@@ -329,3 +330,6 @@ def test_tracking_lowers_each_shipped_models_error_with_the_far_half_hidden(doma
     assert tracked["position_m3se"] * LEAST_TRACKING_GAIN[domain] < plain["position_m3se"], \
         (domain, plain["position_m3se"], tracked["position_m3se"])
     assert tracked["outside_container_max"] == tracked["inside_gripper_max"] == 0, domain
+    # a model that corrections drive off its training (one BoxBath run: 19/20 tracked
+    # rollouts out of bounds, none untracked) fails here before it ships
+    assert tracked["failure_step"] is None, (domain, tracked["failure_reason"], tracked["failure_step"])
